@@ -1,0 +1,68 @@
+"""Input checks at the public boundary: each error names what was expected and what came."""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+
+
+def check_float(t: object, name: str) -> Tensor:
+    if not isinstance(t, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if t.dtype not in FLOAT_DTYPES:
+        raise TypeError(f"{name} must be a floating tensor (float16/bfloat16/float32/float64), got {t.dtype}")
+    return t
+
+
+def check_equirect(t: object, name: str = "equirect map") -> Tensor:
+    t = check_float(t, name)
+    if t.dim() != 4:
+        raise ValueError(f"{name} must be (B, C, H, 2H), got shape {tuple(t.shape)}")
+    b, c, h, w = t.shape
+    if h < 1 or w != 2 * h or c < 1 or b < 1:
+        raise ValueError(f"{name} must be (B, C, H, 2H) with H >= 1, got shape {tuple(t.shape)}")
+    return t
+
+
+def check_cube(t: object, name: str = "cube map") -> Tensor:
+    t = check_float(t, name)
+    if t.dim() != 5 or t.shape[1] != 6:
+        raise ValueError(f"{name} must be (B, 6, C, S, S), got shape {tuple(t.shape)}")
+    if t.shape[3] != t.shape[4] or t.shape[3] < 1:
+        raise ValueError(f"{name} faces must be square (B, 6, C, S, S), got shape {tuple(t.shape)}")
+    return t
+
+
+def check_dirs(d: object, batch: int, device: torch.device, name: str = "dirs") -> Tensor:
+    """Directions ``(B, h, w, 3)``; a batch of 1 broadcasts over ``batch``."""
+    d = check_float(d, name)
+    if d.dim() != 4 or d.shape[-1] != 3:
+        raise ValueError(f"{name} must be (B, h, w, 3), got shape {tuple(d.shape)}")
+    if d.shape[0] not in (1, batch):
+        raise ValueError(f"{name} batch {d.shape[0]} does not match the texture batch {batch} (or 1)")
+    check_device(d, device, name)
+    return d.expand(batch, -1, -1, -1)
+
+
+def check_device(t: Tensor, device: torch.device, name: str) -> None:
+    if t.device != device:
+        raise ValueError(f"{name} is on {t.device} but the texture is on {device}: move them to one device")
+
+
+def check_size(n: object, name: str) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {n!r}")
+    return n
+
+
+def check_choice(value: str, choices: tuple[str, ...], name: str) -> str:
+    if value not in choices:
+        raise ValueError(f"{name} must be one of {', '.join(map(repr, choices))}, got {value!r}")
+    return value
+
+
+def compute_dtype(t: Tensor) -> torch.dtype:
+    """Half types are filtered in float32 (CPU kernels and accumulation need it)."""
+    return t.dtype if t.dtype in (torch.float32, torch.float64) else torch.float32

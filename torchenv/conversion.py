@@ -1,0 +1,301 @@
+"""Conversion between cube maps ``(B, 6, C, S, S)`` and equirect maps ``(B, C, H, 2H)``.
+
+Two modes:
+
+* ``"bilinear"``: point sampling at the output texel centres through the seamless padded textures of
+  :mod:`torchenv.sampling`. The sampling grid depends only on the sizes, so it is computed once per
+  (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample``.
+* ``"area"``: each output texel is the solid-angle-weighted mean of the (bilinearly reconstructed) source over
+  the texel's footprint on the sphere. The footprint is cut into equal-solid-angle strata finer than half a
+  source texel; their bilinear taps are summed into one sparse matrix per size pair (cached), so a conversion is
+  one sparse-dense product. Use it wherever the output is coarser than the source anywhere: equirect rows near
+  the poles are heavily oversampled, and a cube-face corner texel covers less solid angle than a centre one.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from functools import lru_cache
+
+import torch
+from torch import Tensor, nn
+
+from ._checks import check_choice, check_cube, check_equirect, check_size, compute_dtype
+from .geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
+from .sampling import (
+    _cube_border_ids,
+    cube_atlas,
+    cube_grid,
+    equirect_grid,
+    grid_sample_parallel,
+    pad_equirect,
+)
+
+__all__ = ["cube_to_equirect", "equirect_to_cube", "CubeToEquirect", "EquirectToCube", "CONVERSION_MODES"]
+
+CONVERSION_MODES = ("bilinear", "area")
+# Above this, grids are made per chunk of output rows instead of cached, and the cube atlas per channel,
+# so that huge conversions stay within input + output + about 1 GiB.
+_CACHE_BYTES = 256 << 20
+_CHUNK_TEXELS = 1 << 22
+
+
+# --------------------------------------------------------------------------------------------- bilinear
+
+
+def _c2e_grid_rows(height: int, size: int, r0: int, r1: int, device, dtype) -> Tensor:
+    w = 2 * height
+    u = (torch.arange(w, device=device, dtype=torch.float64) + 0.5) / w
+    v = (torch.arange(r0, r1, device=device, dtype=torch.float64) + 0.5) / height
+    d = uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1))
+    face, s, t = cube_coords(d)
+    return cube_grid(face, s, t, 0, 0, size, size + 2, 6 * (size + 2)).to(dtype).unsqueeze(0)
+
+
+@lru_cache(maxsize=16)
+def _c2e_grid(height: int, size: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    return _c2e_grid_rows(height, size, 0, height, device, dtype)
+
+
+@lru_cache(maxsize=16)
+def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    lon, colat = dir_to_lonlat(cube_dirs(size, device, torch.float64))
+    return equirect_grid(lon, colat, 0, 0, 2 * height, height, 2 * height + 2, height + 2).to(dtype)
+
+
+def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
+    b, _, c, s, _ = cube.shape
+    grid_bytes = height * 2 * height * 2 * cube.element_size()
+    if grid_bytes <= _CACHE_BYTES:
+        return grid_sample_parallel(cube_atlas(cube), _c2e_grid(height, s, cube.device, cube.dtype), "bilinear")
+    # Huge output: rows in chunks with their own grids, and the atlas one channel at a time if it is large.
+    out = cube.new_empty(b, c, height, 2 * height)
+    step = max(1, _CHUNK_TEXELS // (2 * height))
+    per_channel = 6 * (s + 2) ** 2 * c * b * cube.element_size() > 2 * _CACHE_BYTES
+    groups = [slice(k, k + 1) for k in range(c)] if per_channel else [slice(0, c)]
+    for g in groups:
+        atlas = cube_atlas(cube[:, :, g])
+        for r0 in range(0, height, step):
+            r1 = min(height, r0 + step)
+            grid = _c2e_grid_rows(height, s, r0, r1, cube.device, cube.dtype).expand(b, -1, -1, -1)
+            out[:, g, r0:r1] = grid_sample_parallel(atlas, grid, "bilinear")
+        del atlas
+    return out
+
+
+def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
+    grid = _e2c_grid(size, equi.shape[-2], equi.device, equi.dtype)  # (6, S, S, 2)
+    padded = pad_equirect(equi)
+    # The six faces are a pseudo-batch sharing one texture view: the kernel runs them in parallel.
+    faces = [grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)]
+    return torch.stack(faces)
+
+
+# --------------------------------------------------------------------------------------------- area
+
+
+def _bilinear_taps(px: Tensor, py: Tensor, id_map: Tensor) -> tuple[Tensor, Tensor]:
+    """Source texel ids ``(N, 4)`` and weights of bilinear taps at continuous padded coordinates.
+
+    ``px, py`` are in texels of a padded map (texel k spans [k, k+1]); ``id_map`` maps padded texels to ids.
+    """
+    x, y = px - 0.5, py - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    hi_x, hi_y = id_map.shape[-1] - 1, id_map.shape[-2] - 1
+    x0l, y0l = x0.long().clamp(0, hi_x), y0.long().clamp(0, hi_y)
+    x1l, y1l = (x0l + 1).clamp(max=hi_x), (y0l + 1).clamp(max=hi_y)
+    ids = torch.stack([id_map[y0l, x0l], id_map[y0l, x1l], id_map[y1l, x0l], id_map[y1l, x1l]], -1)
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return ids, w
+
+
+def _coo_block(rows: Tensor, ids: Tensor, w: Tensor, n_out: int, n_in: int) -> Tensor:
+    m = torch.sparse_coo_tensor(torch.stack([rows.expand_as(ids).reshape(-1), ids.reshape(-1)]), w.reshape(-1),
+                                (n_out, n_in), check_invariants=False)
+    return m.coalesce()
+
+
+def _finish(blocks: list[Tensor], n_out: int, n_in: int, device, dtype) -> Tensor:
+    idx = torch.cat([b.indices() for b in blocks], 1)
+    val = torch.cat([b.values() for b in blocks])
+    row_sum = torch.zeros(n_out, dtype=val.dtype).index_add_(0, idx[0], val)
+    val = val / row_sum[idx[0]]  # each output texel is a weighted mean: rows sum to one
+    m = torch.sparse_coo_tensor(idx, val, (n_out, n_in), check_invariants=False).coalesce()
+    with warnings.catch_warnings():  # CSR is "beta" in torch; it is the fast CPU sparse-dense path
+        warnings.simplefilter("ignore", UserWarning)
+        return m.to_sparse_csr().to(device=device, dtype=dtype)
+
+
+def _counts(extent: Tensor | float, spacing: float) -> Tensor:
+    # Strata per output texel along one axis: finer than half the source texel, capped for cost.
+    return torch.as_tensor(extent / spacing).ceil().clamp(1, 48).long()
+
+
+def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor) -> tuple[Tensor, Tensor]:
+    """Bilinear taps of face coordinates in the seamless cube, corner borders expanded to their 3 texels."""
+    ids_map, members = _cube_border_ids(s, torch.device("cpu"))
+    flat_map = ids_map.reshape(6 * (s + 2), s + 2)
+    ids, w = _bilinear_taps(fs * s + 1, ft * s + 1 + face * (s + 2), flat_map)
+    corner = ids >= 6 * s * s
+    if corner.any():
+        # A corner border texel is the mean of three texels: split its weight over them.
+        cid = torch.where(corner, ids - 6 * s * s, torch.zeros_like(ids))
+        tri = members[cid]  # (N, 4, 3)
+        tri = torch.where(corner.unsqueeze(-1), tri, ids.unsqueeze(-1).expand_as(tri))
+        w3 = torch.where(corner.unsqueeze(-1), w.unsqueeze(-1) / 3, (w.unsqueeze(-1) * torch.tensor([1.0, 0, 0],
+                         dtype=w.dtype)))
+        return tri.reshape(tri.shape[0], -1), w3.reshape(w3.shape[0], -1)
+    return ids, w
+
+
+@lru_cache(maxsize=8)
+def _area_c2e(height: int, s: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    w_out, n_in = 2 * height, 6 * s * s
+    spacing = 0.5 / s  # half the finest cube texel (about 1/S rad at the face corners)
+    edges = torch.arange(height + 1, dtype=torch.float64) * (math.pi / height)
+    m_v = int(_counts(math.pi / height, spacing))
+    blocks = []
+    for i in range(height):
+        sin_max = max(math.sin(edges[i]), math.sin(edges[i + 1])) if not (edges[i] < math.pi / 2 < edges[i + 1]) \
+            else 1.0
+        m_u = int(_counts(2 * math.pi / w_out * sin_max, spacing))
+        # Equal-solid-angle strata: uniform in longitude and in cos(colatitude).
+        cz = torch.cos(edges[i]) + (torch.cos(edges[i + 1]) - torch.cos(edges[i])) * (
+            torch.arange(m_v, dtype=torch.float64) + 0.5) / m_v
+        lon = (torch.arange(w_out * m_u, dtype=torch.float64) + 0.5) * (2 * math.pi / (w_out * m_u))
+        sz = torch.sqrt((1 - cz * cz).clamp(min=0))
+        d = torch.stack([sz.view(-1, 1) * torch.cos(lon), cz.view(-1, 1).expand(-1, lon.numel()),
+                         sz.view(-1, 1) * torch.sin(lon)], -1).reshape(-1, 3)
+        face, fs, ft = cube_coords(d)
+        ids, w = _cube_source_ids(s, face, fs, ft)
+        col = (torch.arange(w_out * m_u) // m_u).repeat(m_v)
+        blocks.append(_coo_block((i * w_out + col).unsqueeze(-1), ids, w, height * w_out, n_in))
+    return _finish(blocks, height * w_out, n_in, device, dtype)
+
+
+@lru_cache(maxsize=8)
+def _area_e2c(s: int, height: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    w_in = 2 * height
+    n_in, n_out = height * w_in, 6 * s * s
+    m = int(_counts(2.0 / s, 0.5 * math.pi / height))  # centre texels subtend 2/S rad
+    ids_map = pad_equirect(torch.arange(n_in, dtype=torch.float64).view(1, 1, height, w_in))[0, 0].long()
+    sub = (torch.arange(s * m, dtype=torch.float64) + 0.5) / (s * m)
+    ss, tt = torch.meshgrid(sub, sub, indexing="xy")  # (S m, S m)
+    a, b = 2 * ss - 1, 2 * tt - 1
+    jac = (1 + a * a + b * b) ** -1.5  # solid angle per unit face area
+    texel = ((tt * s).floor().long() * s + (ss * s).floor().long()).reshape(-1)
+    blocks = []
+    for f in range(6):
+        d = cube_to_dir(torch.full_like(ss, f, dtype=torch.long), torch.stack([ss, tt], -1)).reshape(-1, 3)
+        lon, colat = dir_to_lonlat(d)
+        ids, w = _bilinear_taps(lon * (w_in / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map)
+        blocks.append(_coo_block((f * s * s + texel).unsqueeze(-1), ids, w * jac.reshape(-1, 1), n_out, n_in))
+    return _finish(blocks, n_out, n_in, device, dtype)
+
+
+def _sparse_apply(mat: Tensor, x: Tensor) -> Tensor:
+    """``(mat @ x.T).T`` for ``x (K, N_in)`` with contiguous rows, giving ``(K, N_out)``.
+
+    For a few maps, one sparse matrix-vector product per row of ``x`` avoids transposing the input;
+    for many, one transposed copy and a sparse-dense product win.
+    """
+    if x.shape[0] <= 8:
+        return torch.stack([torch.mv(mat, row) for row in x])
+    return (mat @ x.t().contiguous()).t()
+
+
+def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
+    b, _, c, s, _ = cube.shape
+    mat = _area_c2e(height, s, cube.device, cube.dtype)
+    out = _sparse_apply(mat, cube.transpose(1, 2).reshape(b * c, 6 * s * s))
+    return out.view(b, c, height, 2 * height)
+
+
+def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
+    b, c, h, w = equi.shape
+    mat = _area_e2c(size, h, equi.device, equi.dtype)
+    out = _sparse_apply(mat, equi.reshape(b * c, h * w))  # (B C, 6 S S)
+    return out.view(b, c, 6, size, size).transpose(1, 2).contiguous()
+
+
+# --------------------------------------------------------------------------------------------- public
+
+
+def cube_to_equirect(cube: Tensor, height: int, mode: str = "bilinear") -> Tensor:
+    r"""Convert a cube map to an equirect map.
+
+    Output texel ``(i, j)`` looks along ``d(u, v)`` with ``u = (j + 0.5) / 2H``, ``v = (i + 0.5) / H``
+    (``docs/conventions.md``); see the module docstring for the modes.
+
+    Args:
+        cube: ``(B, 6, C, S, S)`` float cube map (GL face order).
+        height: output height ``H >= 1``; the width is ``2H``.
+        mode: ``"bilinear"`` or ``"area"``.
+
+    Returns:
+        ``(B, C, H, 2H)`` in the input dtype (half types are computed in float32).
+
+    Example:
+        >>> cube_to_equirect(torch.ones(1, 6, 3, 16, 16), 8).shape
+        torch.Size([1, 3, 8, 16])
+    """
+    check_cube(cube, "cube")
+    check_size(height, "height")
+    check_choice(mode, CONVERSION_MODES, "mode")
+    x = cube.to(compute_dtype(cube))
+    out = _cube_to_equirect_area(x, height) if mode == "area" else _cube_to_equirect_bilinear(x, height)
+    return out.to(cube.dtype)
+
+
+def equirect_to_cube(equi: Tensor, face_size: int, mode: str = "bilinear") -> Tensor:
+    r"""Convert an equirect map to a cube map (GL face order and orientation).
+
+    Args:
+        equi: ``(B, C, H, 2H)`` float equirect map.
+        face_size: output face size ``S >= 1``.
+        mode: ``"bilinear"`` or ``"area"``.
+
+    Returns:
+        ``(B, 6, C, S, S)`` in the input dtype.
+
+    Example:
+        >>> equirect_to_cube(torch.ones(2, 3, 16, 32), 8).shape
+        torch.Size([2, 6, 3, 8, 8])
+    """
+    check_equirect(equi, "equi")
+    check_size(face_size, "face_size")
+    check_choice(mode, CONVERSION_MODES, "mode")
+    x = equi.to(compute_dtype(equi))
+    out = _equirect_to_cube_area(x, face_size) if mode == "area" else _equirect_to_cube_bilinear(x, face_size)
+    return out.to(equi.dtype)
+
+
+class CubeToEquirect(nn.Module):
+    """Module form of :func:`cube_to_equirect`: ``forward(cube (B,6,C,S,S)) -> (B, C, height, 2 height)``.
+
+    Example:
+        >>> CubeToEquirect(8, mode="area")(torch.rand(1, 6, 3, 16, 16)).shape
+        torch.Size([1, 3, 8, 16])
+    """
+
+    def __init__(self, height: int, mode: str = "bilinear") -> None:
+        super().__init__()
+        self.height = check_size(height, "height")
+        self.mode = check_choice(mode, CONVERSION_MODES, "mode")
+
+    def forward(self, cube: Tensor) -> Tensor:
+        return cube_to_equirect(cube, self.height, self.mode)
+
+
+class EquirectToCube(nn.Module):
+    """Module form of :func:`equirect_to_cube`: ``forward(equi (B,C,H,2H)) -> (B, 6, C, S, S)``."""
+
+    def __init__(self, face_size: int, mode: str = "bilinear") -> None:
+        super().__init__()
+        self.face_size = check_size(face_size, "face_size")
+        self.mode = check_choice(mode, CONVERSION_MODES, "mode")
+
+    def forward(self, equi: Tensor) -> Tensor:
+        return equirect_to_cube(equi, self.face_size, self.mode)

@@ -1,0 +1,415 @@
+"""Sampling: look up equirect and cube maps along directions, with an explicit level of detail.
+
+Both samplers reduce to one ``F.grid_sample`` over a *padded* texture, so the kernel never sees a seam:
+
+* an equirect level ``(H, W)`` gets one wrapped column on each side and, above row 0 and below row H-1, the same
+  row shifted by W/2 (the texels on the far side of the pole). Bilinear filtering then wraps in longitude and
+  crosses the poles continuously.
+* a cube level ``(6, S, S)`` becomes a ``(6 (S+2), S+2)`` atlas: each face with a one-texel border copied from
+  its neighbours (corner borders are the mean of the three texels meeting at the cube corner), the seamless
+  cube filtering of GPUs.
+
+A mip pyramid (a list of levels, finest first) is packed the same way into one atlas, so a per-pixel level of
+detail costs two ``grid_sample`` calls whatever the number of levels.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._checks import check_choice, check_cube, check_dirs, check_equirect, check_float, compute_dtype
+from .geometry import TWO_PI, cube_coords, cube_to_dir, dir_to_lonlat, sanitize_dirs
+
+__all__ = [
+    "MODES",
+    "radial_sample",
+    "cube_sample",
+    "RadialSample",
+    "CubeSample",
+    "pad_equirect",
+    "cube_atlas",
+]
+
+MODES = ("nearest", "linear", "bilinear", "linear-mipmap-nearest", "linear-mipmap-linear")
+_MIP_MODES = ("linear-mipmap-nearest", "linear-mipmap-linear")
+
+Textures = Tensor | list[Tensor] | tuple[Tensor, ...]
+Lod = float | Tensor | None
+
+
+# --------------------------------------------------------------------------------------------- padding
+
+
+def pad_equirect(tex: Tensor) -> Tensor:
+    """Pad ``(B, C, H, W)`` to ``(B, C, H+2, W+2)``: wrapped columns, and pole rows from across the pole."""
+    w = tex.shape[-1]
+    top = torch.roll(tex[:, :, :1], w // 2, -1)
+    bottom = torch.roll(tex[:, :, -1:], w // 2, -1)
+    t = torch.cat([top, tex, bottom], -2)
+    return torch.cat([t[..., -1:], t, t[..., :1]], -1)
+
+
+@lru_cache(maxsize=64)
+def _cube_border_ids(size: int, device: torch.device) -> tuple[Tensor, Tensor]:
+    """Texel ids of the padded faces ``(6, S+2, S+2)`` and the three texels of each of the 8 cube corners.
+
+    A texel id is ``f * S * S + i * S + j``; ids ``>= 6 S^2`` name cube corners (``6 S^2 + k``).
+    """
+    s = size
+    idx = torch.arange(-1, s + 1, dtype=torch.float64)
+    tt, ss = torch.meshgrid((idx + 0.5) / s, (idx + 0.5) / s, indexing="ij")
+    face = torch.arange(6).view(6, 1, 1).expand(6, s + 2, s + 2)
+    st = torch.stack([ss, tt], -1).expand(6, s + 2, s + 2, 2)
+    # The extended texel centre of a border texel projects into the neighbour's edge texel (the projection
+    # shrinks toward the face centre by S/(S+1) < half a texel, so rounding picks the right row).
+    f2, s2, t2 = cube_coords(cube_to_dir(face, st))
+    j2 = (s2 * s).floor().clamp(0, s - 1).long()
+    i2 = (t2 * s).floor().clamp(0, s - 1).long()
+    ids = f2 * s * s + i2 * s + j2
+    # Cube corners: id from the signs of the corner direction; members are the corner texels of the faces.
+    cd = cube_to_dir(face, st)
+    corner_key = ((cd[..., 0] > 0).long() * 4 + (cd[..., 1] > 0).long() * 2 + (cd[..., 2] > 0).long())
+    is_corner = torch.zeros(s + 2, s + 2, dtype=torch.bool)
+    is_corner[[0, 0, -1, -1], [0, -1, 0, -1]] = True
+    is_corner = is_corner.expand(6, -1, -1)
+    ids = torch.where(is_corner, 6 * s * s + corner_key, ids)
+    members: list[list[int]] = [[] for _ in range(8)]
+    for f in range(6):
+        for a in (0, s + 1):
+            for b in (0, s + 1):
+                i, j = (0 if a == 0 else s - 1), (0 if b == 0 else s - 1)
+                members[int(corner_key[f, a, b])].append(f * s * s + i * s + j)
+    members = torch.tensor(members, dtype=torch.long)  # (8, 3): every cube corner touches three faces
+    return ids.to(device), members.to(device)
+
+
+@lru_cache(maxsize=64)
+def _cube_atlas_border(size: int, channels: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """Where the border texels of the ``(C, 6, S+2, S+2)`` atlas go, and what they copy.
+
+    Returns flat border positions in the atlas, their flat sources in ``cat([cube[b].flatten(), corners])``
+    (``cube[b]`` laid out ``(6, C, S, S)``, ``corners`` ``(8, C)``), and the ``(8, C, 3)`` flat indices of
+    the three texels averaged into each cube corner.
+    """
+    ids, members = _cube_border_ids(size, device)
+    s2, c = size * size, channels
+    border = torch.ones(size + 2, size + 2, dtype=torch.bool, device=device)
+    border[1:-1, 1:-1] = False
+    f, rest = ids // s2, ids % s2
+    c_idx = torch.arange(c, device=device).view(c, 1, 1, 1)
+    texel = (f * c + c_idx) * s2 + rest  # into the (6, C, S, S) layout
+    corner = 6 * c * s2 + (ids - 6 * s2) * c + c_idx
+    src = torch.where(ids >= 6 * s2, corner, texel)  # (C, 6, S+2, S+2)
+    mask = border.expand(c, 6, -1, -1)
+    pos = torch.arange(mask.numel(), device=device).view(mask.shape)[mask]
+    mf, mrest = members // s2, members % s2
+    member_flat = (mf.unsqueeze(1) * c + torch.arange(c, device=device).view(1, c, 1)) * s2 + mrest.unsqueeze(1)
+    return pos, src[mask], member_flat.reshape(-1)
+
+
+def cube_atlas(cube: Tensor) -> Tensor:
+    """Padded cube atlas ``(B, C, 6 (S+2), S+2)`` of ``(B, 6, C, S, S)`` (see the module docstring)."""
+    b, _, c, s, _ = cube.shape
+    pos, src_idx, members = _cube_atlas_border(s, c, cube.device)
+    src = cube.reshape(b, -1)
+    corners = src.index_select(1, members).view(b, 8 * c, 3).mean(-1)
+    border = torch.cat([src, corners], 1).index_select(1, src_idx)
+    # One strided copy for the interior, then the (few) border texels written in place.
+    atlas = F.pad(cube.transpose(1, 2), (1, 1, 1, 1)).reshape(b, -1)
+    atlas.index_copy_(1, pos, border)
+    return atlas.view(b, c, 6 * (s + 2), s + 2)
+
+
+# --------------------------------------------------------------------------------------------- atlases
+
+
+@dataclass
+class _Atlas:
+    """Padded levels packed in one texture; ``table[l] = (x0, y0, w, h)`` in texels, padding excluded."""
+
+    tex: Tensor
+    table: Tensor  # (L, 4) float in the compute dtype
+    rows: list[tuple[int, int, int, int]]
+
+    @property
+    def levels(self) -> int:
+        return len(self.rows)
+
+
+def _pack(padded: list[Tensor], layout: list[tuple[int, int]], height: int, width: int) -> Tensor:
+    b, c = padded[0].shape[:2]
+    if len(padded) == 1:
+        return padded[0]
+    out = padded[0].new_zeros(b, c, height, width)
+    for p, (x0, y0) in zip(padded, layout, strict=True):
+        out[:, :, y0 : y0 + p.shape[-2], x0 : x0 + p.shape[-1]] = p
+    return out
+
+
+def _equirect_atlas(levels: list[Tensor]) -> _Atlas:
+    # Level 0 at the left, the coarser levels stacked in a column to its right.
+    padded = [pad_equirect(t) for t in levels]
+    rows, layout, y = [], [], 0
+    for k, t in enumerate(levels):
+        h, w = t.shape[-2:]
+        x0, y0 = (0, 0) if k == 0 else (levels[0].shape[-1] + 2, y)
+        if k > 0:
+            y += h + 2
+        rows.append((x0, y0, w, h))
+        layout.append((x0, y0))
+    width = levels[0].shape[-1] + 2 + (levels[1].shape[-1] + 2 if len(levels) > 1 else 0)
+    height = max(levels[0].shape[-2] + 2, y)
+    return _atlas(_pack(padded, layout, height, width), rows)
+
+
+def _cube_mip_atlas(levels: list[Tensor]) -> _Atlas:
+    # Each level's face column (6 (S+2), S+2) side by side.
+    padded = [cube_atlas(t) for t in levels]
+    rows, layout, x = [], [], 0
+    for t in levels:
+        s = t.shape[-1]
+        rows.append((x, 0, s, s))
+        layout.append((x, 0))
+        x += s + 2
+    return _atlas(_pack(padded, layout, padded[0].shape[-2], x), rows)
+
+
+def _atlas(tex: Tensor, rows: list[tuple[int, int, int, int]]) -> _Atlas:
+    table = torch.tensor(rows, dtype=compute_dtype(tex), device=tex.device)
+    return _Atlas(tex, table, rows)
+
+
+# --------------------------------------------------------------------------------------------- lookup
+
+
+def _level_params(atlas: _Atlas, level: Tensor | int) -> tuple:
+    """``(x0, y0, w, h, atlas_w, atlas_h)``: Python numbers for a scalar level, else gathered per pixel."""
+    aw, ah = atlas.tex.shape[-1], atlas.tex.shape[-2]
+    if isinstance(level, int):
+        return (*atlas.rows[level], aw, ah)
+    return (*atlas.table[level].unbind(-1), aw, ah)
+
+
+def equirect_grid(lon: Tensor, colat: Tensor, x0, y0, w, h, aw: int, ah: int) -> Tensor:
+    """``grid_sample`` coordinates of directions in a padded equirect level ``(x0, y0, w, h)`` of an atlas."""
+    # align_corners=False normalised coordinates of X = x0 + 1 + u w, Y = y0 + 1 + v h.
+    gx = (lon * (w / TWO_PI) + (x0 + 1)) * (2.0 / aw) - 1.0
+    gy = (colat * (h / math.pi) + (y0 + 1)) * (2.0 / ah) - 1.0
+    return torch.stack([gx, gy], -1)
+
+
+def cube_grid(face: Tensor, s: Tensor, t: Tensor, x0, y0, size, aw: int, ah: int) -> Tensor:
+    """``grid_sample`` coordinates of face coordinates in a padded cube level ``(x0, y0, S)`` of an atlas."""
+    gx = (s * size + (x0 + 1)) * (2.0 / aw) - 1.0
+    gy = (t * size + face * (size + 2) + (y0 + 1)) * (2.0 / ah) - 1.0
+    return torch.stack([gx, gy], -1)
+
+
+def _cube_grid_lvl(face, s, t, atlas: _Atlas, lvl) -> Tensor:
+    x0, y0, size, _, aw, ah = _level_params(atlas, lvl)
+    return cube_grid(face, s, t, x0, y0, size, aw, ah)
+
+
+def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
+    """``F.grid_sample`` (align_corners=False, border padding) that keeps every CPU thread busy.
+
+    The CPU kernel parallelises over the batch only. A single map is therefore split into pseudo-batches that
+    share memory: its channels (each a view of the texture, the grid expanded, and the output already in
+    place), or for one channel, its output rows.
+    """
+    b, h, w, _ = grid.shape
+    c = tex.shape[1]
+    k = torch.get_num_threads() if tex.device.type == "cpu" else 1
+
+    def gs(t: Tensor, g: Tensor) -> Tensor:
+        return F.grid_sample(t, g, mode=mode, padding_mode="border", align_corners=False)
+
+    if b >= k or h * w < 65536 or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+        return gs(tex, grid)
+    if b == 1 and c > 1 and tex.is_contiguous():
+        return gs(tex.view(c, 1, *tex.shape[2:]), grid.expand(c, -1, -1, -1)).view(1, c, h, w)
+    if h % k:
+        return gs(tex, grid)
+    t = tex.unsqueeze(1).expand(b, k, *tex.shape[1:]).reshape(b * k, *tex.shape[1:])
+    out = gs(t, grid.reshape(b * k, h // k, w, 2))
+    return out.view(b, k, c, h // k, w).transpose(1, 2).reshape(b, c, h, w)
+
+
+def _resolve_level(lod: Lod, bias: float, levels: int, b: int, h: int, w: int, device, dtype):
+    """Level of detail clamped to the pyramid: a Python float, or a ``(B, h, w)`` tensor."""
+    if lod is None:
+        lod = 0.0
+    if isinstance(lod, Tensor):
+        lod = check_float(lod, "lod").to(device=device, dtype=dtype)
+        if lod.dim() == 0:
+            lod = lod.view(1, 1, 1)
+        elif lod.dim() == 1:
+            if lod.shape[0] not in (1, b):
+                raise ValueError(f"lod of shape (B,) must have B = {b} (or 1), got {tuple(lod.shape)}")
+            lod = lod.view(-1, 1, 1)
+        elif lod.dim() != 3 or lod.shape[0] not in (1, b) or tuple(lod.shape[1:]) != (h, w):
+            raise ValueError(f"lod must be a float, (B,) or (B, h, w) = ({b}, {h}, {w}), got {tuple(lod.shape)}")
+        # NaN levels (from NaN footprints) fall back to level 0 rather than poisoning the lookup.
+        lod = torch.nan_to_num(lod + bias, nan=0.0, posinf=levels - 1.0, neginf=0.0)
+        return lod.clamp(0, levels - 1).expand(b, h, w)
+    lvl = float(lod) + float(bias)
+    if math.isnan(lvl):
+        raise ValueError("lod + bias is NaN")
+    return min(max(lvl, 0.0), levels - 1.0)
+
+
+def _sample(atlas: _Atlas, grid_fn, mode: str, lod: Lod, bias: float, shape, out_dtype) -> Tensor:
+    b, h, w = shape
+    tex = atlas.tex
+    if mode not in _MIP_MODES or atlas.levels == 1:
+        kernel = "nearest" if mode == "nearest" else "bilinear"
+        return grid_sample_parallel(tex, grid_fn(0), kernel).to(out_dtype)
+    lvl = _resolve_level(lod, bias, atlas.levels, b, h, w, tex.device, tex.dtype)
+    if not isinstance(lvl, Tensor):
+        if mode == "linear-mipmap-nearest":
+            return grid_sample_parallel(tex, grid_fn(int(math.floor(lvl + 0.5))), "bilinear").to(out_dtype)
+        l0 = int(math.floor(lvl))
+        frac = lvl - l0
+        s0 = grid_sample_parallel(tex, grid_fn(l0), "bilinear")
+        if frac == 0:
+            return s0.to(out_dtype)
+        s1 = grid_sample_parallel(tex, grid_fn(min(l0 + 1, atlas.levels - 1)), "bilinear")
+        return (s0 + frac * (s1 - s0)).to(out_dtype)
+    if mode == "linear-mipmap-nearest":
+        return grid_sample_parallel(tex, grid_fn(torch.floor(lvl + 0.5).long()), "bilinear").to(out_dtype)
+    l0 = torch.floor(lvl).detach()
+    frac = (lvl - l0).unsqueeze(1)
+    l0 = l0.long()
+    s0 = grid_sample_parallel(tex, grid_fn(l0), "bilinear")
+    s1 = grid_sample_parallel(tex, grid_fn((l0 + 1).clamp(max=atlas.levels - 1)), "bilinear")
+    return (s0 + frac * (s1 - s0)).to(out_dtype)
+
+
+def _as_levels(tex: Textures, check, name: str) -> list[Tensor]:
+    levels = list(tex) if isinstance(tex, list | tuple) else [tex]
+    if not levels:
+        raise ValueError(f"{name} pyramid is an empty list")
+    levels = [check(t, f"{name} level {k}" if len(levels) > 1 else name) for k, t in enumerate(levels)]
+    b = levels[0].shape[0]
+    for k, t in enumerate(levels[1:], 1):
+        if t.shape[0] != b or t.device != levels[0].device:
+            raise ValueError(f"{name} level {k} has batch/device {t.shape[0]}/{t.device}, level 0 {b}/"
+                             f"{levels[0].device}")
+        if t.shape[-1] > levels[k - 1].shape[-1]:
+            raise ValueError(f"{name} levels must go from finest to coarsest; level {k} is larger")
+    dtype = compute_dtype(levels[0])
+    return [t.to(dtype) for t in levels]
+
+
+def radial_sample(
+    tex: Textures,
+    dirs: Tensor,
+    mode: str = "bilinear",
+    lod: Lod = None,
+    bias: float = 0.0,
+) -> Tensor:
+    r"""Look up an equirect map (or a mip pyramid of one) along directions: the demo's ``RadialLookup``.
+
+    ``u = atan2(z, x) / 2pi`` (wrapped), ``v = acos(y / |d|) / pi``, then ``textureLod(tex, (u, v), lod)``
+    with longitude wrapping and bilinear footprints that cross the poles (see the module docstring).
+
+    Args:
+        tex: ``(B, C, H, 2H)`` map, or a pyramid: a list of such maps from finest to coarsest
+            (e.g. :class:`~torchenv.mip.PoleAwareMipPyramid`). Any channel count; HDR values are not clamped.
+        dirs: ``(B, h, w, 3)`` directions (a batch of 1 broadcasts), need not be normalised. Zero or non-finite
+            directions look up the north pole (+Y) and get a zero gradient.
+        mode: ``"nearest"``, ``"linear"`` (alias ``"bilinear"``), ``"linear-mipmap-nearest"`` or
+            ``"linear-mipmap-linear"`` (trilinear, like ``textureLod``). Non-mipmap modes read level 0.
+        lod: level of detail: a float, or a tensor ``(B,)`` or ``(B, h, w)``; clamped to the pyramid.
+        bias: added to ``lod``.
+
+    Returns:
+        ``(B, C, h, w)`` in the dtype of ``tex`` (half types are filtered in float32).
+
+    Example:
+        >>> tex = torch.rand(1, 3, 8, 16)
+        >>> radial_sample(tex, torch.randn(1, 4, 5, 3)).shape
+        torch.Size([1, 3, 4, 5])
+    """
+    check_choice(mode, MODES, "mode")
+    levels = _as_levels(tex, check_equirect, "tex")
+    b = levels[0].shape[0]
+    dirs = check_dirs(dirs, b, levels[0].device)
+    atlas = _equirect_atlas(levels) if mode in _MIP_MODES else _equirect_atlas(levels[:1])
+    d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
+    lon, colat = dir_to_lonlat(d)
+    return _sample(atlas, lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl)), mode, lod, bias,
+                   dirs.shape[:3], tex[0].dtype if isinstance(tex, list | tuple) else tex.dtype)
+
+
+def cube_sample(
+    cube: Textures,
+    dirs: Tensor,
+    mode: str = "bilinear",
+    lod: Lod = None,
+    bias: float = 0.0,
+) -> Tensor:
+    r"""Look up a cube map (or a cube mip chain) along directions, seamlessly across edges and corners.
+
+    The face and ``(s, t)`` follow the GL major-axis table (:func:`torchenv.geometry.dir_to_cube`). Filtering
+    across a face edge reads the neighbouring face; at a cube corner the missing texel is the mean of the three
+    that meet there (as GPUs with seamless cube filtering do).
+
+    Args:
+        cube: ``(B, 6, C, S, S)`` or a list of such maps from finest to coarsest (e.g. :func:`cube_mip_chain`).
+        dirs: ``(B, h, w, 3)`` directions; zero or non-finite ones look up the centre of +Y.
+        mode, lod, bias: as in :func:`radial_sample`.
+
+    Returns:
+        ``(B, C, h, w)``.
+
+    Example:
+        >>> cube = torch.rand(2, 6, 3, 8, 8)
+        >>> cube_sample(cube, torch.randn(2, 4, 4, 3)).shape
+        torch.Size([2, 3, 4, 4])
+    """
+    check_choice(mode, MODES, "mode")
+    levels = _as_levels(cube, check_cube, "cube")
+    b = levels[0].shape[0]
+    dirs = check_dirs(dirs, b, levels[0].device)
+    atlas = _cube_mip_atlas(levels if mode in _MIP_MODES else levels[:1])
+    d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
+    face, s, t = cube_coords(d)
+    return _sample(atlas, lambda lvl: _cube_grid_lvl(face, s, t, atlas, lvl), mode, lod, bias, dirs.shape[:3],
+                   cube[0].dtype if isinstance(cube, list | tuple) else cube.dtype)
+
+
+class RadialSample(nn.Module):
+    """Module form of :func:`radial_sample`: ``forward(tex, dirs, lod=None) -> (B, C, h, w)``.
+
+    Example:
+        >>> RadialSample("linear-mipmap-linear", bias=1.0)([torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)],
+        ...     torch.randn(1, 2, 2, 3), lod=0.5).shape
+        torch.Size([1, 3, 2, 2])
+    """
+
+    def __init__(self, mode: str = "bilinear", bias: float = 0.0) -> None:
+        super().__init__()
+        self.mode = check_choice(mode, MODES, "mode")
+        self.bias = float(bias)
+
+    def forward(self, tex: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
+        return radial_sample(tex, dirs, self.mode, lod, self.bias)
+
+
+class CubeSample(nn.Module):
+    """Module form of :func:`cube_sample`: ``forward(cube, dirs, lod=None) -> (B, C, h, w)``."""
+
+    def __init__(self, mode: str = "bilinear", bias: float = 0.0) -> None:
+        super().__init__()
+        self.mode = check_choice(mode, MODES, "mode")
+        self.bias = float(bias)
+
+    def forward(self, cube: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
+        return cube_sample(cube, dirs, self.mode, lod, self.bias)
