@@ -132,8 +132,8 @@ def surface_nets(
     One vertex per cell with a sign change (the mean of its edge crossings), one quad per grid edge with a
     sign change, split into two triangles (no slivers where avoidable), counter-clockwise seen from outside.
     Cells holding two sheets are first resolved by :func:`_make_manifold`: the result is a closed 2-manifold.
-    With ``sdf`` (the field as a function of points ``(N, 3)``) vertices are then moved onto its zero set, each
-    staying inside its own cell: a smoother surface for the same triangle count.
+    With ``sdf`` (the field as a function of points ``(N, 3)``) vertices are then moved onto its zero set,
+    each staying inside its own cell: a smoother surface for the same triangle count.
     """
     f = np.where(values == 0, 1e-9, values)  # no grid value exactly on the surface: no zero-length edge
     f = _make_manifold(f)

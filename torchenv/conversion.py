@@ -5,10 +5,12 @@ Two modes:
 * ``"bilinear"``: point sampling at the output texel centres through the seamless padded textures of
   :mod:`torchenv.sampling`. The sampling grid depends only on the sizes, so it is computed once per
   (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample``.
-* ``"area"``: each output texel is the solid-angle-weighted mean of the (bilinearly reconstructed) source over
-  the texel's footprint on the sphere. The footprint is cut into equal-solid-angle strata finer than half a
-  source texel; their bilinear taps are summed into one sparse matrix per size pair (cached), so a conversion is
-  one sparse-dense product. Use it wherever the output is coarser than the source anywhere: equirect rows near
+* ``"area"``: each output texel is the solid-angle-weighted mean of the source texels over the texel's
+  footprint on the sphere, each source texel weighted by the solid angle it shares with the footprint. The
+  footprint is cut into equal-solid-angle strata finer than half a source texel, each stratum credited to the
+  source texel it falls in; the weights form one sparse matrix per size pair (cached), so a conversion is one
+  sparse-dense product. Where an output texel is smaller than a source texel in both directions (the output is
+  finer there) the strata take bilinear taps instead, so magnified regions are not blocky. Use it wherever the output is coarser than the source anywhere: equirect rows near
   the poles are heavily oversampled, and a cube-face corner texel covers less solid angle than a centre one.
 """
 
@@ -16,7 +18,6 @@ from __future__ import annotations
 
 import math
 import warnings
-from functools import lru_cache
 
 import torch
 from torch import Tensor, nn
@@ -25,6 +26,8 @@ from ._checks import check_choice, check_cube, check_equirect, check_size, compu
 from .geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from .sampling import (
     _cube_border_ids,
+    capturing_graph,
+    constant_cache,
     cube_atlas,
     cube_grid,
     equirect_grid,
@@ -53,12 +56,16 @@ def _c2e_grid_rows(height: int, size: int, r0: int, r1: int, device, dtype) -> T
     return cube_grid(face, s, t, 0, 0, size, size + 2, 6 * (size + 2)).to(dtype).unsqueeze(0)
 
 
-@lru_cache(maxsize=16)
+@constant_cache(maxsize=16)
 def _c2e_grid(height: int, size: int, device: torch.device, dtype: torch.dtype) -> Tensor:
-    return _c2e_grid_rows(height, size, 0, height, device, dtype)
+    grid = torch.empty(1, height, 2 * height, 2, device=device, dtype=dtype)
+    step = max(1, _CHUNK_TEXELS // (2 * height))  # float64 geometry in chunks: transient memory stays small
+    for r0 in range(0, height, step):
+        grid[:, r0 : r0 + step] = _c2e_grid_rows(height, size, r0, min(height, r0 + step), device, dtype)
+    return grid
 
 
-@lru_cache(maxsize=16)
+@constant_cache(maxsize=16)
 def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) -> Tensor:
     lon, colat = dir_to_lonlat(cube_dirs(size, device, torch.float64))
     return equirect_grid(lon, colat, 0, 0, 2 * height, height, 2 * height + 2, height + 2).to(dtype)
@@ -68,7 +75,8 @@ def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
     grid_bytes = height * 2 * height * 2 * cube.element_size()
     if grid_bytes <= _CACHE_BYTES:
-        return grid_sample_parallel(cube_atlas(cube), _c2e_grid(height, s, cube.device, cube.dtype), "bilinear")
+        grid = _c2e_grid(height, s, cube.device, cube.dtype).expand(b, -1, -1, -1)
+        return grid_sample_parallel(cube_atlas(cube), grid, "bilinear")
     # Huge output: rows in chunks with their own grids, and the atlas one channel at a time if it is large.
     out = cube.new_empty(b, c, height, 2 * height)
     step = max(1, _CHUNK_TEXELS // (2 * height))
@@ -87,6 +95,11 @@ def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
 def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
     grid = _e2c_grid(size, equi.shape[-2], equi.device, equi.dtype)  # (6, S, S, 2)
     padded = pad_equirect(equi)
+    if capturing_graph():
+        # One lookup with the faces stacked as rows: no Python loop over the (possibly dynamic) batch.
+        b, c = equi.shape[:2]
+        rows = grid.reshape(1, 6 * size, size, 2).expand(b, -1, -1, -1)
+        return grid_sample_parallel(padded, rows, "bilinear").view(b, c, 6, size, size).transpose(1, 2)
     # The six faces are a pseudo-batch sharing one texture view: the kernel runs them in parallel.
     faces = [grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)]
     return torch.stack(faces)
@@ -133,8 +146,14 @@ def _counts(extent: Tensor | float, spacing: float) -> Tensor:
     return torch.as_tensor(extent / spacing).ceil().clamp(1, 48).long()
 
 
-def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor) -> tuple[Tensor, Tensor]:
-    """Bilinear taps of face coordinates in the seamless cube, corner borders expanded to their 3 texels."""
+def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor, box: bool) -> tuple[Tensor, Tensor]:
+    """Box (the texel containing the point) or bilinear taps of face coordinates in the seamless cube.
+
+    Bilinear corner borders are expanded to the three texels they average.
+    """
+    if box:
+        ids = face * s * s + (ft * s).floor().long().clamp(0, s - 1) * s + (fs * s).floor().long().clamp(0, s - 1)
+        return ids.unsqueeze(-1), torch.ones(ids.shape[0], 1, dtype=fs.dtype)
     ids_map, members = _cube_border_ids(s, torch.device("cpu"))
     flat_map = ids_map.reshape(6 * (s + 2), s + 2)
     ids, w = _bilinear_taps(fs * s + 1, ft * s + 1 + face * (s + 2), flat_map)
@@ -150,7 +169,7 @@ def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor) -> tuple[Tens
     return ids, w
 
 
-@lru_cache(maxsize=8)
+@constant_cache(maxsize=8)
 def _area_c2e(height: int, s: int, device: torch.device, dtype: torch.dtype) -> Tensor:
     w_out, n_in = 2 * height, 6 * s * s
     spacing = 0.5 / s  # half the finest cube texel (about 1/S rad at the face corners)
@@ -169,13 +188,13 @@ def _area_c2e(height: int, s: int, device: torch.device, dtype: torch.dtype) -> 
         d = torch.stack([sz.view(-1, 1) * torch.cos(lon), cz.view(-1, 1).expand(-1, lon.numel()),
                          sz.view(-1, 1) * torch.sin(lon)], -1).reshape(-1, 3)
         face, fs, ft = cube_coords(d)
-        ids, w = _cube_source_ids(s, face, fs, ft)
+        ids, w = _cube_source_ids(s, face, fs, ft, box=max(m_u, m_v) >= 2)
         col = (torch.arange(w_out * m_u) // m_u).repeat(m_v)
         blocks.append(_coo_block((i * w_out + col).unsqueeze(-1), ids, w, height * w_out, n_in))
     return _finish(blocks, height * w_out, n_in, device, dtype)
 
 
-@lru_cache(maxsize=8)
+@constant_cache(maxsize=8)
 def _area_e2c(s: int, height: int, device: torch.device, dtype: torch.dtype) -> Tensor:
     w_in = 2 * height
     n_in, n_out = height * w_in, 6 * s * s
@@ -190,7 +209,12 @@ def _area_e2c(s: int, height: int, device: torch.device, dtype: torch.dtype) -> 
     for f in range(6):
         d = cube_to_dir(torch.full_like(ss, f, dtype=torch.long), torch.stack([ss, tt], -1)).reshape(-1, 3)
         lon, colat = dir_to_lonlat(d)
-        ids, w = _bilinear_taps(lon * (w_in / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map)
+        if m >= 2:
+            j = (lon * (w_in / (2 * math.pi))).floor().long() % w_in
+            ids = ((colat * (height / math.pi)).floor().long().clamp(0, height - 1) * w_in + j).unsqueeze(-1)
+            w = torch.ones_like(ids, dtype=torch.float64)
+        else:
+            ids, w = _bilinear_taps(lon * (w_in / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map)
         blocks.append(_coo_block((f * s * s + texel).unsqueeze(-1), ids, w * jac.reshape(-1, 1), n_out, n_in))
     return _finish(blocks, n_out, n_in, device, dtype)
 
@@ -206,17 +230,37 @@ def _sparse_apply(mat: Tensor, x: Tensor) -> Tensor:
     return (mat @ x.t().contiguous()).t()
 
 
+@constant_cache(maxsize=8)
+def _area_coo(build, n: int, m: int, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, ...]:
+    """``(rows, cols, values)`` of the cached area matrix ``build(n, m, device, dtype)``."""
+    mat = build(n, m, device, dtype)
+    counts = mat.crow_indices().diff()
+    rows = torch.repeat_interleave(torch.arange(mat.shape[0], device=device), counts)
+    return rows, mat.col_indices().clone(), mat.values().clone()  # not views of the sparse tensor
+
+
+def _area_apply(build, n: int, m: int, x: Tensor, n_out: int) -> Tensor:
+    """``(mat @ x.T).T`` for the area matrix ``mat = build(n, m, ...)`` and ``x (K, N_in)``.
+
+    Sparse tensors do not export: while a graph is captured the product is a gather of the source texels, a
+    multiply by the weights and a scatter-add into the output texels (the same sums, in another order).
+    """
+    if not capturing_graph():
+        return _sparse_apply(build(n, m, x.device, x.dtype), x)
+    rows, cols, values = _area_coo(build, n, m, x.device, x.dtype)
+    return x.new_zeros(x.shape[0], n_out).index_add(1, rows, x.index_select(1, cols) * values)
+
+
 def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
-    mat = _area_c2e(height, s, cube.device, cube.dtype)
-    out = _sparse_apply(mat, cube.transpose(1, 2).reshape(b * c, 6 * s * s))
+    x = cube.transpose(1, 2).reshape(b * c, 6 * s * s)
+    out = _area_apply(_area_c2e, height, s, x, 2 * height * height)
     return out.view(b, c, height, 2 * height)
 
 
 def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
     b, c, h, w = equi.shape
-    mat = _area_e2c(size, h, equi.device, equi.dtype)
-    out = _sparse_apply(mat, equi.reshape(b * c, h * w))  # (B C, 6 S S)
+    out = _area_apply(_area_e2c, size, h, equi.reshape(b * c, h * w), 6 * size * size)  # (B C, 6 S S)
     return out.view(b, c, 6, size, size).transpose(1, 2).contiguous()
 
 

@@ -23,6 +23,7 @@ from ._checks import compute_dtype
 __all__ = [
     "FACE_NAMES",
     "sanitize_dirs",
+    "components",
     "dir_to_lonlat",
     "dir_to_uv",
     "uv_to_dir",
@@ -56,25 +57,57 @@ def sanitize_dirs(d: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(valid.unsqueeze(-1), d, up), valid
 
 
-def dir_to_lonlat(d: Tensor) -> tuple[Tensor, Tensor]:
-    """Longitude in ``[0, 2pi]`` and colatitude in ``[0, pi]`` of sanitised directions ``(..., 3)``.
+def components(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Contiguous ``x, y, z`` of ``(..., 3)``: elementwise kernels on strided views run several times slower."""
+    return d.movedim(-1, 0).contiguous().unbind(0)
 
-    ``lon = atan2(z, x)`` (negative values shifted by 2pi), ``colat = atan2(sqrt(x^2 + z^2), y)`` which equals
-    ``acos(y / |d|)`` but has finite gradients at the poles. At the poles (``x = z = 0``) longitude is 0 and its
-    gradient is zero; on the seam (``z = +-0, x < 0``) both signed zeros give ``pi``.
+
+def dir_to_lonlat(d: Tensor) -> tuple[Tensor, Tensor]:
+    """Longitude in ``[0, 2pi]`` and colatitude in ``[0, pi]`` of directions ``(..., 3)`` of any length.
+
+    ``lon = atan2(-z, -x) + pi`` (which is ``atan2(z, x)`` wrapped to ``[0, 2pi]`` with no branch: on the seam
+    ``z = +-0, x < 0`` both signed zeros give ``pi``; ``2pi`` can occur for ``z = -0, x > 0`` and means 0),
+    ``colat = atan2(sqrt(x^2 + z^2), y)``, which equals ``acos(y / |d|)`` without its infinite slope at the poles.
+    At the poles longitude is 0. Zero and non-finite directions give ``(0, 0)``, the +Y pole. Gradients are finite
+    everywhere: zero at the poles (for longitude) and for zero or non-finite directions.
     """
-    x, y, z = d.unbind(-1)
-    r2 = x * x + z * z
-    off_axis = r2 > 0
-    # Double-where: feed atan2/sqrt harmless values on the axis so no NaN/inf reaches the backward pass.
-    xs = torch.where(off_axis, x, torch.ones_like(x))
-    zs = torch.where(off_axis, z, torch.zeros_like(z))
-    lon = torch.atan2(zs, xs)
-    # atan2 gives +-pi on the seam depending on the sign of zero (and ONNX runtimes get signed zeros wrong);
-    # shifting negatives by 2pi maps both to pi, so the seam has one longitude.
-    lon = torch.where(lon < 0, lon + TWO_PI, lon)
-    r = torch.where(off_axis, torch.sqrt(torch.where(off_axis, r2, torch.ones_like(r2))), torch.zeros_like(r2))
+    d = d.to(compute_dtype(d))
+    x, y, z = components(d)
+    finite = torch.isfinite(x + y + z)  # NaN or inf in any component (inf - inf is NaN)
+    onnx = torch.onnx.is_in_onnx_export()
+    safe = onnx or (torch.is_grad_enabled() and d.requires_grad)
+    if safe:
+        # Double-where: feed atan2/sqrt harmless values on the axis and for bad input, so no NaN/inf reaches
+        # the backward pass (and exported graphs see no NaN).
+        x = torch.where(finite, x, torch.zeros_like(x))
+        z = torch.where(finite, z, torch.zeros_like(z))
+        y = torch.where(finite, y, torch.ones_like(y))
+    r2 = torch.addcmul(x * x, z, z)
+    if safe:
+        off = r2 > 0
+        x = torch.where(off, x, torch.ones_like(x))
+        z = torch.where(off, z, torch.zeros_like(z))
+        r = torch.where(off, torch.sqrt(torch.where(off, r2, torch.ones_like(r2))), torch.zeros_like(r2))
+        y = torch.where(off | (y != 0), y, torch.ones_like(y))
+    else:
+        r = r2.sqrt()
+    nx, nz = -x, -z
+    if onnx:
+        # ONNX exports atan2(y, x) as Atan(y / x) plus quadrant fixes chosen by comparisons, which cannot see
+        # the sign of a zero: atan2(y, -0) would come out as -atan2(y, +0). Make every zero x a +0.
+        nx = torch.where(nx == 0, torch.zeros_like(nx), nx)
+    lon = torch.atan2(nz, nx) + math.pi
     colat = torch.atan2(r, y)
+    if onnx:
+        # r >= 0, so colat is in [0, pi]; the exported atan2 gives -pi at the south pole (r = +0, y < 0) and
+        # -pi/2 on the equator with y = -0, i.e. the right value up to sign.
+        colat = colat.abs()
+    if not safe:
+        # The same values as the safe branch: longitude 0 on the axis (atan2 of signed zeros could give pi),
+        # and the +Y pole for bad input (atan2(0, -0) is pi: a -0 zero vector must not pick -Y).
+        off = finite & (r2 > 0)
+        lon = torch.where(off, lon, torch.zeros_like(lon))
+        colat = torch.where(off | (finite & (y != 0)), colat, torch.zeros_like(colat))
     return lon, colat
 
 
@@ -91,7 +124,6 @@ def dir_to_uv(d: Tensor) -> Tensor:
         >>> dir_to_uv(torch.tensor([[0.0, 0.0, 1.0]]))
         tensor([[0.2500, 0.5000]])
     """
-    d, _ = sanitize_dirs(d)
     lon, colat = dir_to_lonlat(d)
     u = lon / TWO_PI
     u = torch.where(u >= 1, u - 1, u)
@@ -164,7 +196,7 @@ def dir_to_cube(d: Tensor) -> tuple[Tensor, Tensor]:
 
 def cube_coords(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """``(face, s, t)`` of sanitised directions ``(..., 3)``: the body of :func:`dir_to_cube`."""
-    x, y, z = d.unbind(-1)
+    x, y, z = components(d)
     ax, ay, az = x.abs(), y.abs(), z.abs()
     is_x = (ax >= ay) & (ax >= az)
     is_y = ~is_x & (ay >= az)
@@ -180,28 +212,24 @@ def cube_coords(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return face.to(torch.int64), sc * half_inv_ma + 0.5, tc * half_inv_ma + 0.5
 
 
+# cube_to_dir tables: d = origin[f] + sc * s_axis[f] + tc * t_axis[f] (rows +X, -X, +Y, -Y, +Z, -Z), the inverse
+# of the table in dir_to_cube.
+_FACE_ORIGIN = ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1))
+_FACE_S_AXIS = ((0, 0, -1), (0, 0, 1), (1, 0, 0), (1, 0, 0), (1, 0, 0), (-1, 0, 0))
+_FACE_T_AXIS = ((0, -1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1), (0, -1, 0), (0, -1, 0))
+
+
 def cube_to_dir(face: Tensor, st: Tensor) -> Tensor:
     """Directions ``(..., 3)`` (not normalised: the point on the unit cube) of face coordinates.
 
     ``st`` may lie outside ``[0, 1]``: the face plane is extended, which is how border texels are found.
     """
-    sc = st[..., 0] * 2 - 1
-    tc = st[..., 1] * 2 - 1
-    one = torch.ones_like(sc)
-    f = face.unsqueeze(-1).expand(*face.shape, 3)
-    # Rows: +X, -X, +Y, -Y, +Z, -Z; each the inverse of the table in dir_to_cube.
-    table = torch.stack(
-        [
-            torch.stack([one, -tc, -sc], -1),
-            torch.stack([-one, -tc, sc], -1),
-            torch.stack([sc, one, tc], -1),
-            torch.stack([sc, -one, -tc], -1),
-            torch.stack([sc, -tc, one], -1),
-            torch.stack([-sc, -tc, -one], -1),
-        ],
-        0,
-    )
-    return torch.gather(table, 0, f.unsqueeze(0)).squeeze(0)
+    def table(rows):
+        return torch.tensor(rows, dtype=st.dtype, device=st.device)[face]
+
+    sc = (st[..., 0:1] * 2 - 1)
+    tc = (st[..., 1:2] * 2 - 1)
+    return table(_FACE_ORIGIN) + sc * table(_FACE_S_AXIS) + tc * table(_FACE_T_AXIS)
 
 
 def cube_dirs(

@@ -31,8 +31,8 @@ __all__ = ["Camera", "GBuffer", "orbit_cameras", "rasterize"]
 _NO_HIT = torch.iinfo(torch.int64).max
 
 
-def _vec3(x: Tensor | Sequence[float], name: str) -> Tensor:
-    t = torch.as_tensor(x, dtype=torch.float32)
+def _vec3(x: Tensor | Sequence[float], name: str, like: Tensor | None = None) -> Tensor:
+    t = torch.as_tensor(x, dtype=torch.float32, device=None if like is None else like.device)
     if t.shape[-1:] != (3,) or t.ndim > 2:
         raise ValueError(f"{name} must have shape (3,) or (B, 3), got {tuple(t.shape)}")
     return t.reshape(-1, 3)
@@ -67,9 +67,7 @@ class Camera:
         if self.eye.shape != (b, 3) or self.rotation.shape != (b, 3, 3) or self.fov_y_deg.shape != (b,):
             raise ValueError("eye, rotation, fov_y_deg must have shapes (B, 3), (B, 3, 3), (B,)")
         if not (0 < self.near < self.far) or not self.aspect > 0:
-            raise ValueError(
-                f"need 0 < near < far and aspect > 0, got {self.near}, {self.far}, {self.aspect}"
-            )
+            raise ValueError(f"need 0 < near < far, aspect > 0; got {self.near}, {self.far}, {self.aspect}")
         if not ((self.fov_y_deg > 0) & (self.fov_y_deg < 180)).all():
             raise ValueError("fov_y_deg must lie in (0, 180)")
 
@@ -89,16 +87,15 @@ class Camera:
         Raises:
             ValueError: ``eye == target`` or ``up`` parallel to the viewing direction.
         """
-        eye, target, up = torch.broadcast_tensors(_vec3(eye, "eye"), _vec3(target, "target"), _vec3(up, "up"))
+        eye = _vec3(eye, "eye")
+        eye, target, up = torch.broadcast_tensors(eye, _vec3(target, "target", eye), _vec3(up, "up", eye))
         fwd = target - eye
         right = torch.linalg.cross(fwd, up)
-        if not (
-            (fwd.norm(dim=-1) > 0) & (right.norm(dim=-1) > 1e-6 * fwd.norm(dim=-1) * up.norm(dim=-1))
-        ).all():
+        if not (right.norm(dim=-1) > 1e-6 * fwd.norm(dim=-1) * up.norm(dim=-1)).all():  # also eye == target
             raise ValueError("look_at needs eye != target and up not parallel to target - eye")
         fwd, right = _normalize(fwd), _normalize(right)
         rot = torch.stack([right, torch.linalg.cross(right, fwd), -fwd], 1)
-        fov = torch.as_tensor(fov_y_deg, dtype=torch.float32).expand(eye.shape[0]).clone()
+        fov = torch.as_tensor(fov_y_deg, dtype=torch.float32, device=eye.device).expand(eye.shape[0]).clone()
         return cls(eye.contiguous(), rot, fov, float(aspect), float(near), float(far))
 
     @property
@@ -152,13 +149,10 @@ def orbit_cameras(
         raise ValueError(f"need k >= 1, radius > 0, |elevation| < 90; got {k}, {radius}, {elevation_deg}")
     az = torch.arange(k, dtype=torch.float64) * (2 * math.pi / k)
     el = math.radians(elevation_deg)
-    offs = torch.stack(
-        [az.sin() * math.cos(el), torch.full_like(az, math.sin(el)), az.cos() * math.cos(el)], -1
-    )
+    offs = torch.stack([az.sin() * math.cos(el), torch.full_like(az, math.sin(el)), az.cos() * math.cos(el)])
     tgt = _vec3(target, "target").double()
-    return Camera.look_at(
-        (tgt + radius * offs).float(), tgt.float(), (0.0, 1.0, 0.0), fov_y_deg, aspect, near, far
-    )
+    eye = (tgt + radius * offs.T).float()
+    return Camera.look_at(eye, tgt.float(), (0.0, 1.0, 0.0), fov_y_deg, aspect, near, far)
 
 
 @dataclass
@@ -198,7 +192,7 @@ def rasterize(
         camera: ``B`` views.
         height, width: image size in pixels.
         vertex_normals: ``(V, 3)`` normals to interpolate, or None for flat face normals (right-hand rule).
-        chunk: candidate (triangle, pixel) pairs per step; bounds memory at ~100 bytes each.
+        chunk: candidate (triangle, pixel) pairs per step; bounds the working memory (~150 bytes each).
 
     Returns:
         A :class:`GBuffer` on ``vertices.device``, in the dtype of ``vertices``.
@@ -216,8 +210,8 @@ def rasterize(
         raise ValueError("face indices out of range [0, V)")
     if vertex_normals is not None and vertex_normals.shape != vertices.shape:
         raise ValueError(f"vertex_normals must have shape {tuple(vertices.shape)}")
-    if height < 1 or width < 1:
-        raise ValueError(f"image size must be positive, got {height} x {width}")
+    if height < 1 or width < 1 or chunk < 1:
+        raise ValueError(f"image size and chunk must be positive, got {height} x {width}, {chunk}")
     dev, B, F = vertices.device, camera.batch_size, faces.shape[0]
     dt = torch.float64 if vertices.dtype == torch.float64 else torch.float32
     near, far = camera.near, camera.far
@@ -227,20 +221,23 @@ def rasterize(
         pv = (vertices.detach().double().unsqueeze(0) - eye.unsqueeze(1)) @ rot.transpose(1, 2)
         fy = (1 / torch.tan(torch.deg2rad(camera.fov_y_deg.to(dev, torch.float64)) / 2)).view(-1, 1)
         w = -pv[..., 2]
-        hom = torch.stack(
-            [(fy / camera.aspect * pv[..., 0] + w) * (width / 2), (w - fy * pv[..., 1]) * (height / 2), w], -1
-        )
+        x = (fy / camera.aspect * pv[..., 0] + w) * (width / 2)
+        hom = torch.stack([x, (w - fy * pv[..., 1]) * (height / 2), w], -1)
         c = hom[:, faces]  # (B, F, 3 corners, 3)
         c0, c1, c2 = c.unbind(2)
         # Edge functions: pixel p = (x, y, 1) has barycentrics e_k.p / sum_k e_k.p (perspective-correct)
         # and the hit depth is det / sum_k e_k.p: near/far clipping is a per-pixel test, no geometry clipping.
-        e = torch.stack(
-            [torch.linalg.cross(c1, c2), torch.linalg.cross(c2, c0), torch.linalg.cross(c0, c1)], 2
-        )
+        e = torch.stack([c1.cross(c2, dim=-1), c2.cross(c0, dim=-1), c0.cross(c1, dim=-1)], 2)
         det = (c0 * e[:, :, 0]).sum(-1)
-        scale = c0.norm(dim=-1) * c1.norm(dim=-1) * c2.norm(dim=-1)
         wf = c[..., 2]
-        live = (det.abs() > 1e-10 * scale) & (wf >= near).any(-1) & torch.isfinite(det)
+        # Zero-area and edge-on triangles have det = 0 up to float64 round-off (relative ~1e-16); 1e-13 drops
+        # nothing bigger than ~1e-5 pixel^2 at 1024 x 1024.
+        live = (
+            (det.abs() > 1e-13 * c.norm(dim=-1).prod(-1))
+            & (wf >= near).any(-1)
+            & (wf <= far).any(-1)
+            & torch.isfinite(det)
+        )
         e = e * torch.sign(det)[..., None, None]  # both facings: inside <=> all edge functions >= 0
         # Screen bounding box of the part in front of the near plane: corners there plus edge crossings of it.
         ca, cb = c, c.roll(-1, 2)
@@ -262,6 +259,7 @@ def rasterize(
         e_i = e.reshape(-1, 3, 3)[inst]
         e_i[..., 2] += e_i[..., 0] * (first[:, 0:1] + 0.5) + e_i[..., 1] * (first[:, 1:2] + 0.5)
         e_i, adet = e_i.to(dt), det.abs().reshape(-1)[inst].to(dt)
+        wlo, whi = (x.reshape(-1)[inst].to(dt) for x in wf.aminmax(dim=-1))
         pix0 = (inst // F) * (height * width) + first[:, 1] * width + first[:, 0]
         end = count.cumsum(0)
         start = end - count
@@ -269,10 +267,9 @@ def rasterize(
         zbuf = torch.full((B * height * width,), _NO_HIT, dtype=torch.int64, device=dev)
         for s in range(0, total, chunk):
             # Candidates s .. s + chunk - 1 of the concatenated boxes (a box may span several chunks).
-            t0, t1 = torch.searchsorted(
-                end, torch.tensor([s, min(s + chunk, total) - 1], device=dev), right=True
-            )
-            ids = torch.arange(int(t0), int(t1) + 1, device=dev)
+            bounds = torch.tensor([s, min(s + chunk, total) - 1], device=dev)
+            t0, t1 = torch.searchsorted(end, bounds, right=True).tolist()
+            ids = torch.arange(t0, t1 + 1, device=dev)
             n = torch.minimum(end[ids], torch.tensor(s + chunk, device=dev)) - torch.clamp_min(start[ids], s)
             tri = torch.repeat_interleave(ids, n)
             off = torch.arange(s, s + len(tri), device=dev) - start[tri]
@@ -281,11 +278,13 @@ def rasterize(
             u = et[..., 0] * dx.to(dt).unsqueeze(1) + et[..., 1] * dy.to(dt).unsqueeze(1) + et[..., 2]
             usum = u.sum(1)
             inside = (u >= 0).all(1) & (usum > 0)
-            z = adet[tri] / torch.where(inside, usum, 1.0)
-            inside &= (z >= near) & (z <= far)
-            tri, z = tri[inside], z[inside].float()
+            tri, usum, pix = tri[inside], usum[inside], dy[inside] * width + dx[inside]
+            # The hit depth lies between the corners' depths; clamping guards slivers against round-off.
+            z = (adet[tri] / usum).clamp(wlo[tri], whi[tri])
+            keep = (z >= near) & (z <= far)
+            tri, z = tri[keep], z[keep].float()
             key = (z.view(torch.int32).long() << 32) | (inst[tri] % F)  # positive floats sort like their bits
-            zbuf.scatter_reduce_(0, pix0[tri] + dy[inside] * width + dx[inside], key, "amin")
+            zbuf.scatter_reduce_(0, pix0[tri] + pix[keep], key, "amin")
         hit = (zbuf != _NO_HIT).nonzero().squeeze(1)
         fid = zbuf[hit] & 0xFFFFFFFF
         b, rc = hit // (height * width), hit % (height * width)

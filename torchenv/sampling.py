@@ -15,9 +15,11 @@ detail costs two ``grid_sample`` calls whatever the number of levels.
 
 from __future__ import annotations
 
+import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import lru_cache
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
@@ -43,6 +45,46 @@ Textures = Tensor | list[Tensor] | tuple[Tensor, ...]
 Lod = float | Tensor | None
 
 
+_F = TypeVar("_F", bound=Callable)
+
+
+def capturing_graph() -> bool:
+    """Whether a graph is captured now (``torch.export``, ``torch.onnx.export``, ``torch.compile``, jit).
+
+    Eager-only tricks (pseudo-batches sized by the thread count, Python loops over the batch) are skipped
+    then.
+    """
+    return torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()
+
+
+def constant_cache(maxsize: int) -> Callable[[_F], _F]:
+    """``functools.lru_cache`` for functions of sizes, devices and dtypes that return constant tensors.
+
+    ``torch.export`` (and so ``torch.onnx.export``) runs the model on fake tensors: the constants are then
+    built as real tensors, outside the tracer, so they enter the exported graph as constants and the cache,
+    shared with eager calls, never holds fake tensors.
+    """
+
+    def decorate(fn: _F) -> _F:
+        cached = functools.lru_cache(maxsize=maxsize)(fn)
+
+        @functools.wraps(fn)
+        def wrapper(*args):
+            if not torch.compiler.is_exporting():
+                return cached(*args)
+            # Step out of the tracer: its fake-tensor and proxy dispatch modes and its torch-function mode.
+            from torch.utils._python_dispatch import _disable_current_modes
+
+            with _disable_current_modes(), torch._C.DisableTorchFunction():
+                return cached(*args)
+
+        wrapper.cache_clear = cached.cache_clear
+        wrapper.cache_info = cached.cache_info
+        return wrapper
+
+    return decorate
+
+
 # --------------------------------------------------------------------------------------------- padding
 
 
@@ -55,30 +97,32 @@ def pad_equirect(tex: Tensor) -> Tensor:
     return torch.cat([t[..., -1:], t, t[..., :1]], -1)
 
 
-@lru_cache(maxsize=64)
+@constant_cache(maxsize=64)
 def _cube_border_ids(size: int, device: torch.device) -> tuple[Tensor, Tensor]:
     """Texel ids of the padded faces ``(6, S+2, S+2)`` and the three texels of each of the 8 cube corners.
 
     A texel id is ``f * S * S + i * S + j``; ids ``>= 6 S^2`` name cube corners (``6 S^2 + k``).
     """
     s = size
-    idx = torch.arange(-1, s + 1, dtype=torch.float64)
-    tt, ss = torch.meshgrid((idx + 0.5) / s, (idx + 0.5) / s, indexing="ij")
-    face = torch.arange(6).view(6, 1, 1).expand(6, s + 2, s + 2)
-    st = torch.stack([ss, tt], -1).expand(6, s + 2, s + 2, 2)
+    ip, jp = torch.meshgrid(torch.arange(s + 2), torch.arange(s + 2), indexing="ij")
+    interior = (torch.arange(6).view(6, 1, 1) * s + (ip - 1).clamp(0, s - 1)) * s + (jp - 1).clamp(0, s - 1)
+    border = (ip == 0) | (ip == s + 1) | (jp == 0) | (jp == s + 1)
+    bi, bj = ip[border], jp[border]  # the 4 (S + 1) border texels of a face
+    face = torch.arange(6).view(6, 1).expand(6, bi.numel())
+    st = torch.stack([(bj - 0.5) / s, (bi - 0.5) / s], -1).double().expand(6, -1, 2)
     # The extended texel centre of a border texel projects into the neighbour's edge texel (the projection
     # shrinks toward the face centre by S/(S+1) < half a texel, so rounding picks the right row).
-    f2, s2, t2 = cube_coords(cube_to_dir(face, st))
-    j2 = (s2 * s).floor().clamp(0, s - 1).long()
-    i2 = (t2 * s).floor().clamp(0, s - 1).long()
-    ids = f2 * s * s + i2 * s + j2
-    # Cube corners: id from the signs of the corner direction; members are the corner texels of the faces.
     cd = cube_to_dir(face, st)
-    corner_key = ((cd[..., 0] > 0).long() * 4 + (cd[..., 1] > 0).long() * 2 + (cd[..., 2] > 0).long())
-    is_corner = torch.zeros(s + 2, s + 2, dtype=torch.bool)
-    is_corner[[0, 0, -1, -1], [0, -1, 0, -1]] = True
-    is_corner = is_corner.expand(6, -1, -1)
-    ids = torch.where(is_corner, 6 * s * s + corner_key, ids)
+    f2, s2, t2 = cube_coords(cd)
+    b_ids = f2 * s * s + (t2 * s).floor().clamp(0, s - 1).long() * s + (s2 * s).floor().clamp(0, s - 1).long()
+    # Cube corners: id from the signs of the corner direction; members are the corner texels of the faces.
+    key = (cd[..., 0] > 0).long() * 4 + (cd[..., 1] > 0).long() * 2 + (cd[..., 2] > 0).long()
+    at_corner = ((bi == 0) | (bi == s + 1)) & ((bj == 0) | (bj == s + 1))
+    b_ids = torch.where(at_corner, 6 * s * s + key, b_ids)
+    ids = interior.clone()
+    ids[:, border] = b_ids
+    corner_key = torch.zeros(6, s + 2, s + 2, dtype=torch.long)
+    corner_key[:, border] = key
     members: list[list[int]] = [[] for _ in range(8)]
     for f in range(6):
         for a in (0, s + 1):
@@ -89,7 +133,7 @@ def _cube_border_ids(size: int, device: torch.device) -> tuple[Tensor, Tensor]:
     return ids.to(device), members.to(device)
 
 
-@lru_cache(maxsize=64)
+@constant_cache(maxsize=64)
 def _cube_atlas_border(size: int, channels: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
     """Where the border texels of the ``(C, 6, S+2, S+2)`` atlas go, and what they copy.
 
@@ -101,16 +145,17 @@ def _cube_atlas_border(size: int, channels: int, device: torch.device) -> tuple[
     s2, c = size * size, channels
     border = torch.ones(size + 2, size + 2, dtype=torch.bool, device=device)
     border[1:-1, 1:-1] = False
+    ids = ids[:, border]  # (6, nb): only the border texels of each face
     f, rest = ids // s2, ids % s2
-    c_idx = torch.arange(c, device=device).view(c, 1, 1, 1)
+    c_idx = torch.arange(c, device=device).view(c, 1, 1)
     texel = (f * c + c_idx) * s2 + rest  # into the (6, C, S, S) layout
     corner = 6 * c * s2 + (ids - 6 * s2) * c + c_idx
-    src = torch.where(ids >= 6 * s2, corner, texel)  # (C, 6, S+2, S+2)
-    mask = border.expand(c, 6, -1, -1)
-    pos = torch.arange(mask.numel(), device=device).view(mask.shape)[mask]
+    src = torch.where(ids >= 6 * s2, corner, texel)  # (C, 6, nb)
+    flat_border = torch.nonzero(border.reshape(-1)).reshape(1, 1, -1)
+    pos = (c_idx * 6 + torch.arange(6, device=device).view(1, 6, 1)) * (size + 2) ** 2 + flat_border
     mf, mrest = members // s2, members % s2
     member_flat = (mf.unsqueeze(1) * c + torch.arange(c, device=device).view(1, c, 1)) * s2 + mrest.unsqueeze(1)
-    return pos, src[mask], member_flat.reshape(-1)
+    return pos.reshape(-1), src.reshape(-1), member_flat.reshape(-1)
 
 
 def cube_atlas(cube: Tensor) -> Tensor:
@@ -230,7 +275,7 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
     def gs(t: Tensor, g: Tensor) -> Tensor:
         return F.grid_sample(t, g, mode=mode, padding_mode="border", align_corners=False)
 
-    if b >= k or h * w < 65536 or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+    if capturing_graph() or b >= k or h * w < 65536:
         return gs(tex, grid)
     if b == 1 and c > 1 and tex.is_contiguous():
         return gs(tex.view(c, 1, *tex.shape[2:]), grid.expand(c, -1, -1, -1)).view(1, c, h, w)
@@ -267,10 +312,10 @@ def _resolve_level(lod: Lod, bias: float, levels: int, b: int, h: int, w: int, d
 def _sample(atlas: _Atlas, grid_fn, mode: str, lod: Lod, bias: float, shape, out_dtype) -> Tensor:
     b, h, w = shape
     tex = atlas.tex
+    lvl = _resolve_level(lod, bias, atlas.levels, b, h, w, tex.device, tex.dtype)  # validates lod always
     if mode not in _MIP_MODES or atlas.levels == 1:
         kernel = "nearest" if mode == "nearest" else "bilinear"
         return grid_sample_parallel(tex, grid_fn(0), kernel).to(out_dtype)
-    lvl = _resolve_level(lod, bias, atlas.levels, b, h, w, tex.device, tex.dtype)
     if not isinstance(lvl, Tensor):
         if mode == "linear-mipmap-nearest":
             return grid_sample_parallel(tex, grid_fn(int(math.floor(lvl + 0.5))), "bilinear").to(out_dtype)
@@ -342,8 +387,7 @@ def radial_sample(
     b = levels[0].shape[0]
     dirs = check_dirs(dirs, b, levels[0].device)
     atlas = _equirect_atlas(levels) if mode in _MIP_MODES else _equirect_atlas(levels[:1])
-    d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
-    lon, colat = dir_to_lonlat(d)
+    lon, colat = dir_to_lonlat(dirs.to(atlas.tex.dtype))
     return _sample(atlas, lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl)), mode, lod, bias,
                    dirs.shape[:3], tex[0].dtype if isinstance(tex, list | tuple) else tex.dtype)
 

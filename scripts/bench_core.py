@@ -1,0 +1,321 @@
+"""Benchmark v1: speed and accuracy of the core layers, side by side in one run.
+
+    python scripts/bench_core.py            # full run (a few minutes on 2 cores)
+    python scripts/bench_core.py --quick    # smaller sizes, for a smoke test
+
+Writes ``docs/bench_core.json`` and the speed-versus-accuracy chart ``docs/bench_core.png``.
+Accuracy is PSNR (peak 1) against exact references (``torchenv.reference``): closed-form environments in
+float64, point truth at texel centres for point samplers, dense solid-angle supersampling for area truth; overall,
+in the seam band and in the pole bands (|latitude| > 60 degrees). Times are medians of repeated runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from torchenv.conversion import CubeToEquirect, EquirectToCube, _c2e_grid  # noqa: E402
+from torchenv.geometry import cube_dirs, dir_to_lonlat, equirect_dirs, sanitize_dirs  # noqa: E402
+from torchenv.reference import (  # noqa: E402
+    caps_env,
+    cube_area_truth,
+    cube_bilinear_reference,
+    equirect_area_truth,
+    equirect_bands,
+    psnr,
+    radial_bilinear_reference,
+    smooth_env,
+)
+from torchenv.sampling import (  # noqa: E402
+    RadialSample,
+    cube_atlas,
+    cube_sample,
+    equirect_grid,
+    pad_equirect,
+    radial_sample,
+)
+
+
+def median_time(fn, repeat: int = 7) -> float:
+    fn()
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return sorted(ts)[len(ts) // 2]
+
+
+def cube_of(env, s, dtype=torch.float32):
+    return env(cube_dirs(s, dtype=torch.float64)).permute(0, 3, 1, 2).unsqueeze(0).to(dtype)
+
+
+def equi_of(env, h, dtype=torch.float32):
+    return env(equirect_dirs(h, dtype=torch.float64)).permute(2, 0, 1).unsqueeze(0).to(dtype)
+
+
+def bands_psnr(a, truth, h):
+    return {k: round(psnr(a, truth, m), 2) for k, m in equirect_bands(h).items()}
+
+
+def perspective_dirs(h: int, w: int, fov_deg: float = 90.0) -> torch.Tensor:
+    """View rays of a 90-degree camera looking at +X, tilted up 30 degrees (the seam and a pole stay out)."""
+    f = 1 / math.tan(math.radians(fov_deg) / 2)
+    ys = (1 - 2 * (torch.arange(h) + 0.5) / h) * h / w
+    xs = 2 * (torch.arange(w) + 0.5) / w - 1
+    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
+    d = torch.stack([torch.full_like(xx, f), yy, xx], -1)
+    a = math.radians(30)
+    rot = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+    return (d @ rot.T).unsqueeze(0)
+
+
+# ------------------------------------------------------------------------------------------ speed
+
+
+def speed(args) -> dict:
+    s, h = (512, 1024) if not args.quick else (128, 256)
+    res = {}
+    cube = torch.rand(1, 6, 3, s, s)
+    c2e = CubeToEquirect(h)
+    t_ours = median_time(lambda: c2e(cube))
+    grid = _c2e_grid(h, s, cube.device, torch.float32)
+    atlas = cube_atlas(cube)
+    t_bare = median_time(lambda: F.grid_sample(atlas, grid, align_corners=False))
+    res["cube_to_equirect_bilinear"] = {"size": f"6x{s}^2 -> {h}x{2 * h} RGB f32", "ours_s": t_ours,
+                                        "bare_grid_sample_s": t_bare, "ratio_to_bare": t_ours / t_bare}
+    try:
+        import py360convert
+
+        faces = [f.permute(1, 2, 0).numpy() for f in cube[0]]
+        t_p = median_time(lambda: py360convert.c2e(faces, h, 2 * h, mode="bilinear", cube_format="list"), 5)
+        import cv2  # noqa: F401  (py360convert uses cv2.remap when OpenCV is installed)
+
+        res["cube_to_equirect_bilinear"].update(py360convert_s=t_p, speedup_vs_py360convert=t_p / t_ours)
+    except ImportError:
+        res["cube_to_equirect_bilinear"]["py360convert_s"] = None
+
+    hh, ww = (1080, 1920) if not args.quick else (270, 480)
+    tex = torch.rand(1, 3, h, 2 * h)
+    dirs = perspective_dirs(hh, ww)
+    rs = RadialSample()
+    t_ours = median_time(lambda: rs(tex, dirs))
+    padded = pad_equirect(tex)
+    lon, colat = dir_to_lonlat(sanitize_dirs(dirs)[0])
+    g = equirect_grid(lon, colat, 0, 0, 2 * h, h, 2 * h + 2, h + 2)
+    t_bare = median_time(lambda: F.grid_sample(padded, g, align_corners=False))
+    res["radial_sample_perspective"] = {"size": f"{ww}x{hh} dirs into {h}x{2 * h}", "ours_s": t_ours,
+                                        "bare_grid_sample_s": t_bare, "ratio_to_bare": t_ours / t_bare}
+
+    # Area versus bilinear at the same output sizes.
+    out_h, face_out, eq_h = (128, 64, 1024) if not args.quick else (32, 16, 256)
+    a = CubeToEquirect(out_h, "area")
+    t0 = time.perf_counter()
+    a(cube)
+    build = time.perf_counter() - t0
+    b = CubeToEquirect(out_h)
+    res["cube_to_equirect_area"] = {"size": f"6x{s}^2 -> {out_h}x{2 * out_h}", "build_s": build,
+                                    "area_s": median_time(lambda: a(cube)), "bilinear_s": median_time(lambda: b(cube))}
+    eq = torch.rand(1, 3, eq_h, 2 * eq_h)
+    a = EquirectToCube(face_out, "area")
+    t0 = time.perf_counter()
+    a(eq)
+    build = time.perf_counter() - t0
+    b = EquirectToCube(face_out)
+    res["equirect_to_cube_area"] = {"size": f"{eq_h}x{2 * eq_h} -> 6x{face_out}^2", "build_s": build,
+                                    "area_s": median_time(lambda: a(eq)), "bilinear_s": median_time(lambda: b(eq))}
+    for k in ("cube_to_equirect_area", "equirect_to_cube_area"):
+        res[k]["ratio_to_bilinear"] = res[k]["area_s"] / res[k]["bilinear_s"]
+    return res
+
+
+# ------------------------------------------------------------------------------------------ accuracy
+
+
+def accuracy(args) -> dict:
+    res = {}
+    s, h = (128, 128) if not args.quick else (32, 32)
+    truth = equi_of(smooth_env, h, torch.float64)
+    cube64 = cube_of(smooth_env, s, torch.float64)
+    methods = {}
+    for mode in ("nearest", "bilinear"):
+        d = equirect_dirs(h).unsqueeze(0)
+        out = cube_sample(cube64.float(), d, mode)
+        methods[f"cube->equirect {mode}"] = out
+    # float64 reference implementation of the same (bilinear) method
+    ref = cube_bilinear_reference(cube64[0], equirect_dirs(h, dtype=torch.float64).reshape(-1, 3))
+    methods["cube->equirect bilinear (f64 reference impl)"] = ref.view(1, -1, h, 2 * h)
+    try:
+        methods["cube->equirect py360convert"] = py360_c2e(smooth_env, s, h)
+    except ImportError:
+        pass
+    res["c2e_smooth_point_truth"] = {k: bands_psnr(v, truth, h) for k, v in methods.items()}
+
+    # equirect -> direction lookups (RadialSample) on smooth content, point truth
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(1, 256, 256, 3, generator=g, dtype=torch.float64)
+    d = d / d.norm(dim=-1, keepdim=True)
+    tex = equi_of(smooth_env, h, torch.float64)
+    t_pts = smooth_env(d).permute(0, 3, 1, 2)
+    ours = radial_sample(tex.float(), d.float()).double()
+    refd = radial_bilinear_reference(tex[0], d.reshape(-1, 3)).view(1, -1, 256, 256)
+    res["radial_sample_smooth_point_truth"] = {"ours_f32": round(psnr(ours, t_pts), 2),
+                                               "f64_reference_impl": round(psnr(refd, t_pts), 2)}
+
+    # area versus area truth on sharp content (area-sampled sources: a texel is the mean radiance over it)
+    s_in, h_out = (512, 128) if not args.quick else (128, 32)
+    src = cube_area_truth(caps_env, s_in, 2)
+    truth = equirect_area_truth(caps_env, h_out, 16)
+    res["c2e_sharp_area_truth"] = {
+        f"{m}": bands_psnr(CubeToEquirect(h_out, m)(src.float()).double(), truth, h_out) for m in ("bilinear", "area")
+    }
+    h_in, s_out = (1024, 64) if not args.quick else (256, 16)
+    src = equirect_area_truth(caps_env, h_in, 2)
+    truth = cube_area_truth(caps_env, s_out, 16)
+    res["e2c_sharp_area_truth"] = {m: round(psnr(EquirectToCube(s_out, m)(src.float()).double(), truth), 2)
+                                   for m in ("bilinear", "area")}
+
+    # a one-texel feature on a cube face: centroid of its image in a fine equirect, back on the face, in texels
+    n = 32
+    cube = torch.zeros(1, 6, 1, n, n, dtype=torch.float64)
+    cube[0, 4, 0, 9, 20] = 1.0
+    e = CubeToEquirect(512)(cube)[0, 0]
+    w = e * torch.sin((torch.arange(512, dtype=torch.float64) + 0.5) * math.pi / 512).view(-1, 1)
+    dd = equirect_dirs(512, dtype=torch.float64)
+    c = (dd * w.unsqueeze(-1)).sum((0, 1))
+    c = c / c[2]  # on the +Z face plane: s = (x + 1) / 2, t = (-y + 1) / 2
+    res["one_texel_feature_error_texels"] = math.hypot((c[0] + 1) / 2 * n - 20.5, (-c[1] + 1) / 2 * n - 9.5)
+
+    # seam invariance: sampling at d == sampling the map rolled by W/2 at d with x, z negated
+    tex = torch.rand(1, 3, 256, 512)
+    d = torch.randn(1, 300, 300, 3, generator=g)
+    d[0, :50, :, 2] = 0.0
+    d[0, 50:100, :, 2] = -0.0
+    a = radial_sample(tex, d)
+    b = radial_sample(torch.roll(tex, 256, -1), d * torch.tensor([-1.0, 1, -1]))
+    res["seam_invariance_max_abs"] = (a - b).abs().max().item()
+    return res
+
+
+def py360_c2e(env, s, h):
+    """py360convert's cube -> equirect on the same closed form, in its own frame (its texel directions)."""
+    import py360convert
+    from py360convert import utils
+
+    xyz = torch.from_numpy(utils.xyzcube(s)).double()  # (S, 6S, 3) horizon layout
+    faces = env(xyz / xyz.norm(dim=-1, keepdim=True)).numpy().astype("float32")
+    out = py360convert.c2e(faces, h, 2 * h, mode="bilinear", cube_format="horizon")
+    u, v = utils.equirect_uvgrid(h, 2 * h)
+    dirs = torch.from_numpy(utils.uv2unitxyz(np.stack([u, v], -1))).double()
+    truth_theirs = env(dirs)
+    # Return the error image mapped onto our truth so bands_psnr can be used: truth + (theirs - their truth).
+    ours_truth = equi_of(env, h, torch.float64)
+    diff = torch.from_numpy(out).double() - truth_theirs
+    return ours_truth + diff.permute(2, 0, 1).unsqueeze(0)
+
+
+# ------------------------------------------------------------------------------------------ memory
+
+
+_MEM_CHILD = r"""
+import resource, sys, torch
+sys.path.insert(0, sys.argv[1])
+from torchenv.conversion import CubeToEquirect
+s, h = int(sys.argv[2]), int(sys.argv[3])
+torch.manual_seed(0)
+cube = torch.rand(1, 6, 3, s, s)
+base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+out = CubeToEquirect(h)(cube)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+print(base, peak, cube.numel() * 4, out.numel() * 4)
+"""
+
+
+def memory(args) -> dict:
+    s, h = (4096, 8192) if not args.quick else (1024, 2048)
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-c", _MEM_CHILD, str(ROOT), str(s), str(h)], capture_output=True, text=True,
+                       check=True)
+    base, peak, nin, nout = map(int, r.stdout.split())
+    return {"size": f"6x{s}^2 -> {h}x{2 * h} RGB f32", "peak_rss_gib": peak / 2**30, "input_gib": nin / 2**30,
+            "output_gib": nout / 2**30, "overhead_gib": (peak - nin - nout) / 2**30, "seconds": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------------------ chart
+
+
+def chart(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sp, acc = result["speed"], result["accuracy"]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
+    c2e = sp["cube_to_equirect_bilinear"]
+    pts = [("ours bilinear", c2e["ours_s"], acc["c2e_smooth_point_truth"]["cube->equirect bilinear"]["all"])]
+    if c2e.get("py360convert_s") and "cube->equirect py360convert" in acc["c2e_smooth_point_truth"]:
+        pts.append(("py360convert", c2e["py360convert_s"],
+                    acc["c2e_smooth_point_truth"]["cube->equirect py360convert"]["all"]))
+    pts.append(("bare grid_sample", c2e["bare_grid_sample_s"], None))
+    for name, t, p in pts:
+        if p is None:
+            ax[0].axvline(t * 1e3, ls="--", c="grey")
+            ax[0].text(t * 1e3, ax[0].get_ylim()[0], " bare grid_sample", rotation=90, va="bottom", color="grey")
+        else:
+            ax[0].scatter(t * 1e3, p, s=50)
+            ax[0].annotate(name, (t * 1e3, p), textcoords="offset points", xytext=(5, 5))
+    ax[0].set(xlabel="time (ms), 6x512^2 -> 1024x2048 RGB", ylabel="PSNR vs point truth (dB), smooth content",
+              title="cube -> equirect, point sampling", xscale="log")
+    a = sp["cube_to_equirect_area"]
+    for m, t in (("bilinear", a["bilinear_s"]), ("area", a["area_s"])):
+        p = acc["c2e_sharp_area_truth"][m]
+        ax[1].scatter(t * 1e3, p["all"], s=50)
+        ax[1].annotate(f"{m} (pole band {p['pole']} dB)", (t * 1e3, p["all"]), textcoords="offset points",
+                       xytext=(5, 5))
+    ax[1].set(xlabel=f"time (ms), {a['size']}", ylabel="PSNR vs area truth (dB), sharp content",
+              title="shrinking: area vs bilinear", xscale="log")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--no-memory", action="store_true")
+    p.add_argument("--out", default=str(ROOT / "docs"))
+    args = p.parse_args()
+    result = {"machine": {"cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
+                          "python": platform.python_version()}}
+    result["speed"] = speed(args)
+    print(json.dumps(result["speed"], indent=1))
+    result["accuracy"] = accuracy(args)
+    print(json.dumps(result["accuracy"], indent=1))
+    if not args.no_memory:
+        result["memory"] = memory(args)
+        print(json.dumps(result["memory"], indent=1))
+    out = Path(args.out)
+    out.mkdir(exist_ok=True)
+    name = "bench_core" + ("_quick" if args.quick else "")
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1))
+    chart(result, out / f"{name}.png")
+    print(f"wrote {out / name}.json and .png; peak RSS of this process "
+          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB")
+
+
+if __name__ == "__main__":
+    main()

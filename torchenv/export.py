@@ -1,0 +1,159 @@
+"""ONNX export of the torchenv layers, and a small onnxruntime runner to check the result.
+
+:func:`export_onnx` wraps ``torch.onnx.export(..., dynamo=True)`` (``torch.export``, then the onnxscript
+translation). The samplers and converters become one or two ``GridSample`` nodes (opset 16 and newer support
+``padding_mode="border"`` with ``align_corners=0``; the dynamo exporter emits opset 18 at the least), their
+index tables and sampling grids stored as constants. The exported graphs treat the poles, the seam with either
+sign of zero, and zero or non-finite directions as eager torch does (see
+:func:`torchenv.geometry.dir_to_lonlat`); ``mode="area"`` conversions export as a gather and a scatter-add.
+
+Example:
+    >>> import torch
+    >>> from torchenv.sampling import RadialSample
+    >>> tex, dirs = torch.rand(1, 3, 8, 16), torch.randn(1, 4, 4, 3)
+    >>> path = export_onnx(RadialSample(), (tex, dirs), "radial.onnx")  # doctest: +SKIP
+    >>> run_onnx(path, tex, dirs)[0].shape  # doctest: +SKIP
+    (1, 3, 4, 4)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import uuid
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["DEFAULT_OPSET", "MIN_OPSET", "export_onnx", "run_onnx"]
+
+DEFAULT_OPSET = 18
+MIN_OPSET = 18  # the dynamo exporter's operator library; it cannot convert these graphs to older opsets
+
+
+def export_onnx(
+    module: nn.Module,
+    example_args: tuple[Any, ...],
+    path: str | os.PathLike,
+    dynamic_shapes: dict[str, Any] | tuple[Any, ...] | list[Any] | None = None,
+    opset: int = DEFAULT_OPSET,
+    *,
+    overwrite: bool = False,
+    input_names: Sequence[str] | None = None,
+    output_names: Sequence[str] | None = None,
+) -> Path:
+    """Export ``module`` to an ONNX file with the dynamo exporter.
+
+    The module is exported in eval mode (its training flag is restored afterwards). The model is saved to a
+    temporary file beside ``path`` and then renamed into place, so ``path`` never holds a partial model; all
+    constants are stored inside the file (ONNX's protobuf limit of 2 GiB applies).
+
+    Args:
+        module: the layer, e.g. :class:`~torchenv.sampling.RadialSample` or
+            :class:`~torchenv.conversion.CubeToEquirect`.
+        example_args: positional inputs of ``forward``. Tensors become graph inputs; other values (and the
+            sizes not declared dynamic) are fixed in the graph. A pyramid (a list of tensors) becomes one
+            input per level.
+        path: the ``.onnx`` file to write.
+        dynamic_shapes: as in ``torch.export.export``, e.g. ``({0: Dim("B")}, {0: Dim("B"), 1: Dim("h")})``
+            for ``forward(tex, dirs)``; ``None`` exports static shapes.
+        opset: ONNX opset of the default domain, at least :data:`MIN_OPSET`.
+        overwrite: replace an existing ``path`` instead of raising :class:`FileExistsError`.
+        input_names, output_names: graph input and output names (default: the ``forward`` argument names,
+            ``tex_0``, ``tex_1``... for a pyramid).
+
+    Returns:
+        ``path`` as a :class:`~pathlib.Path`.
+
+    Raises:
+        FileExistsError: ``path`` exists and ``overwrite`` is False.
+        ValueError: ``opset`` is below :data:`MIN_OPSET`.
+        torch.onnx.errors.OnnxExporterError: the export itself failed.
+    """
+    if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
+        raise ValueError(f"opset must be an int >= {MIN_OPSET} (the dynamo exporter's lowest), got {opset!r}")
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    was_training = module.training
+    module.eval()
+    try:
+        with warnings.catch_warnings():
+            # One Dim shared by several inputs (the batch of tex and dirs) is intended, not worth a warning.
+            warnings.filterwarnings("ignore", r"# The axis name: .* will not be used", UserWarning)
+            # torch.export's own use of a deprecated pytree API.
+            warnings.filterwarnings("ignore", r"`isinstance\(treespec, LeafSpec\)`", FutureWarning)
+            program = torch.onnx.export(
+                module,
+                tuple(example_args),
+                dynamo=True,
+                opset_version=opset,
+                dynamic_shapes=dynamic_shapes,
+                input_names=input_names,
+                output_names=output_names,
+                verbose=False,
+            )
+    finally:
+        module.train(was_training)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    # A fresh name beside the target (same file system, so the final rename is atomic), created by the save
+    # itself so that the file gets the usual permissions.
+    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
+    try:
+        program.save(tmp, external_data=False)
+        _move_into_place(tmp, path, overwrite)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+    return path
+
+
+def _move_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
+    """Rename ``tmp`` to ``path`` atomically; without ``overwrite``, never replace a file, even a new one."""
+    if overwrite:
+        os.replace(tmp, path)
+        return
+    try:
+        os.link(tmp, path)  # unlike a rename, fails if path exists
+    except FileExistsError:
+        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it") from None
+    except OSError:  # no hard links on this file system: check, then rename
+        if path.exists():
+            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it") from None
+        os.replace(tmp, path)
+        return
+    tmp.unlink()
+
+
+def run_onnx(path: str | os.PathLike, *arrays: np.ndarray | torch.Tensor) -> list[np.ndarray]:
+    """Run an ONNX model in onnxruntime (CPU execution provider) on positional inputs.
+
+    Args:
+        path: the ``.onnx`` file.
+        arrays: one array (or tensor, copied to a CPU numpy array) per graph input, in order; a pyramid
+            passes its levels one by one.
+
+    Returns:
+        The graph outputs as numpy arrays.
+
+    Raises:
+        ValueError: the number of arrays differs from the number of graph inputs.
+    """
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(os.fspath(path), providers=["CPUExecutionProvider"])
+    inputs = session.get_inputs()
+    if len(arrays) != len(inputs):
+        names = ", ".join(i.name for i in inputs)
+        raise ValueError(f"{path} takes {len(inputs)} inputs ({names}), got {len(arrays)}")
+    feeds = {
+        i.name: a.detach().cpu().numpy() if isinstance(a, torch.Tensor) else np.asarray(a)
+        for i, a in zip(inputs, arrays, strict=True)
+    }
+    return session.run(None, feeds)

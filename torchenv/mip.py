@@ -1,0 +1,446 @@
+r"""Mip pyramids of environment maps: pole-aware equirect pyramids and cube-map mip chains.
+
+Level ``k`` of an equirect map ``(B, C, H, 2H)`` is ``(B, C, H / 2^k, 2H / 2^k)``. A 2x2 box chain is wrong for
+a radial map: a texel near a pole covers a thin sliver of the sphere, so the box keeps far too much detail
+there (and the footprint is a wedge, not a disc). :func:`pole_aware_pyramid` makes level ``k`` the map filtered
+by one isotropic kernel of constant angular size, a spherical Gaussian (von Mises-Fisher)
+
+.. math::
+
+    K_k(c, d) = \exp\big(\kappa_k (c \cdot d - 1)\big) \approx \exp(-\gamma^2 / 2 \sigma_k^2), \qquad
+    \sigma_k = s \, 2^k \, \pi / H, \quad \kappa_k \approx 1 / \sigma_k^2,
+
+(``gamma`` the angle between ``c`` and ``d``, ``s = sigma`` in level-``k`` texels, 0.5 by default: about
+``2^k`` level-0 texels wide at the equator, the same on the whole sphere), applied with solid-angle weights
+``omega(d)`` and sampled at the level's texel centres ``c``:
+``L_k(c) = sum_d K_k(c, d) omega(d) L_0(d) / sum_d K_k(c, d) omega(d)``. :func:`brute_force_level` evaluates
+exactly that, in float64, over every texel (the reference of the tests and the benchmark).
+
+How the fast path gets it in ``O(log W)`` per texel (no loop over the sphere):
+
+* **The kernel factorises exactly in latitude-longitude.** With colatitudes ``t_c, t_d`` and
+  ``dphi = phi_d - phi_c``, ``c . d - 1 = (cos(t_d - t_c) - 1) + sin t_c sin t_d (cos dphi - 1)``, so
+  ``K = exp(kappa (cos(t_d - t_c) - 1)) * exp(kappa sin t_c sin t_d (cos dphi - 1))``: a weight per row pair
+  times a von Mises kernel along the row whose width grows as ``1 / sin`` toward the poles and covers the whole
+  row there. The row kernel is periodic, so near a pole it reaches the texels across the pole (longitude + 180
+  degrees) with exactly their true weight; no mirrored rows are needed.
+* **Rows are filtered in the Fourier domain** (``rfft`` of each row, a real per-row transfer function, the
+  stride-2 decimation as a spectrum fold, ``irfft``): every width, up to the full row, costs the same.
+* **Away from the poles the pair weight is separable** (``sin t_d ~ sin t_c``; the error in the horizontal
+  variance is third order in the kernel width over the colatitude): a banded vertical pass (a block-banded
+  ``matmul``, solid-angle weighted), then one transfer function per output row. The few rows next to each
+  pole (and every row of the small levels) use the exact per-pair weights.
+* **Levels are built recursively**, level ``k`` from level ``k-1`` with an increment ``kappa_inc`` chosen so
+  that the composition matches ``K_k`` (exactly in the first spherical harmonic: ``A(kappa_inc) =
+  A(kappa_k) / A(kappa_{k-1})`` with ``A(kappa) = coth kappa - 1 / kappa``, i.e. ``sigma_inc^2 ~ sigma_k^2 -
+  sigma_{k-1}^2``). Level 1 is exact (up to the separable bulk); coarser levels differ from the one-pass
+  kernel by the resampling of the intermediate level, which ``sigma = 0.5`` keeps small (see the benchmark).
+
+:func:`naive_pyramid` (2x2 average chain) and :func:`sin_weighted_pyramid` (rows weighted by ``sin`` of the
+colatitude, no horizontal widening, as OpenImageIO's ``maketx --envlatl``) are the baselines.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from ._checks import check_cube, check_equirect, compute_dtype
+from .geometry import equirect_dirs, equirect_texel_solid_angle
+
+__all__ = [
+    "pole_aware_pyramid",
+    "PoleAwareMipPyramid",
+    "naive_pyramid",
+    "sin_weighted_pyramid",
+    "cube_mip_chain",
+    "CubeMipChain",
+    "brute_force_level",
+    "level_kappa",
+]
+
+_TAIL = 4.5  # vertical taps reach 4.5 sigma: the dropped tail weighs < 1e-5
+_POLE_ROWS = 3  # rows per pole (at least) that get the exact per-pair weights
+_BLOCK = 32  # output rows per block of the banded vertical matmul
+_SMALL = 16  # levels of at most this many rows are computed exactly, row pair by row pair
+
+
+# --------------------------------------------------------------------------------------------- kernel sizes
+
+
+def _one_minus_a(kappa: float) -> float:
+    """``1 - A(kappa)`` with ``A = coth kappa - 1 / kappa`` (the vMF mean cosine), without cancellation."""
+    if kappa > 20:
+        return 1.0 / kappa - 2.0 * math.exp(-2.0 * kappa)
+    if kappa < 1e-4:
+        return 1.0 - kappa / 3.0
+    return 1.0 - 1.0 / math.tanh(kappa) + 1.0 / kappa
+
+
+def _kappa_from_one_minus_a(b: float) -> float:
+    """Inverse of :func:`_one_minus_a` (bisection on ``log kappa``; ``b`` in ``(0, 1)``)."""
+    lo, hi = math.log(1e-8), math.log(1e16)
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if _one_minus_a(math.exp(mid)) > b:  # decreasing in kappa
+            lo = mid
+        else:
+            hi = mid
+    return math.exp(0.5 * (lo + hi))
+
+
+def level_kappa(height: int, k: int, sigma: float = 0.5) -> float:
+    """Concentration ``kappa_k = 1 / sigma_k^2`` (rad^-2) of level ``k`` of a map of ``height`` rows.
+
+    ``sigma_k = sigma * 2^k * pi / height``: ``sigma`` level-``k`` texels. Level 0 is the map itself
+    (``kappa = inf``).
+    """
+    if k == 0:
+        return math.inf
+    return 1.0 / (sigma * (2**k) * math.pi / height) ** 2
+
+
+def _kappa_step(height: int, k: int, sigma: float) -> float:
+    """``kappa_inc`` that takes level ``k-1`` to level ``k`` (first-harmonic match of the composition)."""
+    b_k = _one_minus_a(level_kappa(height, k, sigma))
+    if k == 1:
+        return level_kappa(height, 1, sigma)
+    b_prev = _one_minus_a(level_kappa(height, k - 1, sigma))
+    return _kappa_from_one_minus_a((b_k - b_prev) / (1.0 - b_prev))
+
+
+# --------------------------------------------------------------------------------------------- one level
+
+
+@dataclass
+class _Plan:
+    """Precomputed tables that take a level of ``hp`` rows to the next one (see the module docstring)."""
+
+    pole: int  # rows per pole with exact weights; == h_out when every row is exact
+    exact_src: int  # source rows the exact north rows read (the south ones mirror them)
+    w_exact: Tensor  # (pole, exact_src, nf) per-pair weights times transfer functions (normalised)
+    block: int  # output rows per matmul block (0: no bulk rows)
+    taps: int  # half the number of vertical taps
+    a_main: Tensor | None  # (nb, block, 2 block) vertical weights within a block
+    a_up: Tensor | None  # (nb, q, taps - 1): the first q rows of a block read the previous block's last rows
+    a_dn: Tensor | None  # (nb, q, taps - 1): the last q rows of a block read the next block's first rows
+    r_bulk: Tensor | None  # (h_out, nf) per-row transfer functions of the separable bulk
+    phase: Tensor  # (h_out + 1,) complex: 0.5 exp(i pi n / W_in), the half-texel shift of the fold
+
+
+def _row_transfer(kappa_h: Tensor, w_in: int) -> tuple[Tensor, Tensor]:
+    """Real transfer functions ``(..., W_in/2 + 1)`` of von Mises row kernels, and their unnormalised sums.
+
+    The kernel of concentration ``kappa_h`` sampled at offsets ``(m - 1/2) 2pi / W_in`` (the output centre
+    sits half a source texel off the source centres); its DFT is ``exp(-i pi n / W_in)`` times a real
+    function of ``n``, which is returned (the common phase is applied once, after the fold).
+    """
+    m = torch.arange(w_in, dtype=torch.float64)
+    half = torch.sin((m - 0.5) * (math.pi / w_in))  # sin(dphi / 2); cos dphi - 1 = -2 sin^2(dphi / 2)
+    q = torch.exp(-2.0 * kappa_h.unsqueeze(-1) * half * half)
+    spec = torch.fft.rfft(q, dim=-1)
+    n = torch.arange(spec.shape[-1], dtype=torch.float64)
+    real = (spec * torch.exp(1j * math.pi * n / w_in)).real
+    return real, q.sum(-1)
+
+
+@lru_cache(maxsize=64)
+def _plan_cpu(hp: int, kappa: float) -> _Plan:
+    """Float64 CPU tables for one step; cached per (rows, kappa) and moved to a device by :func:`_plan`."""
+    h, w_in = hp // 2, 2 * hp
+    src_theta = (torch.arange(hp, dtype=torch.float64) + 0.5) * (math.pi / hp)
+    out_theta = (torch.arange(h, dtype=torch.float64) + 0.5) * (math.pi / h)
+    omega = equirect_texel_solid_angle(hp)
+    taps = max(1, math.ceil(_TAIL / math.sqrt(kappa) / (math.pi / hp) + 0.5))
+    phase = 0.5 * torch.exp(1j * math.pi * torch.arange(h + 1, dtype=torch.float64) / w_in)
+
+    def vertical(ti: Tensor, tr: Tensor) -> Tensor:
+        s = torch.sin(0.5 * (tr - ti))
+        return torch.exp(-2.0 * kappa * s * s)  # exp(kappa (cos(tr - ti) - 1))
+
+    # Small levels: every row exact, reading every source row. Else a few rows per pole.
+    pole = h if h <= _SMALL else max(_POLE_ROWS, math.ceil((taps - 1) / 2))
+    exact_src = hp if pole == h else min(hp, 2 * pole + taps)
+    ti = out_theta[:pole].view(-1, 1)
+    tr = src_theta[:exact_src].view(1, -1)
+    a = vertical(ti, tr) * omega[:exact_src]
+    real, qsum = _row_transfer(kappa * torch.sin(ti) * torch.sin(tr), w_in)  # (pole, src, nf), (pole, src)
+    w_exact = a.unsqueeze(-1) * real / (a * qsum).sum(-1).view(-1, 1, 1)
+    if pole == h:
+        return _Plan(pole, exact_src, w_exact, 0, taps, None, None, None, None, phase)
+    # Separable bulk: output row i = b block + l reads block-local source rows 2l - taps + 1 ... 2l + taps.
+    block = min(_BLOCK, h)
+    nb = -(-h // block)
+    p = taps - 1
+    l = torch.arange(block, dtype=torch.float64).view(1, -1, 1)
+    s = torch.arange(-p, 2 * block + p, dtype=torch.float64).view(1, 1, -1)
+    b0 = torch.arange(nb, dtype=torch.float64).view(-1, 1, 1)
+    glob = 2 * block * b0 + s
+    valid = (s >= 2 * l - p) & (s <= 2 * l + taps) & (glob >= 0) & (glob < hp)
+    wgt = vertical((block * b0 + l + 0.5) * (math.pi / h), (glob + 0.5) * (math.pi / hp))
+    a = torch.where(valid, wgt * omega[glob.clamp(0, hp - 1).long()], torch.zeros(()))
+    a = a / a.sum(-1, keepdim=True).clamp_min(1e-300)
+    q = math.ceil(p / 2)  # rows of a block that reach into a neighbouring block
+    real, qsum = _row_transfer(kappa * torch.sin(out_theta) ** 2, w_in)
+    return _Plan(pole, exact_src, w_exact, block, taps, a[..., p : p + 2 * block], a[:, :q, :p],
+                 a[:, block - q :, p + 2 * block :], real / qsum.unsqueeze(-1), phase)
+
+
+@lru_cache(maxsize=64)
+def _plan(hp: int, kappa: float, device: torch.device, dtype: torch.dtype) -> _Plan:
+    p = _plan_cpu(hp, kappa)
+    cplx = torch.complex128 if dtype == torch.float64 else torch.complex64
+
+    def mv(t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.to(device=device, dtype=dtype)
+
+    return _Plan(p.pole, p.exact_src, mv(p.w_exact), p.block, p.taps, mv(p.a_main), mv(p.a_up), mv(p.a_dn),
+                 mv(p.r_bulk), p.phase.to(device=device, dtype=cplx))
+
+
+def _vertical_bulk(x: Tensor, plan: _Plan, h: int) -> Tensor:
+    """Banded, solid-angle-weighted vertical pass ``(N, hp, W) -> (N, h, W)`` as block matmuls."""
+    nbc, hp, w = x.shape
+    block = plan.block
+    nb = -(-h // block)
+    if nb * 2 * block != hp:  # rows not a multiple of the block (odd-sized maps only): pad
+        x = F.pad(x, (0, 0, 0, nb * 2 * block - hp))
+    xv = x.view(nbc, nb, 2 * block, w)
+    out = torch.matmul(plan.a_main, xv)  # (N, nb, block, W)
+    p = plan.taps - 1
+    if nb > 1 and p > 0:
+        # Taps that cross into the neighbouring blocks (the first and last q rows of each block).
+        q = plan.a_up.shape[1]
+        up = torch.matmul(plan.a_up[1:], xv[:, :-1, 2 * block - p :])
+        dn = torch.matmul(plan.a_dn[:-1], xv[:, 1:, :p])
+        top = torch.cat([out[:, :1, :q], out[:, 1:, :q] + up], 1)
+        bottom = torch.cat([out[:, :-1, block - q :] + dn, out[:, -1:, block - q :]], 1)
+        out = torch.cat([top, out[:, :, q : block - q], bottom], 2)
+    return out.reshape(nbc, nb * block, w)[:, :h]
+
+
+def _step(x: Tensor, kappa: float) -> Tensor:
+    """One level: ``(N, hp, 2 hp) -> (N, hp / 2, hp)`` filtered by the vMF of concentration ``kappa``."""
+    nbc, hp, w_in = x.shape
+    h, w_out = hp // 2, hp
+    plan = _plan(hp, kappa, x.device, x.dtype)
+    pole = plan.pole
+    # P[n] = transfer * spectrum, per output row, for n in [0, W_out].
+    if pole == h:
+        spec = torch.view_as_real(torch.fft.rfft(x, dim=-1))  # (N, hp, nf, 2)
+        prod = torch.einsum("brnc,irn->binc", spec, plan.w_exact)
+    else:
+        v = _vertical_bulk(x, plan, h)
+        spec = torch.view_as_real(torch.fft.rfft(v, dim=-1))
+        bulk = spec[:, pole : h - pole] * plan.r_bulk[pole : h - pole].unsqueeze(-1)
+        s = plan.exact_src
+        north = torch.view_as_real(torch.fft.rfft(x[:, :s], dim=-1))
+        south = torch.view_as_real(torch.fft.rfft(x[:, hp - s :].flip(1), dim=-1))
+        pn = torch.einsum("brnc,irn->binc", north, plan.w_exact)
+        ps = torch.einsum("brnc,irn->binc", south, plan.w_exact).flip(1)
+        prod = torch.cat([pn, bulk, ps], 1)
+    # Fold the spectrum for the stride-2 decimation (output centres sit half a source texel to the right):
+    # G[n] = 1/2 e^{i pi n / W_in} (P[n] - i conj(P[W_out - n])), n in [0, W_out / 2].
+    lo = prod[:, :, : h + 1]
+    hi = prod[:, :, h:].flip(2)
+    m = torch.complex(lo[..., 0] - hi[..., 1], lo[..., 1] - hi[..., 0])
+    return torch.fft.irfft(m * plan.phase, n=w_out, dim=-1)
+
+
+# --------------------------------------------------------------------------------------------- pyramids
+
+
+def _level_count(height: int, levels: int | None) -> int:
+    """Levels while the height halves exactly (down to 1 x 2 for a power of two)."""
+    n, h = 1, height
+    while h % 2 == 0:
+        h //= 2
+        n += 1
+    if levels is None:
+        return n
+    if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
+        raise ValueError(f"levels must be None or an int >= 1, got {levels!r}")
+    if levels > n:
+        raise ValueError(f"a map of height {height} has at most {n} levels (heights halving exactly), "
+                         f"got levels={levels}")
+    return levels
+
+
+def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0.5) -> list[Tensor]:
+    r"""Mip pyramid of an equirect map in which every level is an isotropic filter of constant angular size.
+
+    Level ``k`` is ``L_k(c) = sum_d K_k(c, d) omega(d) L_0(d) / sum_d K_k(c, d) omega(d)`` with the spherical
+    Gaussian ``K_k(c, d) = exp(kappa_k (c . d - 1))``, ``kappa_k = 1 / sigma_k^2``,
+    ``sigma_k = sigma 2^k pi / H`` (see the module docstring for the factorisation that makes it fast).
+    Near the poles the row footprint widens as ``1 / sin(colatitude)`` up to the full row, and the kernel
+    reaches across the pole.
+
+    Args:
+        equi: ``(B, C, H, 2H)`` map, any channels; float16/bfloat16 are filtered in float32.
+        levels: number of levels including level 0 (the input itself); ``None``: all, down to ``(1, 2)`` when
+            ``H`` is a power of two (the chain stops at the first odd height otherwise).
+        sigma: kernel standard deviation in level-``k`` texels (at every level).
+
+    Returns:
+        list of ``(B, C, H / 2^k, 2H / 2^k)`` tensors, finest first, in the dtype of ``equi``.
+
+    Example:
+        >>> [t.shape[-2:] for t in pole_aware_pyramid(torch.rand(1, 3, 8, 16))]
+        [torch.Size([8, 16]), torch.Size([4, 8]), torch.Size([2, 4]), torch.Size([1, 2])]
+    """
+    equi = check_equirect(equi, "equi")
+    if not (isinstance(sigma, int | float) and 0.05 <= sigma <= 8):
+        raise ValueError(f"sigma must be a number in [0.05, 8] (level-k texels), got {sigma!r}")
+    n = _level_count(equi.shape[-2], levels)
+    b, c, height, _ = equi.shape
+    x = equi.to(compute_dtype(equi)).reshape(b * c, height, 2 * height)
+    out = [equi]
+    for k in range(1, n):
+        x = _step(x, _kappa_step(height, k, float(sigma)))
+        out.append(x.view(b, c, *x.shape[-2:]).to(equi.dtype))
+    return out
+
+
+class PoleAwareMipPyramid(nn.Module):
+    """Module form of :func:`pole_aware_pyramid`: ``forward(equi (B, C, H, 2H)) -> list`` of levels.
+
+    Example:
+        >>> levels = PoleAwareMipPyramid()(torch.rand(2, 3, 16, 32))
+        >>> len(levels), levels[-1].shape
+        (5, torch.Size([2, 3, 1, 2]))
+    """
+
+    def __init__(self, levels: int | None = None, sigma: float = 0.5) -> None:
+        super().__init__()
+        self.levels = levels
+        self.sigma = float(sigma)
+
+    def forward(self, equi: Tensor) -> list[Tensor]:
+        return pole_aware_pyramid(equi, self.levels, self.sigma)
+
+
+def naive_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor]:
+    """Baseline: the 2x2 average chain (``F.avg_pool2d``), blind to the sphere.
+
+    Example:
+        >>> naive_pyramid(torch.ones(1, 1, 4, 8))[2]
+        tensor([[[[1., 1.]]]])
+    """
+    equi = check_equirect(equi, "equi")
+    n = _level_count(equi.shape[-2], levels)
+    x = equi.to(compute_dtype(equi))
+    out = [equi]
+    for _ in range(1, n):
+        x = F.avg_pool2d(x, 2)
+        out.append(x.to(equi.dtype))
+    return out
+
+
+def sin_weighted_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor]:
+    """Baseline: 2x2 averages with the two rows weighted by ``sin`` of their colatitude (``maketx --envlatl``).
+
+    OpenImageIO's lat-long texture maker weights rows by their solid angle but keeps a 2-texel horizontal
+    filter, so polar rows stay as detailed as equatorial ones (checked against ``maketx`` in the benchmark).
+
+    Example:
+        >>> sin_weighted_pyramid(torch.ones(1, 1, 4, 8))[1].shape
+        torch.Size([1, 1, 2, 4])
+    """
+    equi = check_equirect(equi, "equi")
+    n = _level_count(equi.shape[-2], levels)
+    x = equi.to(compute_dtype(equi))
+    out = [equi]
+    for _ in range(1, n):
+        h = x.shape[-2]
+        s = torch.sin((torch.arange(h, device=x.device, dtype=x.dtype) + 0.5) * (math.pi / h)).view(-1, 1)
+        x = F.avg_pool2d(x * s, 2) / F.avg_pool2d(s.view(1, 1, h, 1), (2, 1)).view(-1, 1)
+        out.append(x.to(equi.dtype))
+    return out
+
+
+def brute_force_level(equi: Tensor, k: int, sigma: float = 0.5, chunk: int = 1 << 22) -> Tensor:
+    """Reference (float64, slow by design): level ``k`` of :func:`pole_aware_pyramid` by direct summation.
+
+    For every level-``k`` texel centre ``c`` and every level-0 texel ``d`` (its centre direction and solid
+    angle ``omega``): ``sum_d exp(kappa_k (c . d - 1)) omega(d) L_0(d) / sum_d exp(kappa_k (c . d - 1))
+    omega(d)``: ``O(N_k N_0)``, for small maps (tests and the benchmark).
+
+    Args:
+        equi: ``(B, C, H, 2H)``; ``H`` divisible by ``2^k``.
+        k: level, ``>= 0`` (0 returns the map in float64).
+        sigma: as in :func:`pole_aware_pyramid`.
+        chunk: kernel entries evaluated at a time.
+
+    Returns:
+        ``(B, C, H / 2^k, 2H / 2^k)`` float64.
+    """
+    equi = check_equirect(equi, "equi").double()
+    b, c, height, width = equi.shape
+    if k < 0 or height % (2**k):
+        raise ValueError(f"level {k} needs H divisible by 2^{k}, got H = {height}")
+    if k == 0:
+        return equi
+    kappa = level_kappa(height, k, sigma)
+    hk = height // 2**k
+    src = equirect_dirs(height, equi.device, torch.float64).reshape(-1, 3)
+    omega = equirect_texel_solid_angle(height, equi.device).view(-1, 1).expand(height, width).reshape(-1)
+    dst = equirect_dirs(hk, equi.device, torch.float64).reshape(-1, 3)
+    vals = equi.reshape(b * c, -1).T  # (N0, B C)
+    rows = max(1, chunk // src.shape[0])
+    out = []
+    for s in range(0, dst.shape[0], rows):
+        d = dst[s : s + rows]
+        # c . d - 1 = -|c - d|^2 / 2 for unit vectors, without cancellation
+        wgt = torch.exp(-0.5 * kappa * torch.cdist(d, src).square()) * omega
+        out.append((wgt @ vals) / wgt.sum(-1, keepdim=True))
+    return torch.cat(out).T.reshape(b, c, hk, 2 * hk)
+
+
+# --------------------------------------------------------------------------------------------- cube maps
+
+
+def cube_mip_chain(cube: Tensor, levels: int | None = None) -> list[Tensor]:
+    """Mip chain of a cube map ``(B, 6, C, S, S)``: each level the 2x2 mean of the previous, face by face.
+
+    Plain averaging is correct enough for cube faces, unlike equirect maps: a face texel's solid angle varies
+    smoothly across the face (by at most 3 sqrt(3) ~ 5.2x from centre to corner), so the four texels of a
+    2x2 block differ by less than ``~ 3 / S`` in relative solid angle (exactly 0 at ``S = 2``) and a box is a
+    near-isotropic footprint everywhere; there is no pole. Filtering across face edges is left to the
+    seamless lookup (:func:`torchenv.sampling.cube_sample`).
+
+    Args:
+        cube: ``(B, 6, C, S, S)``; float16/bfloat16 are averaged in float32.
+        levels: number of levels including level 0; ``None``: while ``S`` halves exactly (down to 1x1).
+
+    Returns:
+        list of ``(B, 6, C, S / 2^k, S / 2^k)``, finest first, in the dtype of ``cube``.
+
+    Example:
+        >>> [t.shape[-1] for t in cube_mip_chain(torch.rand(1, 6, 3, 8, 8))]
+        [8, 4, 2, 1]
+    """
+    cube = check_cube(cube, "cube")
+    n = _level_count(cube.shape[-1], levels)
+    b, _, c, s, _ = cube.shape
+    x = cube.to(compute_dtype(cube)).reshape(b * 6, c, s, s)
+    out = [cube]
+    for _ in range(1, n):
+        x = F.avg_pool2d(x, 2)
+        out.append(x.view(b, 6, c, *x.shape[-2:]).to(cube.dtype))
+    return out
+
+
+class CubeMipChain(nn.Module):
+    """Module form of :func:`cube_mip_chain`: ``forward(cube (B, 6, C, S, S)) -> list`` of levels."""
+
+    def __init__(self, levels: int | None = None) -> None:
+        super().__init__()
+        self.levels = levels
+
+    def forward(self, cube: Tensor) -> list[Tensor]:
+        return cube_mip_chain(cube, self.levels)
