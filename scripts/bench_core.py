@@ -96,8 +96,12 @@ def speed(args) -> dict:
     grid = _c2e_grid(h, s, cube.device, torch.float32)
     atlas = cube_atlas(cube)
     t_bare = median_time(lambda: F.grid_sample(atlas, grid, align_corners=False))
-    res["cube_to_equirect_bilinear"] = {"size": f"6x{s}^2 -> {h}x{2 * h} RGB f32", "ours_s": t_ours,
-                                        "bare_grid_sample_s": t_bare, "ratio_to_bare": t_ours / t_bare}
+    res["cube_to_equirect_bilinear"] = {
+        "size": f"6x{s}^2 -> {h}x{2 * h} RGB f32",
+        "ours_s": t_ours,
+        "bare_grid_sample_s": t_bare,
+        "ratio_to_bare": t_ours / t_bare,
+    }
     try:
         import py360convert
 
@@ -118,8 +122,12 @@ def speed(args) -> dict:
     lon, colat = dir_to_lonlat(sanitize_dirs(dirs)[0])
     g = equirect_grid(lon, colat, 0, 0, 2 * h, h, 2 * h + 2, h + 2)
     t_bare = median_time(lambda: F.grid_sample(padded, g, align_corners=False))
-    res["radial_sample_perspective"] = {"size": f"{ww}x{hh} dirs into {h}x{2 * h}", "ours_s": t_ours,
-                                        "bare_grid_sample_s": t_bare, "ratio_to_bare": t_ours / t_bare}
+    res["radial_sample_perspective"] = {
+        "size": f"{ww}x{hh} dirs into {h}x{2 * h}",
+        "ours_s": t_ours,
+        "bare_grid_sample_s": t_bare,
+        "ratio_to_bare": t_ours / t_bare,
+    }
 
     # Area versus bilinear at the same output sizes.
     out_h, face_out, eq_h = (128, 64, 1024) if not args.quick else (32, 16, 256)
@@ -128,16 +136,24 @@ def speed(args) -> dict:
     a(cube)
     build = time.perf_counter() - t0
     b = CubeToEquirect(out_h)
-    res["cube_to_equirect_area"] = {"size": f"6x{s}^2 -> {out_h}x{2 * out_h}", "build_s": build,
-                                    "area_s": median_time(lambda: a(cube)), "bilinear_s": median_time(lambda: b(cube))}
+    res["cube_to_equirect_area"] = {
+        "size": f"6x{s}^2 -> {out_h}x{2 * out_h}",
+        "build_s": build,
+        "area_s": median_time(lambda: a(cube)),
+        "bilinear_s": median_time(lambda: b(cube)),
+    }
     eq = torch.rand(1, 3, eq_h, 2 * eq_h)
     a = EquirectToCube(face_out, "area")
     t0 = time.perf_counter()
     a(eq)
     build = time.perf_counter() - t0
     b = EquirectToCube(face_out)
-    res["equirect_to_cube_area"] = {"size": f"{eq_h}x{2 * eq_h} -> 6x{face_out}^2", "build_s": build,
-                                    "area_s": median_time(lambda: a(eq)), "bilinear_s": median_time(lambda: b(eq))}
+    res["equirect_to_cube_area"] = {
+        "size": f"{eq_h}x{2 * eq_h} -> 6x{face_out}^2",
+        "build_s": build,
+        "area_s": median_time(lambda: a(eq)),
+        "bilinear_s": median_time(lambda: b(eq)),
+    }
     for k in ("cube_to_equirect_area", "equirect_to_cube_area"):
         res[k]["ratio_to_bilinear"] = res[k]["area_s"] / res[k]["bilinear_s"]
     return res
@@ -173,21 +189,25 @@ def accuracy(args) -> dict:
     t_pts = smooth_env(d).permute(0, 3, 1, 2)
     ours = radial_sample(tex.float(), d.float()).double()
     refd = radial_bilinear_reference(tex[0], d.reshape(-1, 3)).view(1, -1, 256, 256)
-    res["radial_sample_smooth_point_truth"] = {"ours_f32": round(psnr(ours, t_pts), 2),
-                                               "f64_reference_impl": round(psnr(refd, t_pts), 2)}
+    res["radial_sample_smooth_point_truth"] = {
+        "ours_f32": round(psnr(ours, t_pts), 2),
+        "f64_reference_impl": round(psnr(refd, t_pts), 2),
+    }
 
     # area versus area truth on sharp content (area-sampled sources: a texel is the mean radiance over it)
     s_in, h_out = (512, 128) if not args.quick else (128, 32)
     src = cube_area_truth(caps_env, s_in, 2)
     truth = equirect_area_truth(caps_env, h_out, 16)
     res["c2e_sharp_area_truth"] = {
-        f"{m}": bands_psnr(CubeToEquirect(h_out, m)(src.float()).double(), truth, h_out) for m in ("bilinear", "area")
+        f"{m}": bands_psnr(CubeToEquirect(h_out, m)(src.float()).double(), truth, h_out)
+        for m in ("bilinear", "area")
     }
     h_in, s_out = (1024, 64) if not args.quick else (256, 16)
     src = equirect_area_truth(caps_env, h_in, 2)
     truth = cube_area_truth(caps_env, s_out, 16)
-    res["e2c_sharp_area_truth"] = {m: round(psnr(EquirectToCube(s_out, m)(src.float()).double(), truth), 2)
-                                   for m in ("bilinear", "area")}
+    res["e2c_sharp_area_truth"] = {
+        m: round(psnr(EquirectToCube(s_out, m)(src.float()).double(), truth), 2) for m in ("bilinear", "area")
+    }
 
     # a one-texel feature on a cube face: centroid of its image in a fine equirect, back on the face, in texels
     n = 32
@@ -248,11 +268,21 @@ print(base, peak, cube.numel() * 4, out.numel() * 4)
 def memory(args) -> dict:
     s, h = (4096, 8192) if not args.quick else (1024, 2048)
     t0 = time.perf_counter()
-    r = subprocess.run([sys.executable, "-c", _MEM_CHILD, str(ROOT), str(s), str(h)], capture_output=True, text=True,
-                       check=True)
+    r = subprocess.run(
+        [sys.executable, "-c", _MEM_CHILD, str(ROOT), str(s), str(h)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     base, peak, nin, nout = map(int, r.stdout.split())
-    return {"size": f"6x{s}^2 -> {h}x{2 * h} RGB f32", "peak_rss_gib": peak / 2**30, "input_gib": nin / 2**30,
-            "output_gib": nout / 2**30, "overhead_gib": (peak - nin - nout) / 2**30, "seconds": time.perf_counter() - t0}
+    return {
+        "size": f"6x{s}^2 -> {h}x{2 * h} RGB f32",
+        "peak_rss_gib": peak / 2**30,
+        "input_gib": nin / 2**30,
+        "output_gib": nout / 2**30,
+        "overhead_gib": (peak - nin - nout) / 2**30,
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 # ------------------------------------------------------------------------------------------ chart
@@ -269,26 +299,42 @@ def chart(result: dict, path: Path) -> None:
     c2e = sp["cube_to_equirect_bilinear"]
     pts = [("ours bilinear", c2e["ours_s"], acc["c2e_smooth_point_truth"]["cube->equirect bilinear"]["all"])]
     if c2e.get("py360convert_s") and "cube->equirect py360convert" in acc["c2e_smooth_point_truth"]:
-        pts.append(("py360convert", c2e["py360convert_s"],
-                    acc["c2e_smooth_point_truth"]["cube->equirect py360convert"]["all"]))
+        pts.append(
+            (
+                "py360convert",
+                c2e["py360convert_s"],
+                acc["c2e_smooth_point_truth"]["cube->equirect py360convert"]["all"],
+            )
+        )
     pts.append(("bare grid_sample", c2e["bare_grid_sample_s"], None))
     for name, t, p in pts:
         if p is None:
             ax[0].axvline(t * 1e3, ls="--", c="grey")
-            ax[0].text(t * 1e3, ax[0].get_ylim()[0], " bare grid_sample", rotation=90, va="bottom", color="grey")
+            ax[0].text(
+                t * 1e3, ax[0].get_ylim()[0], " bare grid_sample", rotation=90, va="bottom", color="grey"
+            )
         else:
             ax[0].scatter(t * 1e3, p, s=50)
             ax[0].annotate(name, (t * 1e3, p), textcoords="offset points", xytext=(5, 5))
-    ax[0].set(xlabel="time (ms), 6x512^2 -> 1024x2048 RGB", ylabel="PSNR vs point truth (dB), smooth content",
-              title="cube -> equirect, point sampling", xscale="log")
+    ax[0].set(
+        xlabel="time (ms), 6x512^2 -> 1024x2048 RGB",
+        ylabel="PSNR vs point truth (dB), smooth content",
+        title="cube -> equirect, point sampling",
+        xscale="log",
+    )
     a = sp["cube_to_equirect_area"]
     for m, t in (("bilinear", a["bilinear_s"]), ("area", a["area_s"])):
         p = acc["c2e_sharp_area_truth"][m]
         ax[1].scatter(t * 1e3, p["all"], s=50)
-        ax[1].annotate(f"{m} (pole band {p['pole']} dB)", (t * 1e3, p["all"]), textcoords="offset points",
-                       xytext=(5, 5))
-    ax[1].set(xlabel=f"time (ms), {a['size']}", ylabel="PSNR vs area truth (dB), sharp content",
-              title="shrinking: area vs bilinear", xscale="log")
+        ax[1].annotate(
+            f"{m} (pole band {p['pole']} dB)", (t * 1e3, p["all"]), textcoords="offset points", xytext=(5, 5)
+        )
+    ax[1].set(
+        xlabel=f"time (ms), {a['size']}",
+        ylabel="PSNR vs area truth (dB), sharp content",
+        title="shrinking: area vs bilinear",
+        xscale="log",
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 
@@ -299,8 +345,13 @@ def main() -> None:
     p.add_argument("--no-memory", action="store_true")
     p.add_argument("--out", default=str(ROOT / "docs"))
     args = p.parse_args()
-    result = {"machine": {"cpu_threads": torch.get_num_threads(), "torch": torch.__version__,
-                          "python": platform.python_version()}}
+    result = {
+        "machine": {
+            "cpu_threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        }
+    }
     result["speed"] = speed(args)
     print(json.dumps(result["speed"], indent=1))
     result["accuracy"] = accuracy(args)
@@ -313,8 +364,10 @@ def main() -> None:
     name = "bench_core" + ("_quick" if args.quick else "")
     (out / f"{name}.json").write_text(json.dumps(result, indent=1))
     chart(result, out / f"{name}.png")
-    print(f"wrote {out / name}.json and .png; peak RSS of this process "
-          f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB")
+    print(
+        f"wrote {out / name}.json and .png; peak RSS of this process "
+        f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GiB"
+    )
 
 
 if __name__ == "__main__":

@@ -13,7 +13,9 @@ SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 def smooth_env(d: torch.Tensor) -> torch.Tensor:
     """A smooth closed-form environment ``(..., 2)`` of unit directions (two channels)."""
     x, y, z = d.unbind(-1)
-    return torch.stack([1 + 0.5 * x + 0.3 * y * y - 0.2 * z * x, 0.5 + 0.4 * torch.sin(3 * x + 2 * z) * y], -1)
+    return torch.stack(
+        [1 + 0.5 * x + 0.3 * y * y - 0.2 * z * x, 0.5 + 0.4 * torch.sin(3 * x + 2 * z) * y], -1
+    )
 
 
 @pytest.fixture

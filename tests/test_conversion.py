@@ -4,7 +4,14 @@ import torch
 import torchenv.conversion as conv
 from torchenv.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
 from torchenv.geometry import cube_dirs, equirect_dirs
-from torchenv.reference import caps_env, cube_area_truth, equirect_area_truth, equirect_bands, psnr, smooth_env
+from torchenv.reference import (
+    caps_env,
+    cube_area_truth,
+    equirect_area_truth,
+    equirect_bands,
+    psnr,
+    smooth_env,
+)
 
 
 def _cube(env, s):
@@ -91,8 +98,8 @@ def test_gradcheck_both_modes():
     cube = torch.rand(1, 6, 1, 3, 3, dtype=torch.float64, requires_grad=True)
     e = torch.rand(1, 1, 4, 8, dtype=torch.float64, requires_grad=True)
     for mode in ("bilinear", "area"):
-        assert torch.autograd.gradcheck(lambda x: cube_to_equirect(x, 3, mode), (cube,))
-        assert torch.autograd.gradcheck(lambda x: equirect_to_cube(x, 2, mode), (e,))
+        assert torch.autograd.gradcheck(lambda x, m=mode: cube_to_equirect(x, 3, m), (cube,))
+        assert torch.autograd.gradcheck(lambda x, m=mode: equirect_to_cube(x, 2, m), (e,))
 
 
 def test_sampling_state_is_cached_and_reused():

@@ -52,15 +52,20 @@ def test_zero_and_nan_directions_are_sanitised():
 
 
 def test_lonlat_gradients_finite_at_poles_seam_and_zero():
-    d = torch.tensor([[0.0, 1, 0], [0, -1, 0], [-1, 0, 0.0], [-1, 0, -0.0], [0, 0, 0]], dtype=torch.float64,
-                     requires_grad=True)
+    d = torch.tensor(
+        [[0.0, 1, 0], [0, -1, 0], [-1, 0, 0.0], [-1, 0, -0.0], [0, 0, 0]],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
     lon, colat = dir_to_lonlat(sanitize_dirs(d)[0])
     (lon.sum() + colat.sum()).backward()
     assert torch.isfinite(d.grad).all()
 
 
 def test_lonlat_gradcheck_away_from_singularities():
-    d = torch.tensor([[0.3, 0.5, 0.7], [-0.6, -0.2, 0.1], [0.1, 0.9, -0.3]], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor(
+        [[0.3, 0.5, 0.7], [-0.6, -0.2, 0.1], [0.1, 0.9, -0.3]], dtype=torch.float64, requires_grad=True
+    )
     assert torch.autograd.gradcheck(lambda v: torch.stack(dir_to_lonlat(v), -1), (d,))
 
 
@@ -86,7 +91,9 @@ def test_cube_round_trip():
     f, s, t = cube_coords(d)
     assert torch.equal(f, torch.arange(6).view(6, 1, 1).expand(6, 8, 8))
     c = (torch.arange(8, dtype=torch.float64) + 0.5) / 8
-    assert torch.allclose(s, c.view(1, 1, 8).expand(6, 8, 8)) and torch.allclose(t, c.view(1, 8, 1).expand(6, 8, 8))
+    assert torch.allclose(s, c.view(1, 1, 8).expand(6, 8, 8)) and torch.allclose(
+        t, c.view(1, 8, 1).expand(6, 8, 8)
+    )
     back = cube_to_dir(f, torch.stack([s, t], -1))
     assert torch.allclose(back / back.norm(dim=-1, keepdim=True), d)
 
@@ -98,20 +105,40 @@ def test_solid_angles_sum_to_sphere():
     assert w[32, 32] > 4 * w[0, 0]  # a corner texel covers much less than a centre one
     h = 64
     rows = equirect_texel_solid_angle(h)
-    assert torch.allclose(rows, torch.sin((torch.arange(h, dtype=torch.float64) + 0.5) * math.pi / h)
-                          * (math.pi / h) * (2 * math.pi / (2 * h)), rtol=1e-3)
+    assert torch.allclose(
+        rows,
+        torch.sin((torch.arange(h, dtype=torch.float64) + 0.5) * math.pi / h)
+        * (math.pi / h)
+        * (2 * math.pi / (2 * h)),
+        rtol=1e-3,
+    )
 
 
 def test_inference_and_autograd_paths_agree_on_edge_cases():
     # dir_to_lonlat skips its gradient guards when no gradient is wanted; both branches must give one answer.
     nan, inf = float("nan"), float("inf")
-    d = torch.tensor([[0.0, 1, 0], [-0.0, -2, -0.0], [0.0, 0, 0], [-0.0, -0.0, -0.0], [-1, 0, 0.0], [-1, 0, -0.0],
-                      [1, 0, -0.0], [-0.0, 0.5, 1], [nan, 0, 1], [inf, 0, 0], [1, -inf, 0], [0.3, -0.4, 0.5]])
+    d = torch.tensor(
+        [
+            [0.0, 1, 0],
+            [-0.0, -2, -0.0],
+            [0.0, 0, 0],
+            [-0.0, -0.0, -0.0],
+            [-1, 0, 0.0],
+            [-1, 0, -0.0],
+            [1, 0, -0.0],
+            [-0.0, 0.5, 1],
+            [nan, 0, 1],
+            [inf, 0, 0],
+            [1, -inf, 0],
+            [0.3, -0.4, 0.5],
+        ]
+    )
     lon_fast, colat_fast = dir_to_lonlat(d)
     lon_safe, colat_safe = dir_to_lonlat(d.clone().requires_grad_(True))
     assert torch.equal(colat_fast, colat_safe.detach())
-    same_lon = torch.isclose(lon_fast, lon_safe.detach()) | torch.isclose((lon_fast - lon_safe.detach()).abs(),
-                                                                           torch.tensor(2 * math.pi))
+    same_lon = torch.isclose(lon_fast, lon_safe.detach()) | torch.isclose(
+        (lon_fast - lon_safe.detach()).abs(), torch.tensor(2 * math.pi)
+    )
     assert same_lon.all()
     assert colat_fast[[2, 3, 8, 9, 10]].eq(0).all()  # bad input looks up +Y
     assert colat_fast[1] == math.pi and lon_fast[4] == lon_fast[5] == math.pi

@@ -2,8 +2,8 @@ import math
 
 import pytest
 import torch
-
 from conftest import smooth_env
+
 from torchenv.geometry import cube_coords, cube_dirs, equirect_dirs
 from torchenv.sampling import CubeSample, RadialSample, cube_atlas, cube_sample, radial_sample
 
@@ -64,7 +64,9 @@ def test_continuous_across_seam_and_pole():
     v = radial_sample(tex, d)[0, 0, 0]
     assert abs(v[0] - v[1]) < 1e-6
     # across the pole along the great circle x = 0
-    d = torch.tensor([[[[0.0, 1.0, -eps], [0.0, 1.0, eps]], [[eps, 1.0, 0], [-eps, 1.0, 0]]]], dtype=torch.float64)
+    d = torch.tensor(
+        [[[[0.0, 1.0, -eps], [0.0, 1.0, eps]], [[eps, 1.0, 0], [-eps, 1.0, 0]]]], dtype=torch.float64
+    )
     v = radial_sample(tex, d)[0, 0]
     assert abs(v[0, 0] - v[0, 1]) < 1e-6 and abs(v[1, 0] - v[1, 1]) < 1e-6
 
@@ -79,7 +81,9 @@ def test_path_over_the_pole_is_continuous():
 
 def test_zero_and_nan_directions_give_pole_value_and_finite_grad():
     tex = torch.rand(1, 3, 8, 16, dtype=torch.float64, requires_grad=True)
-    d = torch.tensor([[[[0.0, 0, 0], [float("nan"), 0, 1], [0, 5, 0]]]], dtype=torch.float64, requires_grad=True)
+    d = torch.tensor(
+        [[[[0.0, 0, 0], [float("nan"), 0, 1], [0, 5, 0]]]], dtype=torch.float64, requires_grad=True
+    )
     out = radial_sample(tex, d)
     assert torch.isfinite(out).all()
     assert torch.allclose(out[..., 0], out[..., 2]) and torch.allclose(out[..., 1], out[..., 2])
@@ -90,8 +94,11 @@ def test_zero_and_nan_directions_give_pole_value_and_finite_grad():
 
 @pytest.mark.parametrize("sampler", ["radial", "cube"])
 def test_gradients_finite_at_poles_seam_and_edges(sampler):
-    d = torch.tensor([[[[0.0, 1, 0], [0, -1, 0], [-1, 0.1, 0.0], [-1, 0.1, -0.0], [1, 1, 0], [1, 1, 1], [0, 0, 0]]]],
-                     dtype=torch.float64, requires_grad=True)
+    d = torch.tensor(
+        [[[[0.0, 1, 0], [0, -1, 0], [-1, 0.1, 0.0], [-1, 0.1, -0.0], [1, 1, 0], [1, 1, 1], [0, 0, 0]]]],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
     if sampler == "radial":
         tex = torch.rand(1, 2, 8, 16, dtype=torch.float64, requires_grad=True)
         out = radial_sample(tex, d)
@@ -104,8 +111,11 @@ def test_gradients_finite_at_poles_seam_and_edges(sampler):
 
 def test_gradcheck_radial_and_cube():
     tex = torch.rand(1, 2, 4, 8, dtype=torch.float64, requires_grad=True)
-    d = torch.tensor([[[[0.3, 0.5, 0.7], [-0.6, -0.2, 0.15]], [[0.2, -0.9, -0.3], [0.7, 0.1, -0.4]]]],
-                     dtype=torch.float64, requires_grad=True)
+    d = torch.tensor(
+        [[[[0.3, 0.5, 0.7], [-0.6, -0.2, 0.15]], [[0.2, -0.9, -0.3], [0.7, 0.1, -0.4]]]],
+        dtype=torch.float64,
+        requires_grad=True,
+    )
     assert torch.autograd.gradcheck(lambda t, v: radial_sample(t, v), (tex, d))
     cube = torch.rand(1, 6, 2, 3, 3, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda t, v: cube_sample(t, v), (cube, d))
@@ -200,11 +210,18 @@ def test_mipmap_modes_reduce_to_levels():
         assert torch.allclose(radial_sample(levels, d, "linear-mipmap-linear", lod=lod), ref)
     mid = radial_sample(levels, d, "linear-mipmap-linear", lod=1.25)
     assert torch.allclose(mid, 0.75 * radial_sample(levels[1], d) + 0.25 * radial_sample(levels[2], d))
-    assert torch.allclose(radial_sample(levels, d, "linear-mipmap-linear", lod=-3.0), radial_sample(levels[0], d))
-    assert torch.allclose(radial_sample(levels, d, "linear-mipmap-linear", lod=99.0), radial_sample(levels[-1], d))
-    assert torch.allclose(radial_sample(levels, d, "linear-mipmap-nearest", lod=1.6), radial_sample(levels[2], d))
-    assert torch.allclose(radial_sample(levels, d, "linear-mipmap-linear", lod=1.0, bias=1.0),
-                          radial_sample(levels[2], d))
+    assert torch.allclose(
+        radial_sample(levels, d, "linear-mipmap-linear", lod=-3.0), radial_sample(levels[0], d)
+    )
+    assert torch.allclose(
+        radial_sample(levels, d, "linear-mipmap-linear", lod=99.0), radial_sample(levels[-1], d)
+    )
+    assert torch.allclose(
+        radial_sample(levels, d, "linear-mipmap-nearest", lod=1.6), radial_sample(levels[2], d)
+    )
+    assert torch.allclose(
+        radial_sample(levels, d, "linear-mipmap-linear", lod=1.0, bias=1.0), radial_sample(levels[2], d)
+    )
 
 
 @pytest.mark.parametrize(
@@ -219,8 +236,15 @@ def test_mipmap_modes_reduce_to_levels():
         (lambda: radial_sample([], torch.randn(1, 2, 2, 3)), "empty"),
         (lambda: cube_sample(torch.rand(1, 5, 3, 4, 4), torch.randn(1, 2, 2, 3)), r"\(B, 6, C, S, S\)"),
         (lambda: cube_sample(torch.rand(1, 6, 3, 4, 5), torch.randn(1, 2, 2, 3)), "square"),
-        (lambda: radial_sample(torch.rand(1, 3, 8, 16), torch.randn(1, 2, 2, 3), "linear-mipmap-linear",
-                               lod=torch.zeros(1, 3, 3)), "lod"),
+        (
+            lambda: radial_sample(
+                torch.rand(1, 3, 8, 16),
+                torch.randn(1, 2, 2, 3),
+                "linear-mipmap-linear",
+                lod=torch.zeros(1, 3, 3),
+            ),
+            "lod",
+        ),
     ],
 )
 def test_value_errors(call, match):
@@ -264,12 +288,23 @@ def test_matches_independent_reference_implementations():
 
     g = torch.Generator().manual_seed(3)
     d = torch.randn(600, 3, generator=g, dtype=torch.float64)
-    special = [[0, 1, 0], [0, -1, 0], [-1, 0, 0.0], [-1, 0, -0.0], [1, 1, 1], [-1, 1, -1], [1, 1, 0], [0, 1, -1]]
+    special = [
+        [0, 1, 0],
+        [0, -1, 0],
+        [-1, 0, 0.0],
+        [-1, 0, -0.0],
+        [1, 1, 1],
+        [-1, 1, -1],
+        [1, 1, 0],
+        [0, 1, -1],
+    ]
     d[: len(special)] = torch.tensor(special, dtype=torch.float64)
     d[len(special) : 200] /= d[len(special) : 200].abs().amax(-1, keepdim=True)  # on the cube: many edge taps
     tex = torch.rand(3, 8, 16, generator=g, dtype=torch.float64)
-    assert torch.allclose(radial_sample(tex[None], d.view(1, 1, -1, 3))[0, :, 0], radial_bilinear_reference(tex, d),
-                          atol=1e-12)
+    assert torch.allclose(
+        radial_sample(tex[None], d.view(1, 1, -1, 3))[0, :, 0], radial_bilinear_reference(tex, d), atol=1e-12
+    )
     cube = torch.rand(6, 3, 4, 4, generator=g, dtype=torch.float64)
-    assert torch.allclose(cube_sample(cube[None], d.view(1, 1, -1, 3))[0, :, 0], cube_bilinear_reference(cube, d),
-                          atol=1e-12)
+    assert torch.allclose(
+        cube_sample(cube[None], d.view(1, 1, -1, 3))[0, :, 0], cube_bilinear_reference(cube, d), atol=1e-12
+    )

@@ -41,7 +41,9 @@ def _convert_one(src: str, dst: Path, args: argparse.Namespace) -> str:
         if kind == "cube":
             env = cube_to_equirect(env, args.height or env.shape[-1], args.mode)
         elif args.height and args.height != env.shape[-2]:
-            raise ValueError("the input is already an equirect map (resizing is not a conversion): use --to cube")
+            raise ValueError(
+                "the input is already an equirect map (resizing is not a conversion): use --to cube"
+            )
         io.write_equirect(dst, env, overwrite=args.overwrite)
         return f"{kind} -> equirect {tuple(env.shape[-2:])}"
     if kind == "equirect":
@@ -55,7 +57,9 @@ def _inputs(src: str) -> list[str]:
     p = Path(src)
     if src == DEFAULT_ENV or not p.is_dir():
         return [src]
-    files = sorted(str(f) for f in p.iterdir() if f.suffix.lower() in _IMAGE_EXTS and not f.name.startswith("."))
+    files = sorted(
+        str(f) for f in p.iterdir() if f.suffix.lower() in _IMAGE_EXTS and not f.name.startswith(".")
+    )
     if not files:
         raise UsageError(f"no images ({', '.join(sorted(_IMAGE_EXTS))}) in directory {src}")
     return files
@@ -85,8 +89,11 @@ def cmd_convert(args: argparse.Namespace) -> int:
             failed.append((src, str(e)))
             tqdm.write(f"error: {src}: {e}", file=sys.stderr)
     if many or failed:
-        print(f"converted {len(inputs) - len(failed)} of {len(inputs)}" + (
-            "; failed: " + ", ".join(s for s, _ in failed) if failed else ""), file=sys.stderr if failed else sys.stdout)
+        print(
+            f"converted {len(inputs) - len(failed)} of {len(inputs)}"
+            + ("; failed: " + ", ".join(s for s, _ in failed) if failed else ""),
+            file=sys.stderr if failed else sys.stdout,
+        )
     return 1 if failed else 0
 
 
@@ -95,17 +102,26 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     c = sub.add_parser("convert", help="convert environment maps between cube maps and equirect maps")
-    c.add_argument("input", help=f"an image, a cube-face pattern with {{face}}, a directory, or {DEFAULT_ENV}")
+    c.add_argument(
+        "input", help=f"an image, a cube-face pattern with {{face}}, a directory, or {DEFAULT_ENV}"
+    )
     c.add_argument("output", help="output file (a directory when the input is one)")
     c.add_argument("--to", choices=("equirect", "cube"), help="output kind (default: the other kind)")
     size = c.add_mutually_exclusive_group()
     size.add_argument("--height", type=int, help="equirect output height H (width 2H); default: face size")
     size.add_argument("--face-size", type=int, help="cube output face size; default: equirect height")
-    c.add_argument("--mode", choices=("bilinear", "area"), default="bilinear",
-                   help="bilinear (default: fast point sampling) or area (solid-angle box filter: right wherever "
-                   "the output is coarser than the input; its weights take seconds to build for large maps)")
-    c.add_argument("--layout", help="input cube layout when the aspect ratio cannot tell "
-                   "(hcross, vcross, strip-h, strip-v, 3x2, faces)")
+    c.add_argument(
+        "--mode",
+        choices=("bilinear", "area"),
+        default="bilinear",
+        help="bilinear (default: fast point sampling) or area (solid-angle box filter: right wherever "
+        "the output is coarser than the input; its weights take seconds to build for large maps)",
+    )
+    c.add_argument(
+        "--layout",
+        help="input cube layout when the aspect ratio cannot tell "
+        "(hcross, vcross, strip-h, strip-v, 3x2, faces)",
+    )
     c.add_argument("--out-layout", help="output cube layout (default hcross, or faces for a {face} pattern)")
     c.add_argument("--ext", help="output extension for directory inputs (default .exr)")
     c.add_argument("--overwrite", action="store_true", help="replace existing outputs (never an input)")

@@ -10,8 +10,10 @@ Two modes:
   footprint is cut into equal-solid-angle strata finer than half a source texel, each stratum credited to the
   source texel it falls in; the weights form one sparse matrix per size pair (cached), so a conversion is one
   sparse-dense product. Where an output texel is smaller than a source texel in both directions (the output is
-  finer there) the strata take bilinear taps instead, so magnified regions are not blocky. Use it wherever the output is coarser than the source anywhere: equirect rows near
-  the poles are heavily oversampled, and a cube-face corner texel covers less solid angle than a centre one.
+  finer there) the strata take bilinear taps instead, so magnified regions are not blocky. Use it wherever the
+  output is coarser than the source anywhere: equirect rows near the poles are heavily oversampled, and a
+  cube-face corner texel covers less solid angle than a centre one. Building the weights costs seconds for
+  megapixel maps (once per size pair and device); the product itself is about as fast as bilinear sampling.
 """
 
 from __future__ import annotations
@@ -125,8 +127,12 @@ def _bilinear_taps(px: Tensor, py: Tensor, id_map: Tensor) -> tuple[Tensor, Tens
 
 
 def _coo_block(rows: Tensor, ids: Tensor, w: Tensor, n_out: int, n_in: int) -> Tensor:
-    m = torch.sparse_coo_tensor(torch.stack([rows.expand_as(ids).reshape(-1), ids.reshape(-1)]), w.reshape(-1),
-                                (n_out, n_in), check_invariants=False)
+    m = torch.sparse_coo_tensor(
+        torch.stack([rows.expand_as(ids).reshape(-1), ids.reshape(-1)]),
+        w.reshape(-1),
+        (n_out, n_in),
+        check_invariants=False,
+    )
     return m.coalesce()
 
 
@@ -152,7 +158,11 @@ def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor, box: bool) ->
     Bilinear corner borders are expanded to the three texels they average.
     """
     if box:
-        ids = face * s * s + (ft * s).floor().long().clamp(0, s - 1) * s + (fs * s).floor().long().clamp(0, s - 1)
+        ids = (
+            face * s * s
+            + (ft * s).floor().long().clamp(0, s - 1) * s
+            + (fs * s).floor().long().clamp(0, s - 1)
+        )
         return ids.unsqueeze(-1), torch.ones(ids.shape[0], 1, dtype=fs.dtype)
     ids_map, members = _cube_border_ids(s, torch.device("cpu"))
     flat_map = ids_map.reshape(6 * (s + 2), s + 2)
@@ -163,8 +173,11 @@ def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor, box: bool) ->
         cid = torch.where(corner, ids - 6 * s * s, torch.zeros_like(ids))
         tri = members[cid]  # (N, 4, 3)
         tri = torch.where(corner.unsqueeze(-1), tri, ids.unsqueeze(-1).expand_as(tri))
-        w3 = torch.where(corner.unsqueeze(-1), w.unsqueeze(-1) / 3, (w.unsqueeze(-1) * torch.tensor([1.0, 0, 0],
-                         dtype=w.dtype)))
+        w3 = torch.where(
+            corner.unsqueeze(-1),
+            w.unsqueeze(-1) / 3,
+            (w.unsqueeze(-1) * torch.tensor([1.0, 0, 0], dtype=w.dtype)),
+        )
         return tri.reshape(tri.shape[0], -1), w3.reshape(w3.shape[0], -1)
     return ids, w
 
@@ -177,16 +190,29 @@ def _area_c2e(height: int, s: int, device: torch.device, dtype: torch.dtype) -> 
     m_v = int(_counts(math.pi / height, spacing))
     blocks = []
     for i in range(height):
-        sin_max = max(math.sin(edges[i]), math.sin(edges[i + 1])) if not (edges[i] < math.pi / 2 < edges[i + 1]) \
+        sin_max = (
+            max(math.sin(edges[i]), math.sin(edges[i + 1]))
+            if not (edges[i] < math.pi / 2 < edges[i + 1])
             else 1.0
+        )
         m_u = int(_counts(2 * math.pi / w_out * sin_max, spacing))
         # Equal-solid-angle strata: uniform in longitude and in cos(colatitude).
-        cz = torch.cos(edges[i]) + (torch.cos(edges[i + 1]) - torch.cos(edges[i])) * (
-            torch.arange(m_v, dtype=torch.float64) + 0.5) / m_v
+        cz = (
+            torch.cos(edges[i])
+            + (torch.cos(edges[i + 1]) - torch.cos(edges[i]))
+            * (torch.arange(m_v, dtype=torch.float64) + 0.5)
+            / m_v
+        )
         lon = (torch.arange(w_out * m_u, dtype=torch.float64) + 0.5) * (2 * math.pi / (w_out * m_u))
         sz = torch.sqrt((1 - cz * cz).clamp(min=0))
-        d = torch.stack([sz.view(-1, 1) * torch.cos(lon), cz.view(-1, 1).expand(-1, lon.numel()),
-                         sz.view(-1, 1) * torch.sin(lon)], -1).reshape(-1, 3)
+        d = torch.stack(
+            [
+                sz.view(-1, 1) * torch.cos(lon),
+                cz.view(-1, 1).expand(-1, lon.numel()),
+                sz.view(-1, 1) * torch.sin(lon),
+            ],
+            -1,
+        ).reshape(-1, 3)
         face, fs, ft = cube_coords(d)
         ids, w = _cube_source_ids(s, face, fs, ft, box=max(m_u, m_v) >= 2)
         col = (torch.arange(w_out * m_u) // m_u).repeat(m_v)

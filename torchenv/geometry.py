@@ -224,11 +224,12 @@ def cube_to_dir(face: Tensor, st: Tensor) -> Tensor:
 
     ``st`` may lie outside ``[0, 1]``: the face plane is extended, which is how border texels are found.
     """
+
     def table(rows):
         return torch.tensor(rows, dtype=st.dtype, device=st.device)[face]
 
-    sc = (st[..., 0:1] * 2 - 1)
-    tc = (st[..., 1:2] * 2 - 1)
+    sc = st[..., 0:1] * 2 - 1
+    tc = st[..., 1:2] * 2 - 1
     return table(_FACE_ORIGIN) + sc * table(_FACE_S_AXIS) + tc * table(_FACE_T_AXIS)
 
 

@@ -67,6 +67,8 @@ __all__ = [
 _TAIL = 4.5  # vertical taps reach 4.5 sigma: the dropped tail weighs < 1e-5
 _POLE_ROWS = 3  # rows per pole (at least) that get the exact per-pair weights
 _BLOCK = 32  # output rows per block of the banded vertical matmul
+_DENSE = 8  # levels of at most this many rows: one dense step from the last level of >= _DENSE_SRC rows
+_DENSE_SRC = 64
 _SMALL = 16  # levels of at most this many rows are computed exactly, row pair by row pair
 
 
@@ -105,13 +107,13 @@ def level_kappa(height: int, k: int, sigma: float = 0.5) -> float:
     return 1.0 / (sigma * (2**k) * math.pi / height) ** 2
 
 
-def _kappa_step(height: int, k: int, sigma: float) -> float:
-    """``kappa_inc`` that takes level ``k-1`` to level ``k`` (first-harmonic match of the composition)."""
+def _kappa_step(height: int, j: int, k: int, sigma: float) -> float:
+    """``kappa_inc`` that takes level ``j`` to level ``k > j`` (first-harmonic match of the composition)."""
     b_k = _one_minus_a(level_kappa(height, k, sigma))
-    if k == 1:
-        return level_kappa(height, 1, sigma)
-    b_prev = _one_minus_a(level_kappa(height, k - 1, sigma))
-    return _kappa_from_one_minus_a((b_k - b_prev) / (1.0 - b_prev))
+    if j == 0:
+        return level_kappa(height, k, sigma)
+    b_j = _one_minus_a(level_kappa(height, j, sigma))
+    return _kappa_from_one_minus_a((b_k - b_j) / (1.0 - b_j))
 
 
 # --------------------------------------------------------------------------------------------- one level
@@ -129,8 +131,8 @@ class _Plan:
     a_main: Tensor | None  # (nb, block, 2 block) vertical weights within a block
     a_up: Tensor | None  # (nb, q, taps - 1): the first q rows of a block read the previous block's last rows
     a_dn: Tensor | None  # (nb, q, taps - 1): the last q rows of a block read the next block's first rows
-    r_bulk: Tensor | None  # (h_out, nf) per-row transfer functions of the separable bulk
-    phase: Tensor  # (h_out + 1,) complex: 0.5 exp(i pi n / W_in), the half-texel shift of the fold
+    c1: Tensor  # (h_out, h_out + 1) complex fold coefficients (see _step)
+    c2: Tensor  # (h_out, h_out + 1)
 
 
 def _row_transfer(kappa_h: Tensor, w_in: int) -> tuple[Tensor, Tensor]:
@@ -158,6 +160,7 @@ def _plan_cpu(hp: int, kappa: float) -> _Plan:
     omega = equirect_texel_solid_angle(hp)
     taps = max(1, math.ceil(_TAIL / math.sqrt(kappa) / (math.pi / hp) + 0.5))
     phase = 0.5 * torch.exp(1j * math.pi * torch.arange(h + 1, dtype=torch.float64) / w_in)
+    c1, c2 = phase.expand(h, -1).clone(), (-1j * phase).expand(h, -1).clone()  # exact rows: R = 1
 
     def vertical(ti: Tensor, tr: Tensor) -> Tensor:
         s = torch.sin(0.5 * (tr - ti))
@@ -172,7 +175,7 @@ def _plan_cpu(hp: int, kappa: float) -> _Plan:
     real, qsum = _row_transfer(kappa * torch.sin(ti) * torch.sin(tr), w_in)  # (pole, src, nf), (pole, src)
     w_exact = a.unsqueeze(-1) * real / (a * qsum).sum(-1).view(-1, 1, 1)
     if pole == h:
-        return _Plan(pole, exact_src, w_exact, 0, taps, None, None, None, None, phase)
+        return _Plan(pole, exact_src, w_exact, 0, taps, None, None, None, c1, c2)
     # Separable bulk: output row i = b block + l reads block-local source rows 2l - taps + 1 ... 2l + taps.
     block = min(_BLOCK, h)
     nb = -(-h // block)
@@ -186,9 +189,12 @@ def _plan_cpu(hp: int, kappa: float) -> _Plan:
     a = torch.where(valid, wgt * omega[glob.clamp(0, hp - 1).long()], torch.zeros(()))
     a = a / a.sum(-1, keepdim=True).clamp_min(1e-300)
     q = math.ceil(p / 2)  # rows of a block that reach into a neighbouring block
-    real, qsum = _row_transfer(kappa * torch.sin(out_theta) ** 2, w_in)
+    real, qsum = _row_transfer(kappa * torch.sin(out_theta[pole : h - pole]) ** 2, w_in)
+    r = real / qsum.unsqueeze(-1)  # (bulk rows, W_out + 1), r[:, 0] = 1
+    c1[pole : h - pole] = phase * r[:, : h + 1]
+    c2[pole : h - pole] = -1j * phase * r[:, h:].flip(-1)
     return _Plan(pole, exact_src, w_exact, block, taps, a[..., p : p + 2 * block], a[:, :q, :p],
-                 a[:, block - q :, p + 2 * block :], real / qsum.unsqueeze(-1), phase)
+                 a[:, block - q :, p + 2 * block :], c1, c2)
 
 
 @lru_cache(maxsize=64)
@@ -200,7 +206,7 @@ def _plan(hp: int, kappa: float, device: torch.device, dtype: torch.dtype) -> _P
         return None if t is None else t.to(device=device, dtype=dtype)
 
     return _Plan(p.pole, p.exact_src, mv(p.w_exact), p.block, p.taps, mv(p.a_main), mv(p.a_up), mv(p.a_dn),
-                 mv(p.r_bulk), p.phase.to(device=device, dtype=cplx))
+                 p.c1.to(device=device, dtype=cplx), p.c2.to(device=device, dtype=cplx))
 
 
 def _vertical_bulk(x: Tensor, plan: _Plan, h: int) -> Tensor:
@@ -214,42 +220,50 @@ def _vertical_bulk(x: Tensor, plan: _Plan, h: int) -> Tensor:
     out = torch.matmul(plan.a_main, xv)  # (N, nb, block, W)
     p = plan.taps - 1
     if nb > 1 and p > 0:
-        # Taps that cross into the neighbouring blocks (the first and last q rows of each block).
+        # Taps that cross into the neighbouring blocks (the first and last q rows of each block); in place is
+        # fine for autograd: matmul's backward does not need its output.
         q = plan.a_up.shape[1]
-        up = torch.matmul(plan.a_up[1:], xv[:, :-1, 2 * block - p :])
-        dn = torch.matmul(plan.a_dn[:-1], xv[:, 1:, :p])
-        top = torch.cat([out[:, :1, :q], out[:, 1:, :q] + up], 1)
-        bottom = torch.cat([out[:, :-1, block - q :] + dn, out[:, -1:, block - q :]], 1)
-        out = torch.cat([top, out[:, :, q : block - q], bottom], 2)
-    return out.reshape(nbc, nb * block, w)[:, :h]
+        out[:, 1:, :q] += torch.matmul(plan.a_up[1:], xv[:, :-1, 2 * block - p :])
+        out[:, :-1, block - q :] += torch.matmul(plan.a_dn[:-1], xv[:, 1:, :p])
+    return out.view(nbc, nb * block, w)[:, :h]
+
+
+def _exact_rows(x: Tensor, w: Tensor) -> Tensor:
+    """Spectra ``(N, rows, nf)`` of exact rows: ``sum_r w[i, r, n] rfft(x[:, r])[n]``."""
+    spec = torch.view_as_real(torch.fft.rfft(x, dim=-1))  # (N, src, nf, 2)
+    return torch.view_as_complex((spec.unsqueeze(1) * w.unsqueeze(0).unsqueeze(-1)).sum(2).contiguous())
 
 
 def _step(x: Tensor, kappa: float) -> Tensor:
     """One level: ``(N, hp, 2 hp) -> (N, hp / 2, hp)`` filtered by the vMF of concentration ``kappa``."""
-    nbc, hp, w_in = x.shape
-    h, w_out = hp // 2, hp
+    nbc, hp, _ = x.shape
+    h = hp // 2
     plan = _plan(hp, kappa, x.device, x.dtype)
-    pole = plan.pole
-    # P[n] = transfer * spectrum, per output row, for n in [0, W_out].
-    if pole == h:
-        spec = torch.view_as_real(torch.fft.rfft(x, dim=-1))  # (N, hp, nf, 2)
-        prod = torch.einsum("brnc,irn->binc", spec, plan.w_exact)
+    if plan.pole == h:
+        spec = _exact_rows(x, plan.w_exact)
     else:
-        v = _vertical_bulk(x, plan, h)
-        spec = torch.view_as_real(torch.fft.rfft(v, dim=-1))
-        bulk = spec[:, pole : h - pole] * plan.r_bulk[pole : h - pole].unsqueeze(-1)
-        s = plan.exact_src
-        north = torch.view_as_real(torch.fft.rfft(x[:, :s], dim=-1))
-        south = torch.view_as_real(torch.fft.rfft(x[:, hp - s :].flip(1), dim=-1))
-        pn = torch.einsum("brnc,irn->binc", north, plan.w_exact)
-        ps = torch.einsum("brnc,irn->binc", south, plan.w_exact).flip(1)
-        prod = torch.cat([pn, bulk, ps], 1)
-    # Fold the spectrum for the stride-2 decimation (output centres sit half a source texel to the right):
-    # G[n] = 1/2 e^{i pi n / W_in} (P[n] - i conj(P[W_out - n])), n in [0, W_out / 2].
-    lo = prod[:, :, : h + 1]
-    hi = prod[:, :, h:].flip(2)
-    m = torch.complex(lo[..., 0] - hi[..., 1], lo[..., 1] - hi[..., 0])
-    return torch.fft.irfft(m * plan.phase, n=w_out, dim=-1)
+        spec = torch.fft.rfft(_vertical_bulk(x, plan, h), dim=-1)  # (N, h, nf); rows by the pole: replaced
+        s, pole = plan.exact_src, plan.pole
+        spec[:, :pole] = _exact_rows(x[:, :s], plan.w_exact)
+        spec[:, h - pole :] = _exact_rows(x[:, hp - s :].flip(1), plan.w_exact).flip(1)
+    # Stride-2 decimation as a spectrum fold, output centres half a source texel to the right, with the bulk's
+    # real transfer functions R (1 for the exact rows) folded in: G[n] = c1[n] S[n] + c2[n] conj(S[W_out - n]).
+    return torch.fft.irfft(spec[..., : h + 1] * plan.c1 + spec[..., h:].flip(-1).conj() * plan.c2, n=hp, dim=-1)
+
+
+@lru_cache(maxsize=32)
+def _dense_cpu(h_src: int, h_out: int, kappa: float) -> Tensor:
+    """``(N_out, N_src)`` float64 matrix of the discrete vMF from every source texel to every output centre."""
+    src = equirect_dirs(h_src, dtype=torch.float64).reshape(-1, 3)
+    omega = equirect_texel_solid_angle(h_src).view(-1, 1).expand(h_src, 2 * h_src).reshape(-1)
+    dst = equirect_dirs(h_out, dtype=torch.float64).reshape(-1, 3)
+    w = torch.exp(-0.5 * kappa * torch.cdist(dst, src).square()) * omega  # c . d - 1 = -|c - d|^2 / 2
+    return w / w.sum(-1, keepdim=True)
+
+
+@lru_cache(maxsize=32)
+def _dense(h_src: int, h_out: int, kappa: float, device: torch.device, dtype: torch.dtype) -> Tensor:
+    return _dense_cpu(h_src, h_out, kappa).T.to(device=device, dtype=dtype).contiguous()
 
 
 # --------------------------------------------------------------------------------------------- pyramids
@@ -299,10 +313,20 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
     n = _level_count(equi.shape[-2], levels)
     b, c, height, _ = equi.shape
     x = equi.to(compute_dtype(equi)).reshape(b * c, height, 2 * height)
-    out = [equi]
+    sigma = float(sigma)
+    out, base, j = [equi], x, 0
     for k in range(1, n):
-        x = _step(x, _kappa_step(height, k, float(sigma)))
-        out.append(x.view(b, c, *x.shape[-2:]).to(equi.dtype))
+        hk = height >> k
+        if hk <= _DENSE:
+            # Small levels in one dense step from a level of <= 64 rows: no recursion error where every texel
+            # is a large part of the sphere.
+            m = _dense(base.shape[-2], hk, _kappa_step(height, j, k, sigma), x.device, x.dtype)
+            x = (base.reshape(b * c, -1) @ m).view(b * c, hk, 2 * hk)
+        else:
+            x = _step(x, _kappa_step(height, k - 1, k, sigma))
+            if hk >= _DENSE_SRC:
+                base, j = x, k
+        out.append(x.view(b, c, hk, 2 * hk).to(equi.dtype))
     return out
 
 

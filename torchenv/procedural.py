@@ -51,7 +51,9 @@ def sky(dirs: Tensor) -> Tensor:
     ang = torch.acos(cos_sun.clamp(-1, 1))
     disc = 1 - _smoothstep(_SUN_RADIUS * 0.9, _SUN_RADIUS * 1.1, ang)
     glow = torch.exp(-ang / 0.08) * 4 + torch.exp(-ang / 0.5) * 0.6
-    sky_col = sky_col + (rgb(2000.0, 1800.0, 1500.0) * disc.unsqueeze(-1)) + rgb(1.0, 0.8, 0.5) * glow.unsqueeze(-1)
+    sky_col = (
+        sky_col + (rgb(2000.0, 1800.0, 1500.0) * disc.unsqueeze(-1)) + rgb(1.0, 0.8, 0.5) * glow.unsqueeze(-1)
+    )
     # Towers above the horizon: dark with a grid of lit windows.
     az = torch.remainder(torch.rad2deg(torch.atan2(z, x)), 360.0)
     el = torch.rad2deg(torch.asin(y.clamp(-1, 1)))
@@ -76,7 +78,9 @@ def sky(dirs: Tensor) -> Tensor:
 
 
 def default_cube_map(
-    face_size: int = 256, supersample: int = 2, device: torch.device | str | None = None,
+    face_size: int = 256,
+    supersample: int = 2,
+    device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
     """Bake :func:`sky` into a cube map ``(1, 6, 3, S, S)`` (GL face order).

@@ -18,8 +18,14 @@ from torch import Tensor
 from .geometry import cube_to_dir, uv_to_dir
 
 __all__ = [
-    "smooth_env", "caps_env", "equirect_area_truth", "cube_area_truth", "psnr", "equirect_bands",
-    "radial_bilinear_reference", "cube_bilinear_reference",
+    "smooth_env",
+    "caps_env",
+    "equirect_area_truth",
+    "cube_area_truth",
+    "psnr",
+    "equirect_bands",
+    "radial_bilinear_reference",
+    "cube_bilinear_reference",
 ]
 
 Env = Callable[[Tensor], Tensor]
@@ -41,11 +47,14 @@ _CAPS = (
 def smooth_env(d: Tensor) -> Tensor:
     """A smooth environment ``(..., 3)`` of unit directions ``(..., 3)``."""
     x, y, z = d.unbind(-1)
-    return torch.stack([
-        1 + 0.5 * x + 0.3 * y * y - 0.2 * z * x,
-        0.5 + 0.4 * torch.sin(3 * x + 2 * z) * y,
-        0.6 + 0.3 * torch.cos(2 * y + x) * z,
-    ], -1)
+    return torch.stack(
+        [
+            1 + 0.5 * x + 0.3 * y * y - 0.2 * z * x,
+            0.5 + 0.4 * torch.sin(3 * x + 2 * z) * y,
+            0.6 + 0.3 * torch.cos(2 * y + x) * z,
+        ],
+        -1,
+    )
 
 
 def caps_env(d: Tensor) -> Tensor:
@@ -93,10 +102,16 @@ def equirect_bands(height: int, band_deg: float = 30.0) -> dict[str, Tensor]:
     lat = 90 - (torch.arange(height, dtype=torch.float64) + 0.5) * 180 / height
     lon = (torch.arange(2 * height, dtype=torch.float64) + 0.5) * 360 / (2 * height)
     pole = (lat.abs() > 90 - band_deg).view(-1, 1).expand(height, 2 * height)
-    seam = ((lon - 180).abs() < band_deg / 3).view(1, -1) | (lon < band_deg / 3).view(1, -1) | (
-        lon > 360 - band_deg / 3).view(1, -1)
-    return {"all": torch.ones(height, 2 * height, dtype=torch.bool), "pole": pole,
-            "seam": seam.expand(height, 2 * height)}
+    seam = (
+        ((lon - 180).abs() < band_deg / 3).view(1, -1)
+        | (lon < band_deg / 3).view(1, -1)
+        | (lon > 360 - band_deg / 3).view(1, -1)
+    )
+    return {
+        "all": torch.ones(height, 2 * height, dtype=torch.bool),
+        "pole": pole,
+        "seam": seam.expand(height, 2 * height),
+    }
 
 
 def psnr(a: Tensor, b: Tensor, mask: Tensor | None = None, peak: float = 1.0) -> float:
@@ -133,8 +148,12 @@ def radial_bilinear_reference(tex: Tensor, dirs: Tensor) -> Tensor:
 
 
 _GL = {  # face: (ma axis, ma sign, sc = (axis, sign), tc = (axis, sign))
-    0: (0, 1, (2, -1), (1, -1)), 1: (0, -1, (2, 1), (1, -1)), 2: (1, 1, (0, 1), (2, 1)),
-    3: (1, -1, (0, 1), (2, -1)), 4: (2, 1, (0, 1), (1, -1)), 5: (2, -1, (0, -1), (1, -1)),
+    0: (0, 1, (2, -1), (1, -1)),
+    1: (0, -1, (2, 1), (1, -1)),
+    2: (1, 1, (0, 1), (2, 1)),
+    3: (1, -1, (0, 1), (2, -1)),
+    4: (2, 1, (0, 1), (1, -1)),
+    5: (2, -1, (0, -1), (1, -1)),
 }
 
 
@@ -188,8 +207,11 @@ def cube_bilinear_reference(cube: Tensor, dirs: Tensor) -> Tensor:
                 f = int(face[k])
                 if out_i[k] and out_j[k]:  # corner: the three texels at the cube corner
                     ci, cj = int(i[k].clamp(0, n - 1)), int(j[k].clamp(0, n - 1))
-                    corner = _gl_dir(f, torch.tensor([float(cj > 0)], dtype=torch.float64),
-                                     torch.tensor([float(ci > 0)], dtype=torch.float64))[0]
+                    corner = _gl_dir(
+                        f,
+                        torch.tensor([float(cj > 0)], dtype=torch.float64),
+                        torch.tensor([float(ci > 0)], dtype=torch.float64),
+                    )[0]
                     texels = [cube[f, :, ci, cj]]
                     for ax in range(3):
                         if ax == _GL[f][0]:
@@ -199,13 +221,23 @@ def cube_bilinear_reference(cube: Tensor, dirs: Tensor) -> Tensor:
                         p[ax] *= 1 + 1e-9
                         p[_GL[f][0]] *= 1 - 1e-6
                         g, gs, gt = _gl_face_st(p.view(1, 3))
-                        texels.append(cube[int(g), :, int((gt * n).floor().clamp(0, n - 1)),
-                                           int((gs * n).floor().clamp(0, n - 1))])
+                        texels.append(
+                            cube[
+                                int(g),
+                                :,
+                                int((gt * n).floor().clamp(0, n - 1)),
+                                int((gs * n).floor().clamp(0, n - 1)),
+                            ]
+                        )
                     val[:, k] = torch.stack(texels).mean(0)
                 else:
-                    p = _gl_dir(f, (j[k:k + 1] + 0.5) / n, (i[k:k + 1] + 0.5) / n)
+                    p = _gl_dir(f, (j[k : k + 1] + 0.5) / n, (i[k : k + 1] + 0.5) / n)
                     g, gs, gt = _gl_face_st(p)
-                    val[:, k] = cube[int(g), :, int((gt * n).floor().clamp(0, n - 1)),
-                                     int((gs * n).floor().clamp(0, n - 1))]
+                    val[:, k] = cube[
+                        int(g),
+                        :,
+                        int((gt * n).floor().clamp(0, n - 1)),
+                        int((gs * n).floor().clamp(0, n - 1)),
+                    ]
             out += val * (wx * wy)
     return out

@@ -154,7 +154,9 @@ def _cube_atlas_border(size: int, channels: int, device: torch.device) -> tuple[
     flat_border = torch.nonzero(border.reshape(-1)).reshape(1, 1, -1)
     pos = (c_idx * 6 + torch.arange(6, device=device).view(1, 6, 1)) * (size + 2) ** 2 + flat_border
     mf, mrest = members // s2, members % s2
-    member_flat = (mf.unsqueeze(1) * c + torch.arange(c, device=device).view(1, c, 1)) * s2 + mrest.unsqueeze(1)
+    member_flat = (mf.unsqueeze(1) * c + torch.arange(c, device=device).view(1, c, 1)) * s2 + mrest.unsqueeze(
+        1
+    )
     return pos.reshape(-1), src.reshape(-1), member_flat.reshape(-1)
 
 
@@ -299,7 +301,9 @@ def _resolve_level(lod: Lod, bias: float, levels: int, b: int, h: int, w: int, d
                 raise ValueError(f"lod of shape (B,) must have B = {b} (or 1), got {tuple(lod.shape)}")
             lod = lod.view(-1, 1, 1)
         elif lod.dim() != 3 or lod.shape[0] not in (1, b) or tuple(lod.shape[1:]) != (h, w):
-            raise ValueError(f"lod must be a float, (B,) or (B, h, w) = ({b}, {h}, {w}), got {tuple(lod.shape)}")
+            raise ValueError(
+                f"lod must be a float, (B,) or (B, h, w) = ({b}, {h}, {w}), got {tuple(lod.shape)}"
+            )
         # NaN levels (from NaN footprints) fall back to level 0 rather than poisoning the lookup.
         lod = torch.nan_to_num(lod + bias, nan=0.0, posinf=levels - 1.0, neginf=0.0)
         return lod.clamp(0, levels - 1).expand(b, h, w)
@@ -344,8 +348,9 @@ def _as_levels(tex: Textures, check, name: str) -> list[Tensor]:
     b = levels[0].shape[0]
     for k, t in enumerate(levels[1:], 1):
         if t.shape[0] != b or t.device != levels[0].device:
-            raise ValueError(f"{name} level {k} has batch/device {t.shape[0]}/{t.device}, level 0 {b}/"
-                             f"{levels[0].device}")
+            raise ValueError(
+                f"{name} level {k} has batch/device {t.shape[0]}/{t.device}, level 0 {b}/{levels[0].device}"
+            )
         if t.shape[-1] > levels[k - 1].shape[-1]:
             raise ValueError(f"{name} levels must go from finest to coarsest; level {k} is larger")
     dtype = compute_dtype(levels[0])
@@ -388,8 +393,15 @@ def radial_sample(
     dirs = check_dirs(dirs, b, levels[0].device)
     atlas = _equirect_atlas(levels) if mode in _MIP_MODES else _equirect_atlas(levels[:1])
     lon, colat = dir_to_lonlat(dirs.to(atlas.tex.dtype))
-    return _sample(atlas, lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl)), mode, lod, bias,
-                   dirs.shape[:3], tex[0].dtype if isinstance(tex, list | tuple) else tex.dtype)
+    return _sample(
+        atlas,
+        lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl)),
+        mode,
+        lod,
+        bias,
+        dirs.shape[:3],
+        tex[0].dtype if isinstance(tex, list | tuple) else tex.dtype,
+    )
 
 
 def cube_sample(
@@ -425,8 +437,15 @@ def cube_sample(
     atlas = _cube_mip_atlas(levels if mode in _MIP_MODES else levels[:1])
     d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
     face, s, t = cube_coords(d)
-    return _sample(atlas, lambda lvl: _cube_grid_lvl(face, s, t, atlas, lvl), mode, lod, bias, dirs.shape[:3],
-                   cube[0].dtype if isinstance(cube, list | tuple) else cube.dtype)
+    return _sample(
+        atlas,
+        lambda lvl: _cube_grid_lvl(face, s, t, atlas, lvl),
+        mode,
+        lod,
+        bias,
+        dirs.shape[:3],
+        cube[0].dtype if isinstance(cube, list | tuple) else cube.dtype,
+    )
 
 
 class RadialSample(nn.Module):
