@@ -209,25 +209,36 @@ def accuracy(args) -> dict:
         m: round(psnr(EquirectToCube(s_out, m)(src.float()).double(), truth), 2) for m in ("bilinear", "area")
     }
 
-    # a one-texel feature on a cube face: centroid of its image in a fine equirect, back on the face, in texels
-    n = 32
+    # a one-texel feature on a cube face, converted to a fine equirect map: its centroid, taken in the face's
+    # own coordinates (each equirect texel weighted by solid angle / face Jacobian = face area), in texels
+    n, h_fine = 32, 1024
     cube = torch.zeros(1, 6, 1, n, n, dtype=torch.float64)
     cube[0, 4, 0, 9, 20] = 1.0
-    e = CubeToEquirect(512)(cube)[0, 0]
-    w = e * torch.sin((torch.arange(512, dtype=torch.float64) + 0.5) * math.pi / 512).view(-1, 1)
-    dd = equirect_dirs(512, dtype=torch.float64)
-    c = (dd * w.unsqueeze(-1)).sum((0, 1))
-    c = c / c[2]  # on the +Z face plane: s = (x + 1) / 2, t = (-y + 1) / 2
-    res["one_texel_feature_error_texels"] = math.hypot((c[0] + 1) / 2 * n - 20.5, (-c[1] + 1) / 2 * n - 9.5)
+    e = CubeToEquirect(h_fine)(cube)[0, 0]
+    dd = equirect_dirs(h_fine, dtype=torch.float64)
+    sa = torch.sin((torch.arange(h_fine, dtype=torch.float64) + 0.5) * math.pi / h_fine).view(-1, 1)
+    front = dd[..., 2] > 0.3
+    a_, b_ = dd[..., 0] / dd[..., 2], -dd[..., 1] / dd[..., 2]  # +Z face plane: sc = x/z, tc = -y/z
+    jac = (1 + a_ * a_ + b_ * b_) ** -1.5
+    w = torch.where(front, e * sa / jac, torch.zeros_like(e))
+    cs, ct = (w * (a_ + 1) / 2).sum() / w.sum(), (w * (b_ + 1) / 2).sum() / w.sum()
+    res["one_texel_feature_error_texels"] = math.hypot(cs * n - 20.5, ct * n - 9.5)
 
-    # seam invariance: sampling at d == sampling the map rolled by W/2 at d with x, z negated
-    tex = torch.rand(1, 3, 256, 512)
-    d = torch.randn(1, 300, 300, 3, generator=g)
+    # seam invariance: sampling at d == sampling the map rolled by W/2 at d with x, z negated. In float32 the
+    # position carries the rounding of atan2 near +-pi (~2e-5 texel at W = 512): random content turns it into
+    # a value error of that size, smooth content does not.
+    d = torch.randn(1, 300, 300, 3, generator=g, dtype=torch.float64)
     d[0, :50, :, 2] = 0.0
     d[0, 50:100, :, 2] = -0.0
-    a = radial_sample(tex, d)
-    b = radial_sample(torch.roll(tex, 256, -1), d * torch.tensor([-1.0, 1, -1]))
-    res["seam_invariance_max_abs"] = (a - b).abs().max().item()
+    flip = torch.tensor([-1.0, 1, -1], dtype=torch.float64)
+    inv = {}
+    for name, tex in (("random", torch.rand(1, 3, 256, 512, generator=g, dtype=torch.float64)),
+                      ("smooth", equi_of(smooth_env, 256, torch.float64))):
+        for dt in (torch.float32, torch.float64):
+            a = radial_sample(tex.to(dt), d.to(dt))
+            b = radial_sample(torch.roll(tex, 256, -1).to(dt), (d * flip).to(dt))
+            inv[f"{name}_{str(dt).split('.')[-1]}"] = (a - b).abs().max().item()
+    res["seam_invariance_max_abs"] = inv
     return res
 
 

@@ -62,7 +62,7 @@ def components(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     return d.movedim(-1, 0).contiguous().unbind(0)
 
 
-def dir_to_lonlat(d: Tensor) -> tuple[Tensor, Tensor]:
+def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor]:
     """Longitude in ``[0, 2pi]`` and colatitude in ``[0, pi]`` of directions ``(..., 3)`` of any length.
 
     ``lon = atan2(-z, -x) + pi`` (which is ``atan2(z, x)`` wrapped to ``[0, 2pi]`` with no branch: on the seam
@@ -70,6 +70,9 @@ def dir_to_lonlat(d: Tensor) -> tuple[Tensor, Tensor]:
     ``colat = atan2(sqrt(x^2 + z^2), y)``, which equals ``acos(y / |d|)`` without its infinite slope at the poles.
     At the poles longitude is 0. Zero and non-finite directions give ``(0, 0)``, the +Y pole. Gradients are finite
     everywhere: zero at the poles (for longitude) and for zero or non-finite directions.
+
+    ``from_minus_x=True`` returns ``lon - pi`` (in ``[-pi, pi]``) without rounding it through the addition, for
+    callers that fold the offset into later arithmetic (float32 samplers keep a few more bits of position).
     """
     d = d.to(compute_dtype(d))
     x, y, z = components(d)
@@ -96,7 +99,9 @@ def dir_to_lonlat(d: Tensor) -> tuple[Tensor, Tensor]:
         # ONNX exports atan2(y, x) as Atan(y / x) plus quadrant fixes chosen by comparisons, which cannot see
         # the sign of a zero: atan2(y, -0) would come out as -atan2(y, +0). Make every zero x a +0.
         nx = torch.where(nx == 0, torch.zeros_like(nx), nx)
-    lon = torch.atan2(nz, nx) + math.pi
+    lon = torch.atan2(nz, nx)
+    if not from_minus_x:
+        lon = lon + math.pi
     colat = torch.atan2(r, y)
     if onnx:
         # r >= 0, so colat is in [0, pi]; the exported atan2 gives -pi at the south pole (r = +0, y < 0) and
@@ -106,7 +111,7 @@ def dir_to_lonlat(d: Tensor) -> tuple[Tensor, Tensor]:
         # The same values as the safe branch: longitude 0 on the axis (atan2 of signed zeros could give pi),
         # and the +Y pole for bad input (atan2(0, -0) is pi: a -0 zero vector must not pick -Y).
         off = finite & (r2 > 0)
-        lon = torch.where(off, lon, torch.zeros_like(lon))
+        lon = torch.where(off, lon, torch.full_like(lon, -math.pi if from_minus_x else 0.0))
         colat = torch.where(off | (finite & (y != 0)), colat, torch.zeros_like(colat))
     return lon, colat
 

@@ -243,11 +243,17 @@ def _level_params(atlas: _Atlas, level: Tensor | int) -> tuple:
     return (*atlas.table[level].unbind(-1), aw, ah)
 
 
-def equirect_grid(lon: Tensor, colat: Tensor, x0, y0, w, h, aw: int, ah: int) -> Tensor:
-    """``grid_sample`` coordinates of directions in a padded equirect level ``(x0, y0, w, h)`` of an atlas."""
-    # align_corners=False normalised coordinates of X = x0 + 1 + u w, Y = y0 + 1 + v h.
-    gx = (lon * (w / TWO_PI) + (x0 + 1)) * (2.0 / aw) - 1.0
-    gy = (colat * (h / math.pi) + (y0 + 1)) * (2.0 / ah) - 1.0
+def equirect_grid(
+    lon: Tensor, colat: Tensor, x0, y0, w, h, aw: int, ah: int, lon_offset: float = 0.0
+) -> Tensor:
+    """``grid_sample`` coordinates of directions in a padded equirect level ``(x0, y0, w, h)`` of an atlas.
+
+    ``lon + lon_offset`` is the longitude in ``[0, 2pi]`` (see ``dir_to_lonlat(from_minus_x=True)``).
+    """
+    # align_corners=False normalised coordinates of X = x0 + 1 + u w, Y = y0 + 1 + v h, as one multiply-add
+    # each so that float32 rounds once, at the scale of the grid.
+    gx = lon * (w * (2.0 / TWO_PI) / aw) + ((x0 + 1 + lon_offset * w / TWO_PI) * (2.0 / aw) - 1.0)
+    gy = colat * (h * (2.0 / math.pi) / ah) + ((y0 + 1) * (2.0 / ah) - 1.0)
     return torch.stack([gx, gy], -1)
 
 
@@ -392,10 +398,10 @@ def radial_sample(
     b = levels[0].shape[0]
     dirs = check_dirs(dirs, b, levels[0].device)
     atlas = _equirect_atlas(levels) if mode in _MIP_MODES else _equirect_atlas(levels[:1])
-    lon, colat = dir_to_lonlat(dirs.to(atlas.tex.dtype))
+    lon, colat = dir_to_lonlat(dirs.to(atlas.tex.dtype), from_minus_x=True)
     return _sample(
         atlas,
-        lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl)),
+        lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl), lon_offset=math.pi),
         mode,
         lod,
         bias,
