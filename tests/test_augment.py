@@ -1,4 +1,4 @@
-"""Augmentations: rotation exactness and accuracy against closed forms, kornia integration, views, lighting."""
+"""Augmentations: rotation exactness and accuracy against closed forms, kornia integration, views, light."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def _rotated_truth(height: int, rot: torch.Tensor) -> torch.Tensor:
     return smooth_env(d).view(rot.shape[0], height, 2 * height, 3).permute(0, 3, 1, 2)
 
 
-# --------------------------------------------------------------------------------------------- rotate_equirect
+# ------------------------------------------------------------------------------------------ rotate_equirect
 
 
 def test_rotation_matrices_follow_the_documented_convention():
@@ -75,7 +75,8 @@ def test_yaw_of_one_texel_is_a_roll_by_one_column(sign):
 def test_identity_reproduces_the_input_exactly():
     torch.manual_seed(0)
     x = torch.rand(3, 2, 16, 32)
-    assert torch.equal(rotate_equirect(x, torch.eye(3)), x)
+    for mode in ("bilinear", "nearest", "area"):
+        assert torch.equal(rotate_equirect(x, torch.eye(3), mode), x)
     assert torch.equal(RandomEquirectRotation(yaw=0.0, p=1.0)(x), x)
     rot = _angles((0.0, 0.0, 0.0), (10.0, 20.0, 30.0), (0.0, 0.0, 0.0))
     out = rotate_equirect(x, rot)
@@ -86,14 +87,15 @@ def test_identity_reproduces_the_input_exactly():
 @pytest.mark.parametrize("mode", ["bilinear", "nearest"])
 def test_rotation_is_radial_sample_along_rotated_directions(mode):
     torch.manual_seed(0)
-    x = torch.rand(4, 3, 16, 32)
-    rot = _angles(*HARD)
-    dirs = (equirect_dirs(16).view(1, -1, 3) @ rot).view(4, 16, 32, 3)
+    x = torch.rand(6, 3, 16, 32)
+    rot = _angles(*HARD, (33.3, 0.0, 0.0), (-100.0, 0.0, 0.0))  # and two about +Y alone: shifted columns
+    dirs = (equirect_dirs(16).view(1, -1, 3) @ rot).view(6, 16, 32, 3)
     out = rotate_equirect(x, rot, mode)
     assert (out - radial_sample(x, dirs, mode)).abs().max() < 1e-4
     if mode == "bilinear":  # and an independent reference (explicit index math, float64)
-        ref = torch.stack([radial_bilinear_reference(x[b], dirs[b].reshape(-1, 3)) for b in range(4)])
-        assert (out.double() - ref.view(4, 3, 16, 32)).abs().max() < 1e-4
+        ref = torch.stack([radial_bilinear_reference(x[b], dirs[b].reshape(-1, 3)) for b in range(6)])
+        assert (out.double() - ref.view(6, 3, 16, 32)).abs().max() < 1e-4
+    assert torch.equal(out[4:], rotate_equirect(x[4:], rot[4:], mode))  # the same alone as in a mixed batch
 
 
 @pytest.mark.parametrize("mode", ["bilinear", "nearest", "area"])
@@ -101,19 +103,44 @@ def test_fast_and_graph_paths_agree(mode):
     # The eager path samples the unpadded map and redoes the seam/pole band; the graph path pads the map.
     torch.manual_seed(1)
     x = torch.rand(4, 2, 32, 64)
-    rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 4) * 360 - 180))])
+    # and rotations about +Y alone, which have a grid of their own
+    rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 2) * 360 - 180)),
+                     _angles((33.3, 0.0, 0.0), (-170.0, 0.0, 0.0))])
     x = x.repeat(2, 1, 1, 1)
     strata = _strata(32, 3 if mode == "area" else 1, x.device, x.dtype)
     kernel = "nearest" if mode == "nearest" else "bilinear"
     fast, graph = _rotate_eager(x, rot, strata, kernel), _rotate_graph(x, rot, strata, kernel)
     assert (fast - graph).abs().max() < 2e-5
+    # the grid in one step for the whole batch, as on a GPU
+    assert (_rotate_eager(x, rot, strata, kernel, steps_on_threads=False) - fast).abs().max() < 1e-6
+
+
+def test_same_result_on_one_thread_under_no_grad_and_inference_mode():
+    # The eager CPU path builds the grid on a few Python threads (grad modes are per thread).
+    torch.manual_seed(2)
+    x = torch.rand(3, 2, 32, 64)
+    rot = _angles(*HARD[:3])
+    ref = rotate_equirect(x, rot)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        single = rotate_equirect(x, rot)
+    finally:
+        torch.set_num_threads(threads)
+    with torch.no_grad():
+        no_grad = rotate_equirect(x, rot)
+    with torch.inference_mode():
+        inference = rotate_equirect(x, rot, "area")
+    assert torch.equal(single, ref) and torch.equal(no_grad, ref)
+    assert torch.allclose(inference, rotate_equirect(x, rot, "area"))
 
 
 def test_rotation_matches_an_analytically_rotated_environment():
     rot = _angles((37.0, -61.0, 23.0), *HARD)
     errors = []
     for h in (32, 64, 128):
-        err = (rotate_equirect(_env(h).expand(5, -1, -1, -1), rot).double() - _rotated_truth(h, rot)).abs().max()
+        out = rotate_equirect(_env(h).expand(5, -1, -1, -1), rot)
+        err = (out.double() - _rotated_truth(h, rot)).abs().max()
         # Bilinear reconstruction of a smooth map: O(texel^2); about 0.6 (pi / H)^2 for this environment.
         assert err < (math.pi / h) ** 2, (h, err)
         errors.append(float(err))
@@ -150,8 +177,8 @@ def test_area_mode_averages_detail_that_bilinear_aliases():
 
 def test_gradients_flow_to_the_input_and_the_rotation():
     torch.manual_seed(0)
-    x = torch.rand(2, 3, 8, 16, dtype=torch.float64, requires_grad=True)
-    rot = _angles((30.0, 20.0, 10.0), (-100.0, 80.0, 0.0), dtype=torch.float64)
+    x = torch.rand(3, 3, 8, 16, dtype=torch.float64, requires_grad=True)
+    rot = _angles((30.0, 20.0, 10.0), (-100.0, 80.0, 0.0), (40.0, 0.0, 0.0), dtype=torch.float64)
     assert torch.autograd.gradcheck(lambda t: rotate_equirect(t, rot), (x,))
     x32 = x.detach().float().requires_grad_()
     aug = RandomEquirectRotation(yaw=180.0, pitch=45.0, p=1.0)
@@ -175,7 +202,7 @@ def test_checks_name_what_was_expected():
         RandomEquirectRotation(yaw=400.0)
 
 
-# --------------------------------------------------------------------------------------------- kornia behaviour
+# ----------------------------------------------------------------------------------------- kornia behaviour
 
 
 def test_params_replay_seeded_determinism_and_transform_matrix():
@@ -196,6 +223,11 @@ def test_same_on_batch_and_p():
     out = aug(x)
     assert (aug._params["yaw"] == aug._params["yaw"][0]).all()
     assert torch.equal(out, out[:1].expand_as(out))
+    # one rotation for the batch: one grid, shared; the same as rotating each map alone
+    y = torch.rand(4, 3, 16, 32)
+    out = aug(y)
+    rot = aug.transform_matrix
+    assert (out - torch.cat([rotate_equirect(y[i:i + 1], rot[i:i + 1]) for i in range(4)])).abs().max() < 1e-6
     assert torch.equal(RandomEquirectRotation(yaw=180.0, p=0.0)(x), x)
     torch.manual_seed(0)  # a draw that skips rows 1 and 5
     aug = RandomEquirectRotation(yaw=90.0, p=0.5)
@@ -291,8 +323,8 @@ def test_perspective_view_is_the_centre_of_the_rotated_panorama():
     p = d @ (intr @ r_wc).transpose(1, 2)
     px, py = p[..., 0] / p[..., 2], p[..., 1] / p[..., 2]
     inside = (px > 0) & (px < 40) & (py > 0) & (py < 30)
-    got = torch.nn.functional.grid_sample(
-        views, torch.stack([(2 * px + 1) / 41 - 1, (2 * py + 1) / 31 - 1], -1).unsqueeze(1), align_corners=False)
+    grid = torch.stack([(2 * px + 1) / 41 - 1, (2 * py + 1) / 31 - 1], -1).unsqueeze(1)
+    got = torch.nn.functional.grid_sample(views, grid, align_corners=False)
     want = smooth_env(d).permute(0, 2, 1)
     assert ((got[:, :, 0] - want).abs().amax(1) * inside).max() < 5e-3
     # the centre pixel is the centre texel direction of the rotated panorama
@@ -361,3 +393,8 @@ def test_environment_lighting_is_the_rotated_mirror_lookup():
     assert torch.isfinite(ng.grad).all() and ng.grad.abs().sum() > 0
     with pytest.raises(ValueError, match=r"mask must be \(5, 1, 6, 7\)"):
         light(normals, mask[:, :, :3])
+    # a mip bias (pole-aware pyramids built once) blurs the reflections; the draw is the same
+    blurred = RandomEnvironmentLighting(bank, lod="bias", bias=3.0)(normals, mask, params=params)[0]
+    assert blurred.shape == img.shape and 0 < (blurred - img).abs().max() < 1.0
+    fres = RandomEnvironmentLighting(bank, fresnel=True)(normals, mask, params=params)[0]
+    assert ((fres - img).abs() * mask).max() > 0.1 and torch.equal(fres * (1 - mask), torch.zeros_like(fres))

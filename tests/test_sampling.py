@@ -308,3 +308,33 @@ def test_matches_independent_reference_implementations():
     assert torch.allclose(
         cube_sample(cube[None], d.view(1, 1, -1, 3))[0, :, 0], cube_bilinear_reference(cube, d), atol=1e-12
     )
+
+
+def test_texture_batch_broadcasts_over_direction_batch():
+    tex = torch.rand(1, 2, 8, 16)
+    d = _rand_dirs(3, 4, 4)
+    out = radial_sample(tex, d)
+    assert out.shape == (3, 2, 4, 4)
+    for b in range(3):
+        assert torch.allclose(out[b : b + 1], radial_sample(tex, d[b : b + 1]))
+    cube = torch.rand(1, 6, 2, 4, 4)
+    assert torch.allclose(cube_sample(cube, d)[2:], cube_sample(cube, d[2:]))
+
+
+def test_module_reuses_its_atlas_until_the_texture_changes():
+    m = RadialSample()
+    tex = torch.rand(1, 3, 8, 16)
+    d = _rand_dirs(1, 5, 5)
+    first = m(tex, d)
+    atlas = m._cache.atlas
+    assert torch.equal(m(tex, d), first) and m._cache.atlas is atlas  # same tensor: reused
+    tex.mul_(2)  # in place: the version counter moves, the atlas is rebuilt
+    assert torch.allclose(m(tex, d), 2 * first) and m._cache.atlas is not atlas
+    other = torch.rand(1, 3, 8, 16)
+    assert torch.allclose(m(other, d), radial_sample(other, d))
+    g = torch.rand(1, 3, 8, 16, requires_grad=True)  # textures that need gradients are never cached
+    m(g, d).sum().backward()
+    assert g.grad is not None and m._cache.levels[0] is other
+    c = CubeSample()
+    cube = torch.rand(1, 6, 3, 4, 4)
+    assert torch.equal(c(cube, d), c(cube, d)) and torch.allclose(c(cube, d), cube_sample(cube, d))

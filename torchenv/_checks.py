@@ -36,14 +36,14 @@ def check_cube(t: object, name: str = "cube map") -> Tensor:
 
 
 def check_dirs(d: object, batch: int, device: torch.device, name: str = "dirs") -> Tensor:
-    """Directions ``(B, h, w, 3)``; a batch of 1 broadcasts over ``batch``."""
+    """Directions ``(B, h, w, 3)`` whose batch matches ``batch``, or either of them is 1 (it broadcasts)."""
     d = check_float(d, name)
     if d.dim() != 4 or d.shape[-1] != 3:
         raise ValueError(f"{name} must be (B, h, w, 3), got shape {tuple(d.shape)}")
-    if d.shape[0] not in (1, batch):
-        raise ValueError(f"{name} batch {d.shape[0]} does not match the texture batch {batch} (or 1)")
+    if d.shape[0] != batch and 1 not in (d.shape[0], batch):
+        raise ValueError(f"{name} batch {d.shape[0]} does not match the texture batch {batch} (nor is either 1)")
     check_device(d, device, name)
-    return d.expand(batch, -1, -1, -1)
+    return d.expand(max(batch, d.shape[0]), -1, -1, -1)
 
 
 def check_device(t: Tensor, device: torch.device, name: str) -> None:

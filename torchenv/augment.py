@@ -1,13 +1,13 @@
 r"""Training-pipeline augmentations for panoramas and environment lighting, in the style of kornia.
 
 * :class:`RandomEquirectRotation`: a random 3-D rotation of equirect panoramas ``(B, C, H, 2H)``; a kornia
-  ``GeometricAugmentationBase2D``, so it composes with kornia's own augmentations in ``AugmentationSequential``,
-  replays from ``params=`` and inverts. The deterministic core is :func:`rotate_equirect` /
-  :class:`EquirectRotation` (exportable to ONNX).
+  ``GeometricAugmentationBase2D``, so it composes with kornia's own augmentations in
+  ``AugmentationSequential``, replays from ``params=`` and inverts. The deterministic core is
+  :func:`rotate_equirect` / :class:`EquirectRotation` (exportable to ONNX).
 * :class:`RandomPerspectiveView`: random perspective crops of panoramas, with the camera of each crop
   (intrinsics and rotation) for labels. Core: :func:`perspective_view`.
 * :class:`RandomEnvironmentLighting`: relights normal buffers with randomly chosen, randomly turned
-  environments from a bank (mirror reflection of an orthographic view).
+  environments from a bank, through the deferred-shading layer :func:`torchenv.shading.shade`.
 
 Conventions (``+Y`` up, equirect ``u = atan2(z, x) / 2pi``, ``v = acos(y) / pi``, row 0 at ``+Y``; see
 :mod:`torchenv.geometry`). The *viewer* of a panorama sits at its centre pixel ``(u, v) = (0.5, 0.5)``, which
@@ -32,7 +32,9 @@ Seams and poles: rotated lookups filter across the longitude seam and across the
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import kornia.augmentation as K
@@ -44,7 +46,9 @@ from torch import Tensor, nn
 
 from ._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
 from .geometry import equirect_dirs
+from .mip import pole_aware_pyramid
 from .sampling import capturing_graph, constant_cache, grid_sample_parallel, pad_equirect, radial_sample
+from .shading import LODS, shade
 
 __all__ = [
     "ROTATION_MODES",
@@ -58,8 +62,11 @@ __all__ = [
 ]
 
 ROTATION_MODES = ("bilinear", "nearest", "area")
-# Output elements per step of the eager grid loop: the step's temporaries stay in the CPU caches.
-_CHUNK = 1 << 17
+# Elements per op of the eager CPU grid loop: below ATen's intra-op grain (32768), so no op opens an OpenMP
+# region (on a busy machine each region can wait a scheduler time slice for its other thread), and the
+# step's temporaries stay in the caches. The steps run on a few Python threads instead (ops release the GIL).
+_CHUNK = 32767
+_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
 # OpenCV camera axes (right, down, forward) of the panorama's viewer (-Z, -Y, -X), as the columns of a matrix.
 _VIEWER_AXES = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0))
 
@@ -82,10 +89,9 @@ def rotation_from_angles(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
     See the module docstring for what each angle does to a panorama.
 
     Example:
-        >>> rotation_from_angles(torch.tensor([90.0]), torch.zeros(1), torch.zeros(1)).round()
-        tensor([[[0., 0., 1.],
-                 [0., 1., 0.],
-                 [-1., 0., 0.]]])
+        >>> R = rotation_from_angles(torch.tensor([90.0]), torch.zeros(1), torch.zeros(1))
+        >>> (R[0] @ torch.tensor([1.0, 0.0, 0.0])).round() + 0.0  # yaw 90: +X goes to -Z
+        tensor([ 0.,  0., -1.])
     """
     yaw, pitch, roll = (torch.deg2rad(check_float(a, n)) for a, n in ((yaw, "yaw"), (pitch, "pitch"),
                                                                    (roll, "roll")))
@@ -105,7 +111,7 @@ def rotation_from_angles(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
 def _strata(height: int, k: int, device: torch.device, dtype: torch.dtype) -> tuple[tuple[Tensor, ...], ...]:
     """``(sin t (H, 1), cos t (H,), cos p (W,), sin p (W,))`` of each of the ``k x k`` strata of the texels.
 
-    ``k = 1`` is the texel centres; otherwise equal solid-angle strata: uniform in longitude and in cos(colat).
+    ``k = 1``: the texel centres; otherwise equal solid-angle strata, uniform in longitude and cos(colat).
     """
     w = 2 * height
     i = torch.arange(height, dtype=torch.float64)
@@ -121,80 +127,161 @@ def _strata(height: int, k: int, device: torch.device, dtype: torch.dtype) -> tu
     return tuple(out)
 
 
-def _grid_rows(p: Tensor, q: Tensor, sin_t: Tensor, r0: int, r1: int) -> tuple[Tensor, Tensor]:
+def _grid_rows(p: Tensor, q: Tensor, sin_t: Tensor, r0: int, r1: int,
+               out: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Normalised ``grid_sample`` coordinates ``(gx, gy)``, each ``(B, r1 - r0, W)``, of rows ``r0:r1``.
 
     The looked-up direction of texel ``(i, j)`` is ``e = sin(t_i) p_j + q_i`` (with ``x, z`` negated), so each
-    component is one broadcast ``addcmul``; ``gx = atan2(-z, -x) / pi`` is ``lon / pi - 1`` with ``lon`` in
-    ``[0, 2pi]`` and no wrapping branch.
+    component is one broadcast product and sum; ``gx = atan2(-z, -x) / pi`` is ``lon / pi - 1`` with ``lon``
+    in ``[0, 2pi]`` and no wrapping branch. ``out``: ``(2, B, r1 - r0, W)`` planes to write into.
     """
     st = sin_t[r0:r1]
-    nx, y, nz = (torch.addcmul(q[:, k, r0:r1, None], st, p[:, k, None, :]) for k in range(3))
-    gx = torch.atan2(nz, nx).mul_(1 / math.pi)
+    nx, y, nz = ((st * p[:, k, None, :]).add_(q[:, k, r0:r1, None]) for k in range(3))
+    gx = torch.atan2(nz, nx, out=None if out is None else out[0]).mul_(1 / math.pi)
     # colat = atan2(|(x, z)|, y): accurate at the poles, where acos(y) is not.
-    gy = torch.atan2(torch.addcmul(nx * nx, nz, nz).sqrt_(), y).mul_(2 / math.pi).sub_(1)
+    r = torch.addcmul(nx * nx, nz, nz).sqrt_()
+    gy = torch.atan2(r, y, out=None if out is None else out[1]).mul_(2 / math.pi).sub_(1)
     return gx, gy
 
 
 def _pq(rot: Tensor, tabs: tuple[Tensor, ...]) -> tuple[Tensor, Tensor]:
-    # e = R^T d with d = (sin t cos p, cos t, sin t sin p): e_k = sin t (m_k0 cos p + m_k2 sin p) + m_k1 cos t.
+    # e = R^T d, d = (sin t cos p, cos t, sin t sin p): e_k = sin t (m_k0 cos p + m_k2 sin p) + m_k1 cos t.
     m = rot.transpose(1, 2) * rot.new_tensor([-1.0, 1.0, -1.0]).view(1, 3, 1)
     _, cos_t, cos_p, sin_p = tabs
     return m[:, :, 0:1] * cos_p + m[:, :, 2:3] * sin_p, m[:, :, 1:2] * cos_t
 
 
-def _fix_seams(tex: Tensor, out: Tensor, grid: Tensor, band: Tensor) -> None:
-    """Redo in place the bilinear lookups whose footprint crosses the seam or a pole (``band``).
+def _sparse_nonzero(mask: Tensor) -> Tensor:
+    """Flat indices of the ``True`` entries of a contiguous, mostly false bool tensor."""
+    flat = mask.view(-1)
+    if flat.numel() % 8:
+        return flat.nonzero().squeeze(1)
+    # Scan 8 flags per int64 word (5x faster than nonzero over the bytes), then test the bytes of the hits.
+    words = flat.view(torch.int64).nonzero().squeeze(1)
+    candidates = (words.unsqueeze(1) * 8 + torch.arange(8, device=mask.device)).view(-1)
+    return candidates[flat[candidates]]
+
+
+def _fix_seams(tex: Tensor, out: Tensor, planes: Tensor, band: Tensor) -> None:
+    """Redo in place the bilinear lookups in ``band``: all those whose footprint crosses the seam or a pole.
 
     The main pass samples the unpadded map with border clamping, which is exact except for lookups within half
-    a texel of the seam or of a pole row (a thin band: about ``H`` texels per map). Those are recomputed here
+    a texel of the seam or of a pole row (a thin band: a few ``H`` texels per map). Those are recomputed here
     with the taps of the padded map of :func:`torchenv.sampling.pad_equirect` (wrapped columns; beyond a pole,
-    the pole row shifted by ``W / 2``), which saves padding, i.e. copying, the whole batch.
+    the pole row shifted by ``W / 2``), which saves padding, i.e. copying, the whole batch. ``planes`` is the
+    ``(2, B, H, W)`` grid.
     """
     b, _, h, w = tex.shape
-    idx = band.view(b, -1).nonzero()
-    if idx.shape[0] == 0:
+    flat = _sparse_nonzero(band)
+    if flat.numel() == 0:
         return
-    bi, pi = idx.unbind(1)
-    g = grid.view(b, -1, 2)[bi, pi]
+    bi, pi = flat // (h * w), flat % (h * w)
+    gx, gy = planes.view(2, -1)[:, flat]
+    if band.shape[0] < b:  # one grid shared by the batch
+        bi = torch.arange(b, device=tex.device).repeat_interleave(flat.numel())
+        pi, gx, gy = pi.repeat(b), gx.repeat(b), gy.repeat(b)
     # Padded-texel coordinates: padded texel k is centred at k (the unpadded map starts at padded texel 1).
-    x = (g[:, 0] + 1) * (w / 2) + 0.5
-    y = (g[:, 1] + 1) * (h / 2) + 0.5
+    x = (gx + 1) * (w / 2) + 0.5
+    y = (gy + 1) * (h / 2) + 0.5
     x0, y0 = x.floor(), y.floor()
-    fx, fy = (x - x0).unsqueeze(1), (y - y0).unsqueeze(1)
-    x0, y0 = x0.long(), y0.long().clamp(0, h)
-    acc = 0
-    for dy, wy in ((0, 1 - fy), (1, fy)):
-        yp = y0 + dy
-        shift = torch.where((yp == 0) | (yp == h + 1), w // 2, 0)
-        row = (yp - 1).clamp(0, h - 1)
-        for dx, wx in ((0, 1 - fx), (1, fx)):
-            acc = acc + tex[bi, :, row, (x0 + dx - 1 + shift) % w] * (wx * wy)
-    out[bi, :, pi // w, pi % w] = acc
+    fx, fy = x - x0, y - y0
+    # The four taps (N, 4): padded rows y0, y0+1 and columns x0, x0+1, mapped to texels of the map.
+    yp = y0.long().clamp(0, h).unsqueeze(1) + torch.tensor([0, 0, 1, 1], device=tex.device)
+    xp = x0.long().unsqueeze(1) + torch.tensor([0, 1, 0, 1], device=tex.device)
+    shift = torch.where((yp == 0) | (yp == h + 1), w // 2, 0)
+    weights = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1).unsqueeze(-1)
+    rows, cols = (yp - 1).clamp(0, h - 1), (xp - 1 + shift) % w
+    taps = tex.permute(0, 2, 3, 1)[bi.unsqueeze(1), rows, cols]  # (N, 4, C)
+    out.permute(0, 2, 3, 1)[bi, pi // w, pi % w] = (taps * weights).sum(1)
 
 
-def _rotate_eager(tex: Tensor, rot: Tensor, strata: tuple[tuple[Tensor, ...], ...], kernel: str) -> Tensor:
-    """The fast path: the grid built in cache-sized steps, one ``grid_sample`` of the unpadded map per stratum."""
+def _run_split(fn: Callable[[list], None], jobs: list) -> None:
+    """``fn`` over interleaved shares of ``jobs`` on ``torch.get_num_threads()`` threads."""
+    k = min(torch.get_num_threads(), len(jobs))
+    if k <= 1:
+        fn(jobs)
+        return
+    key = (os.getpid(), k)  # a pool per process: a forked DataLoader worker cannot use its parent's threads
+    if key not in _POOLS:
+        _POOLS[key] = ThreadPoolExecutor(k, thread_name_prefix="torchenv")
+    inference = torch.is_inference_mode_enabled()
+
+    def share(part: list) -> None:
+        with torch.inference_mode(inference), torch.no_grad():  # grad modes are per thread
+            fn(part)
+
+    for f in [_POOLS[key].submit(share, jobs[i::k]) for i in range(k)]:
+        f.result()
+
+
+def _rotate_eager(tex: Tensor, rot: Tensor, strata: tuple[tuple[Tensor, ...], ...], kernel: str,
+                  steps_on_threads: bool | None = None) -> Tensor:
+    """Fast path: the grid built in cache-sized steps, one ``grid_sample`` of the unpadded map a stratum.
+
+    ``steps_on_threads`` (default: on CPUs) builds the grid in steps of rows of one map, on a few threads;
+    otherwise at once for the whole batch (a GPU wants few, large kernels).
+    """
     b, _, h, w = tex.shape
-    grid = tex.new_empty(b, h, w, 2)
-    grid_c = torch.view_as_complex(grid)  # writes (gx, gy) interleaved in one pass; torch.stack is far slower
+    steps_on_threads = tex.device.type == "cpu" if steps_on_threads is None else steps_on_threads
+    # One rotation for the whole batch (same_on_batch, a fixed EquirectRotation): one grid, broadcast.
+    if b > 1 and bool((rot == rot[:1]).all()):
+        rot, b = rot[:1], 1
+    # Planar (gx, gy): grid_sample reads the strided (B, H, W, 2) view almost as fast as a contiguous one, and
+    # interleaving the planes would cost more than a third of the sampling.
+    planes = tex.new_empty(2, b, h, w)
+    grid = planes.permute(1, 2, 3, 0).expand(tex.shape[0], -1, -1, -1)
     band = torch.empty(b, h, w, dtype=torch.bool, device=tex.device) if kernel == "bilinear" else None
-    tx, ty = 1 - 1 / w, 1 - 1 / h  # |gx| > tx: within half a texel of the seam; |gy| > ty: of a pole row
-    rows = max(1, _CHUNK // (b * w))
+    # |gx| > 1 - 1/W is within half a texel of the seam, |gy| > 1 - 1/H of a pole row; one threshold for both
+    # flags a few more texels near the seam, which the exact fix-up does not mind.
+    thresh = 1 - 1 / h
+    rows = max(1, _CHUNK // w) if steps_on_threads else h
+    maps = [slice(s, s + 1) for s in range(b)] if steps_on_threads else [slice(0, b)]
+
+    def steps(jobs: list[tuple[Tensor, Tensor, Tensor, slice, int]]) -> None:
+        for p, q, sin_t, m, r0 in jobs:
+            r1 = min(h, r0 + rows)
+            gx, gy = _grid_rows(p[m], q[m], sin_t, r0, r1, planes[:, m, r0:r1])
+            if band is not None:
+                torch.gt(torch.maximum(gx.abs(), gy.abs()), thresh, out=band[m, r0:r1])
+
     acc = None
     for tabs in strata:
         p, q = _pq(rot, tabs)
-        for r0 in range(0, h, rows):
-            r1 = min(h, r0 + rows)
-            gx, gy = _grid_rows(p, q, tabs[0], r0, r1)
-            torch.complex(gx, gy, out=grid_c[:, r0:r1])
-            if band is not None:
-                torch.logical_or(gx.abs_() > tx, gy.abs_() > ty, out=band[:, r0:r1])
+        jobs = [(p, q, tabs[0], m, r0) for m in maps for r0 in range(0, h, rows)]
+        if steps_on_threads:
+            _run_split(steps, jobs)
+        else:
+            steps(jobs)
         out = grid_sample_parallel(tex, grid, kernel)
         if band is not None:
-            _fix_seams(tex, out, grid, band)
+            _fix_seams(tex, out, planes, band)
         acc = out if acc is None else acc.add_(out)
     return acc if len(strata) == 1 else acc.div_(len(strata))
+
+
+def _shift_columns(x: Tensor, shift: float, nearest: bool, out: Tensor | None = None) -> Tensor:
+    """``x (C, H, W)`` looked up ``shift`` columns to the right, wrapping: a rotation about +Y alone.
+
+    At the texel centres such a lookup stays on the row centres, so bilinear filtering is a lerp of the
+    columns ``j + k`` and ``j + k + 1`` (mod W): no grid, no seam, and exact for whole columns. Written into
+    ``out`` in one pass if given (no autograd), else built from rolled copies.
+    """
+    w = x.shape[-1]
+    k = math.floor(shift + 0.5) if nearest else math.floor(shift)
+    frac = 0.0 if nearest else shift - k
+    k %= w
+    if out is None:
+        a = x.roll(-k, -1)
+        return a if frac == 0 else torch.lerp(a, a.roll(-1, -1), frac)
+    if frac == 0:
+        out[..., :w - k].copy_(x[..., k:])
+        out[..., w - k:].copy_(x[..., :k])
+        return out
+    # Three runs of output columns whose two source columns do not wrap inside the run.
+    torch.lerp(x[..., k:w - 1], x[..., k + 1:], frac, out=out[..., :w - k - 1])
+    torch.lerp(x[..., w - 1:], x[..., :1], frac, out=out[..., w - k - 1:w - k])
+    torch.lerp(x[..., :k], x[..., 1:k + 1], frac, out=out[..., w - k:])
+    return out
 
 
 def _rotate_graph(tex: Tensor, rot: Tensor, strata: tuple[tuple[Tensor, ...], ...], kernel: str) -> Tensor:
@@ -222,16 +309,21 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
       (identical to :func:`torchenv.sampling.radial_sample` along the rotated directions).
     * ``"nearest"``: the nearest input texel (for label maps and masks).
     * ``"area"``: the solid-angle mean of the bilinear map over the output texel, estimated with
-      ``area_samples**2`` equal solid-angle strata (uniform in longitude and ``cos`` colatitude). Use it where
-      the rotation shrinks detail (e.g. a pitch that brings the input's poles, where its texels are tiny, to the
-      output's equator). Costs ``area_samples**2`` bilinear passes.
+      ``area_samples**2`` equal solid-angle strata (uniform in longitude and ``cos`` colatitude). Use it
+      where the rotation shrinks detail (e.g. a pitch that brings the input's poles, where its texels are
+      tiny, to the output's equator). Costs ``area_samples**2`` bilinear passes.
 
-    Samples whose rotation is exactly the identity are returned as they are (an exact copy). Gradients flow to
-    ``equi`` and to ``rotation``.
+    A rotation about +Y alone (a pure yaw, the identity included) keeps the lookups on the row centres: it is
+    done as a shift of the columns (the lerp of two of them), exactly, with no grid: the identity gives an
+    exact copy and a yaw of whole texels an exact ``torch.roll``. Other rotations build the sampling grid
+    (two ``atan2`` per texel) and make one ``grid_sample`` of the map, redoing the lookups within half a texel
+    of the seam or the poles with wrapped taps, so the map is never padded; on a CPU that costs about 1.5 to
+    2 bare ``grid_sample`` of the same size, and a pure yaw less than one. Gradients flow to ``equi`` and to
+    ``rotation``.
 
     Args:
         equi: ``(B, C, H, 2H)`` maps (any channel count; half types are filtered in float32).
-        rotation: ``(B, 3, 3)``, ``(1, 3, 3)`` or ``(3, 3)`` rotation matrices ``R`` (input to output directions).
+        rotation: ``(B, 3, 3)``, ``(1, 3, 3)`` or ``(3, 3)`` rotations ``R`` (input to output directions).
         mode: ``"bilinear"``, ``"nearest"`` or ``"area"``.
         area_samples: strata per axis for ``"area"``.
 
@@ -251,9 +343,11 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     b = equi.shape[0]
     if rotation.shape[-2:] != (3, 3) or rotation.dim() not in (2, 3) or (
             rotation.dim() == 3 and rotation.shape[0] not in (1, b)):
-        raise ValueError(f"rotation must be (B, 3, 3) with B = {b}, (1, 3, 3) or (3, 3), got {tuple(rotation.shape)}")
+        raise ValueError(f"rotation must be (B, 3, 3) with B = {b}, (1, 3, 3) or (3, 3), "
+                         f"got {tuple(rotation.shape)}")
     if rotation.device != equi.device:
-        raise ValueError(f"rotation is on {rotation.device} but equi is on {equi.device}: move them to one device")
+        raise ValueError(f"rotation is on {rotation.device} but equi is on {equi.device}: "
+                         "move them to one device")
     dtype = compute_dtype(equi)
     tex = equi.to(dtype)
     rot = rotation.to(dtype).reshape(-1, 3, 3).expand(b, 3, 3)
@@ -261,14 +355,29 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     kernel = "nearest" if mode == "nearest" else "bilinear"
     if capturing_graph() or (torch.is_grad_enabled() and rot.requires_grad):
         return _rotate_graph(tex, rot, strata, kernel).to(equi.dtype)
-    # Identity samples are copied, exactly; the others are rotated as one batch.
-    moved = (rot != torch.eye(3, dtype=dtype, device=rot.device)).flatten(1).any(1)
-    if bool(moved.all()):
+    # Rotations about +Y alone (row and column 1 exactly e_y; the identity among them) shift columns: rolled
+    # copies, exactly (see _shift_columns). The others are rotated as one batch.
+    e_y = torch.tensor([0.0, 1.0, 0.0], dtype=dtype, device=rot.device)
+    about_y = (rot[:, 1] == e_y).all(1) & (rot[:, :, 1] == e_y).all(1)
+    if mode == "area":  # its strata filter even without a rotation; only the identity is a plain copy
+        about_y &= (rot == torch.eye(3, dtype=dtype, device=rot.device)).flatten(1).all(1)
+    if not bool(about_y.any()):
         return _rotate_eager(tex, rot, strata, kernel).to(equi.dtype)
-    if not bool(moved.any()):
-        return equi.clone()
-    sel = moved.nonzero().squeeze(1)
-    return equi.index_copy(0, sel, _rotate_eager(tex[sel], rot[sel], strata, kernel).to(equi.dtype))
+    # out(u) = in(u + yaw / 2pi), the yaw of R_Y being atan2(R_02, R_00); in float64 (whole-column exactness).
+    yaw = torch.atan2(rot[:, 0, 2].double(), rot[:, 0, 0].double())
+    shifts = (yaw * (equi.shape[-1] / (2 * math.pi))).tolist()
+    others = (~about_y).nonzero().squeeze(1)
+    rotated = _rotate_eager(tex[others], rot[others], strata, kernel) if others.numel() else None
+    if torch.is_grad_enabled() and tex.requires_grad:  # differentiable: assembled from per-map results
+        out = list(rotated.unbind(0)) if rotated is not None else []
+        return torch.stack([_shift_columns(tex[s], shifts[s], mode == "nearest") if bool(about_y[s])
+                            else out.pop(0) for s in range(b)]).to(equi.dtype)
+    out = torch.empty_like(tex)
+    for s in about_y.nonzero().squeeze(1).tolist():
+        _shift_columns(tex[s], shifts[s], mode == "nearest", out[s])
+    if rotated is not None:
+        out[others] = rotated
+    return out.to(equi.dtype)
 
 
 class EquirectRotation(nn.Module):
@@ -297,6 +406,15 @@ class EquirectRotation(nn.Module):
 # --------------------------------------------------------------------------------------------- views
 
 
+def _intrinsics(fov: Tensor, size: tuple[int, int]) -> Tensor:
+    # OpenCV pinhole of a horizontal field of view (degrees): square pixels, centred principal point.
+    h, w = size
+    f = (w / 2) / torch.tan(torch.deg2rad(fov) / 2)
+    zero, one = torch.zeros_like(f), torch.ones_like(f)
+    rows = (f, zero, zero + (w - 1) / 2, zero, f, zero + (h - 1) / 2, zero, zero, one)
+    return torch.stack(rows, -1).view(*f.shape, 3, 3)
+
+
 def _camera_to_world(rotation: Tensor) -> Tensor:
     # The viewer's OpenCV axes, turned by R^T: the viewer of the rotated panorama (module docstring).
     axes = rotation.new_tensor(_VIEWER_AXES).t()  # columns right, down, forward
@@ -310,7 +428,7 @@ def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[in
     The camera is the panorama's viewer (centre pixel, module docstring) turned like
     :func:`rotate_equirect` turns it: the view is the centre of ``rotate_equirect(equi, rotation)``. Cameras
     follow OpenCV: ``x`` right, ``y`` down, looking along ``+z``; a world direction ``d`` lands on pixel
-    ``(x, y)`` (pixel centres at integers, ``(0, 0)`` top-left, as in kornia) where ``(x, y, 1) ~ K R_{wc} d``.
+    ``(x, y)`` (pixel centres at integers, ``(0, 0)`` top-left, as in kornia) with ``(x, y, 1) ~ K R_wc d``.
 
     Args:
         equi: ``(B, C, H, 2H)`` maps.
@@ -342,9 +460,7 @@ def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[in
     rotation, fov = rotation.to(equi.device, dtype), fov.to(equi.device, dtype)
     if bool(((fov <= 0) | (fov >= 180)).any()):
         raise ValueError(f"fov must be in (0, 180) degrees, got {fov.tolist()}")
-    f = (w / 2) / torch.tan(torch.deg2rad(fov) / 2)
-    intr = torch.zeros(b, 3, 3, dtype=dtype, device=equi.device)
-    intr[:, 0, 0], intr[:, 1, 1], intr[:, 0, 2], intr[:, 1, 2], intr[:, 2, 2] = f, f, (w - 1) / 2, (h - 1) / 2, 1
+    intr = _intrinsics(fov, (h, w))
     c2w = _camera_to_world(rotation)
     ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=equi.device),
                             torch.arange(w, dtype=dtype, device=equi.device), indexing="ij")
@@ -368,16 +484,16 @@ class RandomEquirectRotation(K.GeometricAugmentationBase2D):
     Each sample draws ``yaw``, ``pitch`` and ``roll`` (degrees, uniform in their ranges, by kornia's
     ``PlainUniformGenerator``) and is resampled by :func:`rotate_equirect` with
     ``R = R_Y(yaw) R_Z(pitch) R_X(roll)`` and ``out(d) = in(R^T d)``: positive yaw turns the view right (the
-    content moves left by ``yaw W / 360`` columns), positive pitch tilts it up, positive roll turns the content
-    counter-clockwise (module docstring). Independent uniform angles are not uniform rotations; the default
-    (yaw only) keeps the horizon level.
+    content moves left by ``yaw W / 360`` columns), positive pitch tilts it up, positive roll turns the
+    content counter-clockwise (module docstring). Independent uniform angles are not uniform rotations; the
+    default (yaw only) keeps the horizon level.
 
     Kornia integration: ``transform_matrix`` records the ``(B, 3, 3)`` rotations ``R`` (input directions to
-    output directions; the identity for skipped samples), ``aug(x, params=aug._params)`` replays a draw exactly,
-    and ``inverse()`` (also :meth:`AugmentationSequential.inverse`) rotates by ``R^T``, giving the panorama
-    back up to resampling loss. Masks (``data_keys=["input", "mask"]``) rotate with nearest lookups. Boxes and
-    keypoints raise ``NotImplementedError``: the recorded transform is a rotation of directions, not a pixel
-    homography, so chaining it as one would be wrong. For the same reason the chained
+    output directions; the identity for skipped samples), ``aug(x, params=aug._params)`` replays a draw
+    exactly, and ``inverse()`` (also :meth:`AugmentationSequential.inverse`) rotates by ``R^T``, giving the
+    panorama back up to resampling loss. Masks (``data_keys=["input", "mask"]``) rotate with nearest lookups.
+    Boxes and keypoints raise ``NotImplementedError``: the recorded transform is a rotation of directions, not
+    a pixel homography, so chaining it as one would be wrong. For the same reason the chained
     ``AugmentationSequential.transform_matrix`` of a pipeline holding this augmentation is not a homography.
 
     Args:
@@ -398,14 +514,14 @@ class RandomEquirectRotation(K.GeometricAugmentationBase2D):
     Example:
         >>> _ = torch.manual_seed(0)
         >>> aug = RandomEquirectRotation(yaw=180.0, pitch=10.0, p=1.0)
-        >>> pano = torch.rand(2, 3, 32, 64)
+        >>> pano = torch.linspace(0, 1, 32).view(1, 1, 32, 1).expand(2, 3, 32, 64)  # a smooth panorama
         >>> out = aug(pano)
         >>> aug.transform_matrix.shape
         torch.Size([2, 3, 3])
         >>> torch.equal(aug(pano, params=aug._params), out)
         True
-        >>> (aug.inverse(out) - pano).abs().mean() < 0.1
-        tensor(True)
+        >>> bool((aug.inverse(out) - pano).abs().max() < 0.05)
+        True
     """
 
     def __init__(
@@ -428,9 +544,11 @@ class RandomEquirectRotation(K.GeometricAugmentationBase2D):
         self.flags = {"resample": _resample_mode(resample, ROTATION_MODES),
                       "area_samples": check_size(area_samples, "area_samples")}
 
-    def compute_transformation(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any]) -> Tensor:
-        angles = [params[n].to(device=input.device, dtype=compute_dtype(input)) for n in ("yaw", "pitch", "roll")]
-        return rotation_from_angles(*angles).to(input.dtype)
+    def compute_transformation(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any]
+                               ) -> Tensor:
+        # In float32 at least: a half-precision rotation would be off by a fraction of a texel.
+        dtype = compute_dtype(input)
+        return rotation_from_angles(*(params[n].to(input.device, dtype) for n in ("yaw", "pitch", "roll")))
 
     def compute_inverse_transformation(self, transform: Tensor) -> Tensor:
         return transform.transpose(-1, -2)  # exact for rotations, unlike a numerical inverse
@@ -439,6 +557,7 @@ class RandomEquirectRotation(K.GeometricAugmentationBase2D):
                         transform: Tensor | None = None) -> Tensor:
         if not isinstance(transform, Tensor):
             raise TypeError(f"expected the rotation (B, 3, 3) as `transform`, got {type(transform).__name__}")
+        check_equirect(input, f"{type(self).__name__} input")
         mode = _resample_mode(flags["resample"], ROTATION_MODES)
         return rotate_equirect(input, transform.to(input.device), mode, flags["area_samples"])
 
@@ -464,19 +583,19 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
 
     Each sample draws a view direction (``yaw``, ``pitch``), a ``roll`` and a horizontal ``fov`` (degrees) and
     is rendered by :func:`perspective_view`: the camera is the panorama's viewer turned by
-    ``R = R_Y(yaw) R_Z(pitch) R_X(roll)`` (positive yaw looks right, i.e. toward larger ``u``, positive pitch
-    up; yaw 0, pitch 0 looks at the panorama's centre pixel). With ``uniform_sphere`` (the default) the pitch is
-    drawn so that view directions are uniform on the sphere band between the pitch limits (``sin(pitch)``
-    uniform); otherwise the pitch is uniform in degrees.
+    ``R = R_Y(yaw) R_Z(pitch) R_X(roll)`` (positive yaw looks right, i.e. toward larger ``u``, positive
+    pitch up; yaw 0, pitch 0 looks at the panorama's centre pixel). With ``uniform_sphere`` (the default) the
+    pitch is drawn so that view directions are uniform on the sphere band between the pitch limits
+    (``sin(pitch)`` uniform); otherwise the pitch is uniform in degrees.
 
-    Cameras (OpenCV: ``x`` right, ``y`` down, looking along ``+z``): ``_params["intrinsics"]`` ``K`` ``(B, 3, 3)``
-    in pixels and ``_params["rotation"]`` ``R_wc`` ``(B, 3, 3)`` world-to-camera, so a world direction ``d``
-    projects to the pixel ``(x, y, 1) ~ K R_wc d``; :meth:`camera` returns them. With ``return_camera=True``
-    the call returns ``(views, K, R_wc)`` (not composable in ``AugmentationSequential``, which expects a
-    tensor). ``transform_matrix`` records the projections ``P = K R_wc`` (world direction to homogeneous pixel)
-    and ``inverse()`` projects views back onto a panorama of the input's size (zeros outside the views). Boxes
-    and keypoints raise ``NotImplementedError``. Every sample is cropped (a crop changes the shape, so it
-    cannot be skipped).
+    Cameras (OpenCV: ``x`` right, ``y`` down, looking along ``+z``): ``_params["intrinsics"]`` ``K``
+    ``(B, 3, 3)`` in pixels and ``_params["rotation"]`` ``R_wc`` ``(B, 3, 3)`` world-to-camera, so a world
+    direction ``d`` projects to the pixel ``(x, y, 1) ~ K R_wc d``; :meth:`camera` returns them. With
+    ``return_camera=True`` the call returns ``(views, K, R_wc)`` (not composable in
+    ``AugmentationSequential``, which expects a tensor). ``transform_matrix`` records the projections
+    ``P = K R_wc`` (world direction to homogeneous pixel) and ``inverse()`` projects views back onto a
+    panorama of the input's size (zeros outside the views). Boxes and keypoints raise
+    ``NotImplementedError``. Every sample is cropped (a crop changes the shape, so it cannot be skipped).
 
     Args:
         size: ``(h, w)`` of the views.
@@ -515,10 +634,11 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         self.size = (check_size(size[0], "size[0]"), check_size(size[1], "size[1]"))
         fov_range = (float(fov), float(fov)) if isinstance(fov, int | float) else tuple(map(float, fov))
         if len(fov_range) != 2 or not 0 < fov_range[0] <= fov_range[1] < 180:
-            raise ValueError(f"fov must be a number or a (min, max) range within (0, 180) degrees, got {fov!r}")
+            raise ValueError(f"fov must be a number or a (min, max) range in (0, 180) degrees, got {fov!r}")
         lo, hi = (-float(pitch), float(pitch)) if isinstance(pitch, int | float) else tuple(map(float, pitch))
         if not -90 <= lo <= hi <= 90:
-            raise ValueError(f"pitch must be a number or a (min, max) range within [-90, 90] degrees, got {pitch!r}")
+            raise ValueError(f"pitch must be a number or a (min, max) range in [-90, 90] degrees, "
+                             f"got {pitch!r}")
         pitch_sampler = ((math.sin(math.radians(lo)), math.sin(math.radians(hi))), "pitch_sin", None, None) \
             if uniform_sphere else ((lo, hi), "pitch", None, None)
         self._param_generator = rg.PlainUniformGenerator(
@@ -534,16 +654,8 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
             params["pitch"] = torch.rad2deg(torch.asin(params.pop("pitch_sin").clamp(-1, 1)))
         rot = rotation_from_angles(params["yaw"], params["pitch"], params["roll"])
         params["rotation"] = _camera_to_world(rot).transpose(1, 2)
-        params["intrinsics"] = self._intrinsics(params["fov"])
+        params["intrinsics"] = _intrinsics(params["fov"], self.size)
         return params
-
-    def _intrinsics(self, fov: Tensor) -> Tensor:
-        h, w = self.size
-        f = (w / 2) / torch.tan(torch.deg2rad(fov) / 2)
-        intr = torch.zeros(*fov.shape, 3, 3, dtype=fov.dtype, device=fov.device)
-        intr[..., 0, 0], intr[..., 1, 1], intr[..., 0, 2], intr[..., 1, 2], intr[..., 2, 2] = \
-            f, f, (w - 1) / 2, (h - 1) / 2, 1
-        return intr
 
     def camera(self, params: dict[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
         """``(K, R_wc)`` ``(B, 3, 3)`` of the last call (or of ``params``), computed from the angles."""
@@ -551,9 +663,10 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         if not params:
             raise RuntimeError("no views drawn yet: call the augmentation first, or pass params")
         rot = rotation_from_angles(params["yaw"], params["pitch"], params["roll"])
-        return self._intrinsics(params["fov"]), _camera_to_world(rot).transpose(1, 2)
+        return _intrinsics(params["fov"], self.size), _camera_to_world(rot).transpose(1, 2)
 
-    def compute_transformation(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any]) -> Tensor:
+    def compute_transformation(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any]
+                               ) -> Tensor:
         intr, r_wc = self.camera(params)
         return (intr @ r_wc).to(device=input.device, dtype=input.dtype)
 
@@ -577,8 +690,8 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         grid = torch.stack([(2 * pix[..., 0] / z + 1) / w - 1, (2 * pix[..., 1] / z + 1) / h - 1], -1)
         grid = torch.where(front.unsqueeze(-1), grid, torch.full_like(grid, -2.0))  # behind: outside the view
         mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
-        out = F.grid_sample(input.to(dtype), grid.view(b, size[0], size[1], 2), mode=mode, padding_mode="zeros",
-                            align_corners=False)
+        out = F.grid_sample(input.to(dtype), grid.view(b, size[0], size[1], 2), mode=mode,
+                            padding_mode="zeros", align_corners=False)
         return out.to(input.dtype)
 
     def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Any:
@@ -588,8 +701,8 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         return (views, *self.camera())
 
     def transform_boxes(self, *args: Any, **kwargs: Any) -> Any:
-        raise NotImplementedError("Boxes cannot follow a perspective view of a panorama: its recorded transform "
-                                  "projects directions, it is not a pixel homography")
+        raise NotImplementedError("Boxes cannot follow a perspective view of a panorama: its recorded "
+                                  "transform projects directions, it is not a pixel homography")
 
     def transform_keypoints(self, *args: Any, **kwargs: Any) -> Any:
         raise NotImplementedError("Keypoints cannot follow a perspective view of a panorama: its recorded "
@@ -606,26 +719,30 @@ class RandomEnvironmentLighting(nn.Module):
     r"""Relight normal buffers with random environments from a bank, each turned by a random yaw.
 
     For each sample an environment ``k`` (uniformly) and a yaw (degrees, uniform in its range) are drawn by
-    kornia's ``PlainUniformGenerator``; the image is the environment, rotated as :class:`RandomEquirectRotation`
-    rotates it (``R = R_Y(yaw)``, ``env'(d) = env(R^T d)``), looked up along the mirror reflection of an
-    orthographic view along ``-Z``:
+    kornia's ``PlainUniformGenerator``; the environment is rotated as :class:`RandomEquirectRotation` rotates
+    it (``R = R_Y(yaw)``, ``env'(d) = env(R^T d)``) and the normals are shaded by the deferred-shading layer,
+    :func:`torchenv.shading.shade`, with an orthographic view along ``-Z`` and no background:
 
     .. math::
 
         r = v - 2 (v \cdot n) n, \quad v = (0, 0, -1), \qquad
         \text{image} = \text{mask} \cdot \text{env}_k(R^\top r)
 
-    with ``n`` the unit normals (bilinear, seamless lookups by :func:`torchenv.sampling.radial_sample`; no
-    roughness prefiltering). Gradients flow to the normals and to the bank.
+    (a mirror; with ``fresnel`` Schlick's term blends in a grey base). The rotation is applied to the view and
+    the normals instead of the map (reflection commutes with rotations): nothing is resampled. Unit normals
+    are not required; zero normals see through (``r = v``). Gradients flow to the normals and to the bank.
 
     Args:
-        envs: a bank ``(N, C, H, 2H)``, or a list of ``(C, H, 2H)`` / ``(1, C, H, 2H)`` maps (sizes may differ,
-            the channel count may not). Kept as buffers (they move with the module).
+        envs: a bank ``(N, C, H, 2H)``, or a list of ``(C, H, 2H)`` / ``(1, C, H, 2H)`` maps (sizes may
+            differ, the channel count may not). Kept as buffers (they move with the module).
         yaw: a number ``x`` for ``(-x, x)`` or a ``(min, max)`` range, degrees.
         same_on_batch: one environment and yaw for the whole batch.
+        lod, bias: the reflection's level of detail, as in :func:`~torchenv.shading.shade`; other than
+            ``"none"``, each map's :func:`~torchenv.mip.pole_aware_pyramid` is built once, here.
+        fresnel, f0: as in :func:`~torchenv.shading.shade`.
 
     ``forward(normals (B, 3, h, w), mask (B, 1, h, w), params=None) -> (images (B, C, h, w), params)``;
-    ``params`` holds ``"env_index"`` ``(B,)`` int64 and ``"yaw"`` ``(B,)``, and replays a draw when passed back.
+    ``params`` holds ``"env_index"`` ``(B,)`` int64 and ``"yaw"`` ``(B,)``; passing it back replays a draw.
 
     Example:
         >>> _ = torch.manual_seed(0)
@@ -637,60 +754,65 @@ class RandomEnvironmentLighting(nn.Module):
     """
 
     def __init__(self, envs: Tensor | Sequence[Tensor], yaw: float | tuple[float, float] = 180.0,
-                 same_on_batch: bool = False) -> None:
+                 same_on_batch: bool = False, lod: str = "none", bias: float = 0.0, fresnel: bool = False,
+                 f0: float = 0.04) -> None:
         super().__init__()
         maps = list(envs.unbind(0)) if isinstance(envs, Tensor) and envs.dim() == 4 else list(envs)
         if not maps:
             raise ValueError("envs is empty: give a bank (N, C, H, 2H) or a list of (C, H, 2H) maps")
-        channels = None
+        self.lod = check_choice(lod, LODS, "lod")
+        self.shading = {"bias": float(bias), "fresnel": bool(fresnel), "f0": float(f0)}
+        self.levels: list[int] = []
         for i, env in enumerate(maps):
             env = check_equirect(env if env.dim() == 4 else env.unsqueeze(0), f"envs[{i}]")
             if env.shape[0] != 1:
-                raise ValueError(f"envs[{i}] must be one map (C, H, 2H) or (1, C, H, 2H), got {tuple(env.shape)}")
-            if channels is not None and env.shape[1] != channels:
-                raise ValueError(f"envs[{i}] has {env.shape[1]} channels, envs[0] has {channels}")
-            channels = env.shape[1]
-            self.register_buffer(f"env_{i}", env)
-        self.count = len(maps)
+                raise ValueError(f"envs[{i}] must be one map (C, H, 2H) or (1, C, H, 2H), "
+                                 f"got {tuple(env.shape)}")
+            if env.shape[1] != maps[0].shape[-3]:
+                raise ValueError(f"envs[{i}] has {env.shape[1]} channels, envs[0] has {maps[0].shape[-3]}")
+            pyramid = [env] if lod == "none" else pole_aware_pyramid(env)
+            for k, level in enumerate(pyramid):
+                self.register_buffer(f"env_{i}_{k}", level)
+            self.levels.append(len(pyramid))
         self.same_on_batch = same_on_batch
         self._param_generator = rg.PlainUniformGenerator((yaw, "yaw", 0.0, (-360.0, 360.0)),
                                                          ((0.0, 1.0), "env_u", None, None))
         self._params: dict[str, Tensor] = {}
 
-    def envs(self) -> list[Tensor]:
-        """The bank, as ``(1, C, H, 2H)`` maps."""
-        return [getattr(self, f"env_{i}") for i in range(self.count)]
+    def envs(self) -> list[list[Tensor]]:
+        """The bank: a pyramid (a list of ``(1, C, H, 2H)`` levels, one level for ``lod="none"``) per map."""
+        return [[getattr(self, f"env_{i}_{k}") for k in range(n)] for i, n in enumerate(self.levels)]
 
     def forward_parameters(self, batch: int) -> dict[str, Tensor]:
         params = self._param_generator((batch,), self.same_on_batch)
-        params["env_index"] = (params.pop("env_u") * self.count).long().clamp(max=self.count - 1)
+        count = len(self.levels)
+        params["env_index"] = (params.pop("env_u") * count).long().clamp(max=count - 1)
         return params
 
     def forward(self, normals: Tensor, mask: Tensor, params: dict[str, Tensor] | None = None
                 ) -> tuple[Tensor, dict[str, Tensor]]:
         check_float(normals, "normals")
-        check_float(mask, "mask")
         if normals.dim() != 4 or normals.shape[1] != 3:
             raise ValueError(f"normals must be (B, 3, h, w), got shape {tuple(normals.shape)}")
         b, _, h, w = normals.shape
-        if mask.shape != (b, 1, h, w):
-            raise ValueError(f"mask must be ({b}, 1, {h}, {w}) like the normals, got shape {tuple(mask.shape)}")
+        if not isinstance(mask, Tensor) or mask.shape != (b, 1, h, w):
+            raise ValueError(f"mask must be ({b}, 1, {h}, {w}) like the normals, "
+                             f"got {tuple(getattr(mask, 'shape', ()))}")
         params = self.forward_parameters(b) if params is None else params
         self._params = params
+        out_dtype = normals.dtype
         idx = params["env_index"].to(normals.device)
         yaw = params["yaw"].to(device=normals.device, dtype=compute_dtype(normals))
-        n = F.normalize(normals.to(yaw.dtype), dim=1).permute(0, 2, 3, 1)  # (B, h, w, 3)
-        view = n.new_tensor([0.0, 0.0, -1.0])
-        refl = view - 2 * (n * view).sum(-1, keepdim=True) * n
         zero = torch.zeros_like(yaw)
-        dirs = refl.reshape(b, -1, 3) @ rotation_from_angles(yaw, zero, zero)  # rows (R^T r)^T
-        envs = self.envs()
-        out = None
+        rot_t = rotation_from_angles(yaw, zero, zero).transpose(1, 2)
+        # Turn the view and the normals by R^T instead of the map by R: env'(r) = env(R^T r).
+        normals = torch.einsum("bij,bjhw->bihw", rot_t, normals.to(yaw.dtype))
+        rays = (rot_t @ yaw.new_tensor([0.0, 0.0, -1.0])).view(b, 1, 1, 3).expand(b, h, w, 3)
+        envs, out = self.envs(), None
         for k in idx.unique().tolist():
             sel = (idx == k).nonzero().squeeze(1)
-            # One lookup for every sample lit by environment k: their directions stacked as rows of one image.
-            val = radial_sample(envs[k], dirs[sel].reshape(1, -1, w, 3))
-            val = val.view(-1, sel.numel(), h, w).transpose(0, 1)
+            val = shade(normals[sel], mask[sel], rays[sel], envs[k], lod=self.lod, background=False,
+                        **self.shading)
             out = val.new_zeros(b, *val.shape[1:]) if out is None else out
             out = out.index_copy(0, sel, val)
-        return (out * mask).to(normals.dtype), params
+        return out.to(out_dtype), params

@@ -16,7 +16,7 @@ by one isotropic kernel of constant angular size, a spherical Gaussian (von Mise
 ``L_k(c) = sum_d K_k(c, d) omega(d) L_0(d) / sum_d K_k(c, d) omega(d)``. :func:`brute_force_level` evaluates
 exactly that, in float64, over every texel (the reference of the tests and the benchmark).
 
-How the fast path gets it in ``O(log W)`` per texel (no loop over the sphere):
+How the fast path gets it in ``O(log W)`` per texel (row FFTs; no loop over the sphere):
 
 * **The kernel factorises exactly in latitude-longitude.** With colatitudes ``t_c, t_d`` and
   ``dphi = phi_d - phi_c``, ``c . d - 1 = (cos(t_d - t_c) - 1) + sin t_c sin t_d (cos dphi - 1)``, so
@@ -26,15 +26,18 @@ How the fast path gets it in ``O(log W)`` per texel (no loop over the sphere):
   degrees) with exactly their true weight; no mirrored rows are needed.
 * **Rows are filtered in the Fourier domain** (``rfft`` of each row, a real per-row transfer function, the
   stride-2 decimation as a spectrum fold, ``irfft``): every width, up to the full row, costs the same.
-* **Away from the poles the pair weight is separable** (``sin t_d ~ sin t_c``; the error in the horizontal
-  variance is third order in the kernel width over the colatitude): a banded vertical pass (a block-banded
-  ``matmul``, solid-angle weighted), then one transfer function per output row. The few rows next to each
-  pole (and every row of the small levels) use the exact per-pair weights.
+* **Away from the poles the pair weight is separable** (``sin t_d ~ sin t_c``): a banded vertical pass (a
+  block-banded ``matmul``; each source row weighted by the pair factor, its solid angle and the mass of its
+  row kernel, so a map constant along rows comes out exact), then one row kernel of concentration
+  ``kappa sin^2 t_c`` per output row. What is left is the spread of the row widths across the taps, relative
+  size ~ ``sigma / colatitude``: the first 8 rows at each pole (and every row of levels of <= 16 rows) use
+  the exact per-pair weights instead.
 * **Levels are built recursively**, level ``k`` from level ``k-1`` with an increment ``kappa_inc`` chosen so
   that the composition matches ``K_k`` (exactly in the first spherical harmonic: ``A(kappa_inc) =
   A(kappa_k) / A(kappa_{k-1})`` with ``A(kappa) = coth kappa - 1 / kappa``, i.e. ``sigma_inc^2 ~ sigma_k^2 -
-  sigma_{k-1}^2``). Level 1 is exact (up to the separable bulk); coarser levels differ from the one-pass
+  sigma_{k-1}^2``). Level 1 is exact up to the separable bulk; coarser levels differ from the one-pass
   kernel by the resampling of the intermediate level, which ``sigma = 0.5`` keeps small (see the benchmark).
+  Levels of <= 8 rows are one dense step from the last level of >= 64 rows (or from level 0).
 
 :func:`naive_pyramid` (2x2 average chain) and :func:`sin_weighted_pyramid` (rows weighted by ``sin`` of the
 colatitude, no horizontal widening, as OpenImageIO's ``maketx --envlatl``) are the baselines.
@@ -43,6 +46,7 @@ colatitude, no horizontal widening, as OpenImageIO's ``maketx --envlatl``) are t
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -65,7 +69,7 @@ __all__ = [
 ]
 
 _TAIL = 4.5  # vertical taps reach 4.5 sigma: the dropped tail weighs < 1e-5
-_POLE_ROWS = 3  # rows per pole (at least) that get the exact per-pair weights
+_POLE_ROWS = 8  # rows per pole (at least) with exact per-pair weights: the bulk error ~ sigma / colatitude
 _BLOCK = 32  # output rows per block of the banded vertical matmul
 _DENSE = 8  # levels of at most this many rows: one dense step from the last level of >= _DENSE_SRC rows
 _DENSE_SRC = 64
@@ -168,6 +172,8 @@ def _plan_cpu(hp: int, kappa: float) -> _Plan:
 
     # Small levels: every row exact, reading every source row. Else a few rows per pole.
     pole = h if h <= _SMALL else max(_POLE_ROWS, math.ceil((taps - 1) / 2))
+    if 2 * pole >= h:
+        pole = h
     exact_src = hp if pole == h else min(hp, 2 * pole + taps)
     ti = out_theta[:pole].view(-1, 1)
     tr = src_theta[:exact_src].view(1, -1)
@@ -185,8 +191,12 @@ def _plan_cpu(hp: int, kappa: float) -> _Plan:
     b0 = torch.arange(nb, dtype=torch.float64).view(-1, 1, 1)
     glob = 2 * block * b0 + s
     valid = (s >= 2 * l - p) & (s <= 2 * l + taps) & (glob >= 0) & (glob < hp)
-    wgt = vertical((block * b0 + l + 0.5) * (math.pi / h), (glob + 0.5) * (math.pi / hp))
-    a = torch.where(valid, wgt * omega[glob.clamp(0, hp - 1).long()], torch.zeros(()))
+    ti = (block * b0 + l + 0.5) * (math.pi / h)
+    tr = (glob + 0.5) * (math.pi / hp)
+    # Each pair also weighs the mass of its row kernel, ~ i0e(kappa sin t_c sin t_d) (the exact path's qsum): so
+    # the bulk is exact for maps that are constant along rows, and only the row widths are approximated.
+    mass = torch.special.i0e(kappa * torch.sin(ti) * torch.sin(tr).clamp_min(0))
+    a = torch.where(valid, vertical(ti, tr) * mass * omega[glob.clamp(0, hp - 1).long()], torch.zeros(()))
     a = a / a.sum(-1, keepdim=True).clamp_min(1e-300)
     q = math.ceil(p / 2)  # rows of a block that reach into a neighbouring block
     real, qsum = _row_transfer(kappa * torch.sin(out_theta[pole : h - pole]) ** 2, w_in)
@@ -257,7 +267,7 @@ def _dense_cpu(h_src: int, h_out: int, kappa: float) -> Tensor:
     src = equirect_dirs(h_src, dtype=torch.float64).reshape(-1, 3)
     omega = equirect_texel_solid_angle(h_src).view(-1, 1).expand(h_src, 2 * h_src).reshape(-1)
     dst = equirect_dirs(h_out, dtype=torch.float64).reshape(-1, 3)
-    w = torch.exp(-0.5 * kappa * torch.cdist(dst, src).square()) * omega  # c . d - 1 = -|c - d|^2 / 2
+    w = torch.exp(kappa * (dst @ src.T - 1.0)) * omega
     return w / w.sum(-1, keepdim=True)
 
 
@@ -293,6 +303,9 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
     ``sigma_k = sigma 2^k pi / H`` (see the module docstring for the factorisation that makes it fast).
     Near the poles the row footprint widens as ``1 / sin(colatitude)`` up to the full row, and the kernel
     reaches across the pole.
+
+    Texels must be finite: the row FFTs would spread a NaN or inf over whole rows of every level (clean a
+    map with ``torch.nan_to_num`` first, as ``maketx --fixnan`` does).
 
     Args:
         equi: ``(B, C, H, 2H)`` map, any channels; float16/bfloat16 are filtered in float32.
@@ -387,7 +400,9 @@ def sin_weighted_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor
     return out
 
 
-def brute_force_level(equi: Tensor, k: int, sigma: float = 0.5, chunk: int = 1 << 22) -> Tensor:
+def brute_force_level(
+    equi: Tensor, k: int, sigma: float = 0.5, rows: Sequence[int] | None = None, chunk: int = 1 << 22
+) -> Tensor:
     """Reference (float64, slow by design): level ``k`` of :func:`pole_aware_pyramid` by direct summation.
 
     For every level-``k`` texel centre ``c`` and every level-0 texel ``d`` (its centre direction and solid
@@ -398,31 +413,33 @@ def brute_force_level(equi: Tensor, k: int, sigma: float = 0.5, chunk: int = 1 <
         equi: ``(B, C, H, 2H)``; ``H`` divisible by ``2^k``.
         k: level, ``>= 0`` (0 returns the map in float64).
         sigma: as in :func:`pole_aware_pyramid`.
+        rows: only these output rows (all by default), for bigger maps.
         chunk: kernel entries evaluated at a time.
 
     Returns:
-        ``(B, C, H / 2^k, 2H / 2^k)`` float64.
+        ``(B, C, H / 2^k, 2H / 2^k)`` float64 (``(B, C, len(rows), 2H / 2^k)`` with ``rows``).
     """
     equi = check_equirect(equi, "equi").double()
     b, c, height, width = equi.shape
     if k < 0 or height % (2**k):
         raise ValueError(f"level {k} needs H divisible by 2^{k}, got H = {height}")
-    if k == 0:
-        return equi
-    kappa = level_kappa(height, k, sigma)
     hk = height // 2**k
+    rows = list(range(hk)) if rows is None else list(rows)
+    if k == 0:
+        return equi[:, :, rows]
+    kappa = level_kappa(height, k, sigma)
     src = equirect_dirs(height, equi.device, torch.float64).reshape(-1, 3)
     omega = equirect_texel_solid_angle(height, equi.device).view(-1, 1).expand(height, width).reshape(-1)
-    dst = equirect_dirs(hk, equi.device, torch.float64).reshape(-1, 3)
+    dst = equirect_dirs(hk, equi.device, torch.float64)[rows].reshape(-1, 3)
     vals = equi.reshape(b * c, -1).T  # (N0, B C)
-    rows = max(1, chunk // src.shape[0])
+    step = max(1, chunk // src.shape[0])
     out = []
-    for s in range(0, dst.shape[0], rows):
-        d = dst[s : s + rows]
-        # c . d - 1 = -|c - d|^2 / 2 for unit vectors, without cancellation
-        wgt = torch.exp(-0.5 * kappa * torch.cdist(d, src).square()) * omega
+    for s in range(0, dst.shape[0], step):
+        d = dst[s : s + step]
+        # c . d - 1 in float64: its rounding (~1e-16) is far below the kernel's scale 1 / kappa
+        wgt = torch.exp(kappa * (d @ src.T - 1.0)) * omega
         out.append((wgt @ vals) / wgt.sum(-1, keepdim=True))
-    return torch.cat(out).T.reshape(b, c, hk, 2 * hk)
+    return torch.cat(out).T.reshape(b, c, len(rows), 2 * hk)
 
 
 # --------------------------------------------------------------------------------------------- cube maps
@@ -432,10 +449,12 @@ def cube_mip_chain(cube: Tensor, levels: int | None = None) -> list[Tensor]:
     """Mip chain of a cube map ``(B, 6, C, S, S)``: each level the 2x2 mean of the previous, face by face.
 
     Plain averaging is correct enough for cube faces, unlike equirect maps: a face texel's solid angle varies
-    smoothly across the face (by at most 3 sqrt(3) ~ 5.2x from centre to corner), so the four texels of a
-    2x2 block differ by less than ``~ 3 / S`` in relative solid angle (exactly 0 at ``S = 2``) and a box is a
-    near-isotropic footprint everywhere; there is no pole. Filtering across face edges is left to the
-    seamless lookup (:func:`torchenv.sampling.cube_sample`).
+    smoothly across the face (by at most 3 sqrt(3) ~ 5.2x from centre to corner, against up to ``H``x along an
+    equirect column), so the four texels of a 2x2 block differ by less than ``6 / S`` in relative solid angle
+    (about ``4.3 / S`` for large ``S``: 1.7% at ``S = 256``; 0 at ``S = 2``), and a texel's footprint is never
+    more than sqrt(2)x longer one way than the other, so the box is a near-isotropic footprint everywhere; there
+    is no pole. Filtering across face edges is left to the seamless lookup
+    (:func:`torchenv.sampling.cube_sample`).
 
     Args:
         cube: ``(B, 6, C, S, S)``; float16/bfloat16 are averaged in float32.

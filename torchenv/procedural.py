@@ -14,7 +14,7 @@ import torch
 from torch import Tensor
 
 from ._checks import check_float, check_size
-from .geometry import cube_dirs, sanitize_dirs
+from .geometry import components, cube_to_dir, sanitize_dirs
 
 __all__ = ["SUN_DIRECTION", "sky", "default_cube_map"]
 
@@ -42,7 +42,7 @@ def sky(dirs: Tensor) -> Tensor:
     check_float(dirs, "dirs")
     d, _ = sanitize_dirs(dirs)
     d = d / d.norm(dim=-1, keepdim=True)
-    x, y, z = d.unbind(-1)
+    x, y, z = components(d)  # contiguous: strided elementwise kernels are several times slower
     rgb = lambda r, g, b: torch.tensor([r, g, b], dtype=d.dtype, device=d.device)  # noqa: E731
     up = y.clamp(min=0).unsqueeze(-1)
     sky_col = rgb(0.9, 1.0, 1.15) * (1 - up) ** 3 + rgb(0.15, 0.35, 0.9) * (1 - (1 - up) ** 3)
@@ -79,13 +79,15 @@ def sky(dirs: Tensor) -> Tensor:
 
 def default_cube_map(
     face_size: int = 256,
-    supersample: int = 2,
+    supersample: int = 1,
     device: torch.device | str | None = None,
     dtype: torch.dtype = torch.float32,
 ) -> Tensor:
-    """Bake :func:`sky` into a cube map ``(1, 6, 3, S, S)`` (GL face order).
+    """Bake :func:`sky` into a cube map ``(1, 6, 3, S, S)`` (GL face order), computed in ``dtype``.
 
-    Each texel is the mean of ``supersample^2`` stratified samples, so edges are antialiased.
+    Each texel is the mean of ``supersample^2`` stratified samples (1: the texel centre). About 1.5 s for
+    6 x 1024^2 in float32 on 2 cores; point sampling aliases only at the scene's hard edges (checker squares,
+    windows, the sun's rim), which the mip pyramids and the reflections' levels of detail filter.
 
     Example:
         >>> default_cube_map(8).shape
@@ -93,7 +95,11 @@ def default_cube_map(
     """
     check_size(face_size, "face_size")
     check_size(supersample, "supersample")
-    k = supersample
-    d = cube_dirs(face_size * k, device, torch.float64)  # (6, S k, S k, 3)
-    c = sky(d).view(6, face_size, k, face_size, k, 3).mean((2, 4))
-    return c.permute(0, 3, 1, 2).unsqueeze(0).to(dtype).contiguous()
+    s, k = face_size, supersample
+    c = (torch.arange(s * k, device=device, dtype=dtype) + 0.5) / (s * k)
+    st = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1)
+    out = torch.empty(1, 6, 3, s, s, device=device, dtype=dtype)
+    for f in range(6):  # a face at a time keeps the temporaries of sky() small
+        d = cube_to_dir(torch.full((s * k, s * k), f, dtype=torch.long, device=device), st)
+        out[0, f] = sky(d).view(s, k, s, k, 3).mean((1, 3)).permute(2, 0, 1)
+    return out

@@ -188,6 +188,17 @@ class _Atlas:
     def levels(self) -> int:
         return len(self.rows)
 
+    def broadcast(self, batch: int) -> _Atlas:
+        """The atlas with a batch of 1 expanded (a view) to ``batch``."""
+        if self.tex.shape[0] == batch:
+            return self
+        return _Atlas(self.tex.expand(batch, -1, -1, -1), self.table, self.rows)
+
+
+def levels_dtype(tex: Textures) -> torch.dtype:
+    """The dtype a lookup returns: that of the (first) texture."""
+    return tex[0].dtype if isinstance(tex, list | tuple) else tex.dtype
+
 
 def _pack(padded: list[Tensor], layout: list[tuple[int, int]], height: int, width: int) -> Tensor:
     b, c = padded[0].shape[:2]
@@ -378,8 +389,8 @@ def radial_sample(
     Args:
         tex: ``(B, C, H, 2H)`` map, or a pyramid: a list of such maps from finest to coarsest
             (e.g. :class:`~torchenv.mip.PoleAwareMipPyramid`). Any channel count; HDR values are not clamped.
-        dirs: ``(B, h, w, 3)`` directions (a batch of 1 broadcasts), need not be normalised. Zero or non-finite
-            directions look up the north pole (+Y) and get a zero gradient.
+        dirs: ``(B, h, w, 3)`` directions, need not be normalised; a batch of 1 on either side broadcasts.
+            Zero or non-finite directions look up the north pole (+Y) and get a zero gradient.
         mode: ``"nearest"``, ``"linear"`` (alias ``"bilinear"``), ``"linear-mipmap-nearest"`` or
             ``"linear-mipmap-linear"`` (trilinear, like ``textureLod``). Non-mipmap modes read level 0.
         lod: level of detail: a float, or a tensor ``(B,)`` or ``(B, h, w)``; clamped to the pyramid.
@@ -395,9 +406,13 @@ def radial_sample(
     """
     check_choice(mode, MODES, "mode")
     levels = _as_levels(tex, check_equirect, "tex")
-    b = levels[0].shape[0]
-    dirs = check_dirs(dirs, b, levels[0].device)
-    atlas = _equirect_atlas(levels) if mode in _MIP_MODES else _equirect_atlas(levels[:1])
+    dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
+    atlas = _equirect_atlas(levels if mode in _MIP_MODES else levels[:1])
+    return _radial(atlas, dirs, mode, lod, bias, levels_dtype(tex))
+
+
+def _radial(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
+    atlas = atlas.broadcast(dirs.shape[0])
     lon, colat = dir_to_lonlat(dirs.to(atlas.tex.dtype), from_minus_x=True)
     return _sample(
         atlas,
@@ -406,7 +421,7 @@ def radial_sample(
         lod,
         bias,
         dirs.shape[:3],
-        tex[0].dtype if isinstance(tex, list | tuple) else tex.dtype,
+        out_dtype,
     )
 
 
@@ -438,9 +453,13 @@ def cube_sample(
     """
     check_choice(mode, MODES, "mode")
     levels = _as_levels(cube, check_cube, "cube")
-    b = levels[0].shape[0]
-    dirs = check_dirs(dirs, b, levels[0].device)
+    dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
     atlas = _cube_mip_atlas(levels if mode in _MIP_MODES else levels[:1])
+    return _cube(atlas, dirs, mode, lod, bias, levels_dtype(cube))
+
+
+def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
+    atlas = atlas.broadcast(dirs.shape[0])
     d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
     face, s, t = cube_coords(d)
     return _sample(
@@ -450,12 +469,36 @@ def cube_sample(
         lod,
         bias,
         dirs.shape[:3],
-        cube[0].dtype if isinstance(cube, list | tuple) else cube.dtype,
+        out_dtype,
     )
+
+
+class _AtlasCache:
+    """The padded atlas of the last textures seen, reused while they are the same tensors, unmodified.
+
+    Only for textures that need no gradient (a cached atlas would carry a stale graph).
+    """
+
+    def __init__(self) -> None:
+        self.key: tuple = ()
+        self.levels: list[Tensor] = []  # held so that identity checks cannot be fooled by a reused id
+        self.atlas: _Atlas | None = None
+
+    def get(self, levels: list[Tensor], build) -> _Atlas:
+        if torch.is_grad_enabled() and any(t.requires_grad for t in levels):
+            return build(levels)
+        key = tuple((t._version, t.shape, t.dtype, t.device) for t in levels)
+        same = len(levels) == len(self.levels) and all(a is b for a, b in zip(levels, self.levels, strict=True))
+        if not (same and key == self.key and self.atlas is not None):
+            self.atlas, self.levels, self.key = build(levels), list(levels), key
+        return self.atlas
 
 
 class RadialSample(nn.Module):
     """Module form of :func:`radial_sample`: ``forward(tex, dirs, lod=None) -> (B, C, h, w)``.
+
+    The padded texture (or pyramid atlas) is kept and reused while the same texture tensors come back
+    unmodified and need no gradient, so shading a stream of frames from one environment pads it once.
 
     Example:
         >>> RadialSample("linear-mipmap-linear", bias=1.0)([torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)],
@@ -467,18 +510,31 @@ class RadialSample(nn.Module):
         super().__init__()
         self.mode = check_choice(mode, MODES, "mode")
         self.bias = float(bias)
+        self._cache = _AtlasCache()
 
     def forward(self, tex: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
-        return radial_sample(tex, dirs, self.mode, lod, self.bias)
+        levels = _as_levels(tex, check_equirect, "tex")
+        levels = levels if self.mode in _MIP_MODES else levels[:1]
+        dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
+        atlas = self._cache.get(levels, _equirect_atlas)
+        return _radial(atlas, dirs, self.mode, lod, self.bias, levels_dtype(tex))
 
 
 class CubeSample(nn.Module):
-    """Module form of :func:`cube_sample`: ``forward(cube, dirs, lod=None) -> (B, C, h, w)``."""
+    """Module form of :func:`cube_sample`: ``forward(cube, dirs, lod=None) -> (B, C, h, w)``.
+
+    Like :class:`RadialSample`, it reuses the padded cube atlas while the same cube tensors come back.
+    """
 
     def __init__(self, mode: str = "bilinear", bias: float = 0.0) -> None:
         super().__init__()
         self.mode = check_choice(mode, MODES, "mode")
         self.bias = float(bias)
+        self._cache = _AtlasCache()
 
     def forward(self, cube: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
-        return cube_sample(cube, dirs, self.mode, lod, self.bias)
+        levels = _as_levels(cube, check_cube, "cube")
+        levels = levels if self.mode in _MIP_MODES else levels[:1]
+        dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
+        atlas = self._cache.get(levels, _cube_mip_atlas)
+        return _cube(atlas, dirs, self.mode, lod, self.bias, levels_dtype(cube))

@@ -21,9 +21,9 @@ Level of detail of the ``E(R)`` lookup (``lod``):
   (:func:`torchenv.lod.pixel_lod`, ``mode="arc"``), plus ``bias``;
 * ``"object"``: one level per image/object, :class:`torchenv.lod.ObjectMipLevel` over the mask, plus ``bias``.
 
-Neighbours outside the mask never enter the per-pixel differences (they are replaced by their inside
-neighbour first), so silhouettes are not blurred; edges *inside* the object (facets of a flat-shaded mesh,
-occlusion edges) are: there ``R`` jumps. That is the deferred-shading artefact the per-object level avoids.
+Neighbours outside the mask never enter the per-pixel differences, so silhouettes are not blurred; edges *inside*
+the object (facets of a flat-shaded mesh, occlusion edges) are: there ``R`` jumps. That is the deferred-shading
+artefact the per-object level avoids.
 
 ``lookup="orange-book"`` is the textbook equirect lookup of the OpenGL Shading Language book (the "Orange
 Book", Rost and Kessenich, 3Dlabs' ``envmap.frag``), see :func:`orange_book_coords`, with the hardware's
@@ -45,7 +45,7 @@ from torch import Tensor, nn
 
 from ._checks import check_choice, check_cube, check_equirect, check_float, compute_dtype
 from .geometry import components, uv_to_dir
-from .lod import ObjectMipLevel, pixel_lod
+from .lod import MIN_LOD, ObjectMipLevel, pixel_lod
 from .sampling import cube_sample, radial_sample
 
 __all__ = [
@@ -56,6 +56,7 @@ __all__ = [
     "schlick_fresnel",
     "orange_book_coords",
     "orange_book_uv",
+    "orange_book_dir",
     "derivative_lod",
     "env_tex_height",
     "reflection_lod",
@@ -164,16 +165,18 @@ def orange_book_uv(st: Tensor) -> Tensor:
     return torch.stack([u - torch.floor(u), 1 - st[..., 1]], -1)
 
 
-def _pair_diff(p: Tensor, dim: int) -> Tensor:
-    """GPU coarse derivative along ``dim`` of ``(B, h, w, k)``: one difference per 2x2 quad, for both pixels."""
+def orange_book_dir(r: Tensor) -> Tensor:
+    """Directions whose exact lookup reads the texel the Orange Book reads for ``r`` (for the samplers)."""
+    return uv_to_dir(orange_book_uv(orange_book_coords(r)))
+
+
+def _forward_diff(p: Tensor, dim: int) -> Tensor:
+    """Screen derivative along ``dim`` of ``(B, h, w, k)``: ``p[i + 1] - p[i]`` (backward at the last pixel)."""
     n = p.shape[dim]
     if n == 1:
         return torch.zeros_like(p)
-    if n % 2:  # a lone last column/row: no helper lane beyond the image, it repeats itself (derivative 0)
-        p = torch.cat([p, p.narrow(dim, n - 1, 1)], dim)
-    d = p.narrow(dim, 1, p.shape[dim] - 1)[(slice(None),) * dim + (slice(None, None, 2),)] - \
-        p[(slice(None),) * dim + (slice(None, None, 2),)]
-    return d.repeat_interleave(2, dim).narrow(dim, 0, n)
+    d = p.narrow(dim, 1, n - 1) - p.narrow(dim, 0, n - 1)
+    return torch.cat([d, d.narrow(dim, n - 2, 1)], dim)
 
 
 def derivative_lod(st: Tensor, width: int, height: int) -> Tensor:
@@ -181,20 +184,27 @@ def derivative_lod(st: Tensor, width: int, height: int) -> Tensor:
 
     .. math::
 
-        \lambda = \log_2 \max\Big(\big\|W \partial_x s, H \partial_x t\big\|, \big\|W \partial_y s,
-        H \partial_y t\big\|\Big)
+        \lambda = \log_2 \max\Big(\big\|(W \partial_x s, H \partial_x t)\big\|,
+        \big\|(W \partial_y s, H \partial_y t)\big\|\Big)
 
-    with coarse derivatives (one forward difference per 2x2 pixel quad, as GPUs take them). ``s`` is not
-    wrapped before differencing, as on a GPU: where it jumps by 1 the footprint is the whole map.
+    with forward differences to the next pixel. ``s`` is not wrapped before differencing, as on a GPU: where it
+    jumps by 1 the footprint is the whole map, and the pixel before the jump reads the coarsest level. (GPUs
+    difference within 2x2 quads, so their seam line is two pixels wide where the jump falls inside a quad and
+    missing where it falls between two; the one-pixel line here is the same artefact without that lottery.)
 
     Returns:
-        ``(B, h, w)`` levels (``-inf`` where the coordinates do not change).
+        ``(B, h, w)`` levels, at least :data:`torchenv.lod.MIN_LOD` (-16: where the coordinates do not change).
+
+    Example:
+        >>> st = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="xy"), -1) / 64
+        >>> derivative_lod(st[None], 128, 64)[0, 0]
+        tensor([1., 1., 1., 1.])
     """
     scale = torch.tensor([float(width), float(height)], dtype=st.dtype, device=st.device)
-    dx = _pair_diff(st, 2) * scale
-    dy = _pair_diff(st, 1) * scale
+    dx = _forward_diff(st, 2) * scale
+    dy = _forward_diff(st, 1) * scale
     rho2 = torch.maximum((dx * dx).sum(-1), (dy * dy).sum(-1))
-    return 0.5 * torch.log2(rho2)
+    return 0.5 * torch.log2(rho2.clamp_min(2.0 ** (2 * MIN_LOD)))
 
 
 def _shift(x: Tensor, dim: int, step: int, fill) -> Tensor:
@@ -243,8 +253,9 @@ def _as_levels(env: Pyramid, source: str) -> list[Tensor]:
 def _gbuffer(normal: Tensor, mask: Tensor, rays: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Checked ``(n (B, h, w, 3) unit or 0, mask (B, h, w) in [0, 1], v (B, h, w, 3) unit or 0)``."""
     check_float(normal, "normal")
-    check_float(mask, "mask") if mask.is_floating_point() else None
     check_float(rays, "rays")
+    if not isinstance(mask, Tensor) or not (mask.is_floating_point() or mask.dtype == torch.bool):
+        raise TypeError(f"mask must be a floating or bool tensor, got {getattr(mask, 'dtype', type(mask).__name__)}")
     if normal.dim() != 4 or normal.shape[1] != 3:
         raise ValueError(f"normal must be (B, 3, h, w), got shape {tuple(normal.shape)}")
     b, _, h, w = normal.shape
@@ -274,8 +285,7 @@ def _lookup(levels: list[Tensor], source: str, dirs: Tensor, mode: str, lod) -> 
     if levels[0].shape[0] == 1 and b > 1:
         # Stack the views as rows of one image: the samplers broadcast directions, not textures.
         if isinstance(lod, Tensor):
-            lod = lod.reshape(b, -1, 1).expand(b, h, w).reshape(1, b * h, w) if lod.dim() == 1 else \
-                lod.reshape(1, b * h, w)
+            lod = (lod.reshape(-1, 1, 1) if lod.dim() <= 1 else lod).expand(b, h, w).reshape(1, b * h, w)
         out = fn(levels, dirs.reshape(1, b * h, w, 3), mode, lod)
         return out.view(out.shape[1], b, h, w).transpose(0, 1)
     return fn(levels, dirs, mode, lod)
@@ -302,7 +312,8 @@ def reflection_lod(
 
     Returns:
         ``None`` for ``"none"``, the float ``bias`` for ``"bias"``, a ``(B, h, w)`` tensor for ``"pixel"``
-        (``-inf`` where nothing changes: level 0 after clamping) and ``(B,)`` for ``"object"``.
+        (``MIN_LOD + bias`` = ``-16 + bias`` where nothing changes: level 0 after clamping) and ``(B,)`` for
+        ``"object"``.
     """
     check_choice(lod, LODS, "lod")
     check_choice(lookup, LOOKUPS, "lookup")
@@ -315,13 +326,15 @@ def _level(r: Tensor, inside: Tensor, tex_height: float, lod: str, bias: float, 
         return None
     if lod == "bias":
         return bias
+    height = max(1, int(round(tex_height)))
     if lod == "object":
         # One level per view: the object's footprint statistics, blind to edges inside it.
-        return ObjectMipLevel(tex_height, bias)(r.permute(0, 3, 1, 2), inside.unsqueeze(1).to(r.dtype))
-    r = _fill_outside(r, inside)
+        return ObjectMipLevel(height, bias)(r.permute(0, 3, 1, 2), inside.unsqueeze(1).to(r.dtype))
     if lookup == "orange-book":
-        return derivative_lod(orange_book_coords(r), int(round(2 * tex_height)), int(round(tex_height))) + bias
-    return pixel_lod(r, tex_height, bias=bias, mode="arc")
+        # The GPU's helper lanes extrapolate the surface; the nearest inside pixel is the G-buffer's stand-in.
+        return derivative_lod(orange_book_coords(_fill_outside(r, inside)), 2 * height, height) + bias
+    # pixel_lod skips zero directions: differences across the silhouette do not count.
+    return pixel_lod(torch.where(inside.unsqueeze(-1), r, torch.zeros_like(r)), height, bias=bias, mode="arc")
 
 
 def shade(
@@ -394,7 +407,6 @@ def shade(
         if base.shape != (c,):
             raise ValueError(f"base_color must have one value per channel ({c}), got shape {tuple(base.shape)}")
         f = schlick_fresnel((v * n).sum(-1).abs(), f0).unsqueeze(1)
-        f = torch.where(m.unsqueeze(1) > 0, f, torch.ones_like(f))
         f = torch.where((n != 0).any(-1).unsqueeze(1), f, torch.ones_like(f))  # N = 0: see-through, F = 1
         surface = f * surface + (1 - f) * base.to(surface).view(1, c, 1, 1)
     mm = m.unsqueeze(1)
@@ -402,11 +414,6 @@ def shade(
     if background:
         out = out + _lookup(levels[:1], source, v, "bilinear", None) * (1 - mm)
     return out
-
-
-def orange_book_dir(r: Tensor) -> Tensor:
-    """Directions whose exact lookup reads the texel the Orange Book reads for ``r`` (for the samplers)."""
-    return uv_to_dir(orange_book_uv(orange_book_coords(r)))
 
 
 # --------------------------------------------------------------------------------------------- modules
@@ -473,6 +480,8 @@ class DeferredShading(nn.Module):
     """Module form of :func:`shade` that holds the environment and its pyramid (built once).
 
     ``forward(normal (B, 3, h, w), mask (B, 1, h, w), rays (B, h, w, 3) or a Camera) -> (B, C, h, w)``.
+    The pyramid is a plain attribute (a list), not a buffer: for another device, pass
+    ``ShadingEnvironment.to(device)`` to :meth:`set_environment`.
 
     Args:
         env: a :class:`ShadingEnvironment` (shared between modules, so pyramids are made once), or an
