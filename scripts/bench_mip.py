@@ -296,11 +296,12 @@ def chart(acc: dict, speed: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.2))
     res = acc["caps (sharp)"]
     colours = {"ours": "C0", "naive": "C1", "sin-weighted": "C2", "maketx --envlatl": "C3"}
-    secs = dict(speed["seconds"])
+    secs, secs1 = dict(speed["seconds"]), dict(speed["seconds_1_thread"])
     if speed.get("maketx_s_with_file_io"):
         secs["maketx --envlatl"] = speed["maketx_s_with_file_io"]
     for m, c in colours.items():
@@ -308,13 +309,17 @@ def chart(acc: dict, speed: dict, path: Path) -> None:
             continue
         pole = [v for v in res[m]["pole"] if v is not None]
         ax0.scatter(secs[m] * 1e3, min(pole), color=c, s=60, label=m)
+        if m in secs1:
+            ax0.scatter(secs1[m] * 1e3, min(pole), facecolors="none", edgecolors=c, s=60)
         ax0.annotate(m + (" (file I/O incl.)" if m.startswith("maketx") else ""), (secs[m] * 1e3, min(pole)),
                      textcoords="offset points", xytext=(6, 4), fontsize=8)
         ks = range(1, len(res[m]["pole"]) + 1)
         ax1.plot(ks, [v if v is not None else np.nan for v in res[m]["pole"]], "-o", color=c, label=f"{m} pole")
         ax1.plot(ks, [v if v is not None else np.nan for v in res[m]["equator"]], "--", color=c, alpha=0.6)
     ax0.set_xscale("log")
-    ax0.set_xlabel(f"time for the full pyramid of a {speed['size']} map (ms, log)")
+    ax0.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
+    ax0.set_xlabel(f"full pyramid of a {speed['size']} map (ms, log; filled: "
+                   f"{torch.get_num_threads()} threads, hollow: 1)")
     ax0.set_ylabel("worst polar-band PSNR over levels >= 1 (dB)")
     ax0.set_title("mip pyramids: speed vs accuracy (caps map)")
     ax0.grid(alpha=0.3)

@@ -13,9 +13,6 @@ from torchenv.augment import (
     RandomEnvironmentLighting,
     RandomEquirectRotation,
     RandomPerspectiveView,
-    _rotate_eager,
-    _rotate_graph,
-    _strata,
     perspective_view,
     rotate_equirect,
     rotation_from_angles,
@@ -100,23 +97,19 @@ def test_rotation_is_radial_sample_along_rotated_directions(mode):
 
 @pytest.mark.parametrize("mode", ["bilinear", "nearest", "area"])
 def test_fast_and_graph_paths_agree(mode):
-    # The eager path samples the unpadded map and redoes the seam/pole band; the graph path pads the map.
+    # Eagerly, rotations about +Y alone shift columns; with gradients to R every rotation takes the grid path.
     torch.manual_seed(1)
     x = torch.rand(4, 2, 32, 64)
     # and rotations about +Y alone, which have a grid of their own
     rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 2) * 360 - 180)),
                      _angles((33.3, 0.0, 0.0), (-170.0, 0.0, 0.0))])
     x = x.repeat(2, 1, 1, 1)
-    strata = _strata(32, 3 if mode == "area" else 1, x.device, x.dtype)
-    kernel = "nearest" if mode == "nearest" else "bilinear"
-    fast, graph = _rotate_eager(x, rot, strata, kernel), _rotate_graph(x, rot, strata, kernel)
+    fast, graph = rotate_equirect(x, rot, mode), rotate_equirect(x, rot.clone().requires_grad_(), mode)
     assert (fast - graph).abs().max() < 2e-5
-    # the grid in one step for the whole batch, as on a GPU
-    assert (_rotate_eager(x, rot, strata, kernel, steps_on_threads=False) - fast).abs().max() < 1e-6
 
 
 def test_same_result_on_one_thread_under_no_grad_and_inference_mode():
-    # The eager CPU path builds the grid on a few Python threads (grad modes are per thread).
+    # The result does not depend on the thread count or the grad mode.
     torch.manual_seed(2)
     x = torch.rand(3, 2, 32, 64)
     rot = _angles(*HARD[:3])

@@ -130,9 +130,16 @@ def test_gradients_are_finite(mode: str) -> None:
     d = perspective(6, 8, (0.0, 1.0, 0.0), up=(0.0, 0.0, 1.0)).double()
     d[0, 0, :4] = torch.tensor([[0.0, 1, 0], [0, 1, 0], [0, -1, 0], [0, 0, 0]], dtype=torch.float64)  # same,
     d[0, 1, :2] = torch.tensor([[-1.0, 0, 0.0], [-1.0, 0, -0.0]], dtype=torch.float64)  # antipodal, zero, seam
+    d[0, 2, :2] = torch.tensor([[NAN, 0, 1.0], [INF, 1e30, 0.0]], dtype=torch.float64)  # and non-finite ones
     d.requires_grad_()
     pixel_lod(d, H, mode=mode).sum().backward()
     assert torch.isfinite(d.grad).all()
+    assert (d.grad[0, 2, :2] == 0).all()
+    n, m = smooth_sphere(8)
+    n[0, :, 3, 3] = NAN
+    n.requires_grad_()
+    ObjectMipLevel(H)(n, m).backward()
+    assert torch.isfinite(n.grad).all()
 
 
 # --------------------------------------------------------------------------------------------- per object

@@ -32,9 +32,7 @@ Seams and poles: rotated lookups filter across the longitude seam and across the
 from __future__ import annotations
 
 import math
-import os
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Sequence
 from typing import Any
 
 import kornia.augmentation as K
@@ -45,9 +43,16 @@ from kornia.constants import Resample
 from torch import Tensor, nn
 
 from ._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
-from .geometry import equirect_dirs
+from .geometry import dir_to_lonlat, equirect_dirs, uv_to_dir
 from .mip import pole_aware_pyramid
-from .sampling import capturing_graph, constant_cache, grid_sample_parallel, pad_equirect, radial_sample
+from .sampling import (
+    capturing_graph,
+    constant_cache,
+    equirect_grid,
+    grid_sample_parallel,
+    pad_equirect,
+    radial_sample,
+)
 from .shading import LODS, shade
 
 __all__ = [
@@ -62,11 +67,8 @@ __all__ = [
 ]
 
 ROTATION_MODES = ("bilinear", "nearest", "area")
-# Elements per op of the eager CPU grid loop: below ATen's intra-op grain (32768), so no op opens an OpenMP
-# region (on a busy machine each region can wait a scheduler time slice for its other thread), and the
-# step's temporaries stay in the caches. The steps run on a few Python threads instead (ops release the GIL).
-_CHUNK = 32767
-_POOLS: dict[tuple[int, int], ThreadPoolExecutor] = {}
+_STEP = 1 << 30
+_PERMAP = 0
 # OpenCV camera axes (right, down, forward) of the panorama's viewer (-Z, -Y, -X), as the columns of a matrix.
 _VIEWER_AXES = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0))
 
@@ -108,155 +110,51 @@ def rotation_from_angles(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
 
 
 @constant_cache(maxsize=32)
-def _strata(height: int, k: int, device: torch.device, dtype: torch.dtype) -> tuple[tuple[Tensor, ...], ...]:
-    """``(sin t (H, 1), cos t (H,), cos p (W,), sin p (W,))`` of each of the ``k x k`` strata of the texels.
+def _output_dirs(height: int, k: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """Directions ``(k^2, 3, H W)`` (planar) looked up for each output texel.
 
-    ``k = 1``: the texel centres; otherwise equal solid-angle strata, uniform in longitude and cos(colat).
+    ``k = 1``: the texel centres; otherwise ``k x k`` equal solid-angle strata of each texel, uniform in
+    longitude and ``cos`` colatitude.
     """
-    w = 2 * height
-    i = torch.arange(height, dtype=torch.float64)
-    j = torch.arange(w, dtype=torch.float64)
-    c0, c1 = torch.cos(math.pi * i / height), torch.cos(math.pi * (i + 1) / height)
-    out = []
-    for a in range(k):
-        theta = (i + 0.5) * (math.pi / height) if k == 1 else torch.acos(c0 + (c1 - c0) * ((a + 0.5) / k))
-        for b in range(k):
-            phi = (j + (b + 0.5) / k) * (2 * math.pi / w)
-            tabs = (theta.sin().view(-1, 1), theta.cos(), phi.cos(), phi.sin())
-            out.append(tuple(t.to(device=device, dtype=dtype) for t in tabs))
-    return tuple(out)
+    if k == 1:
+        d = equirect_dirs(height, dtype=torch.float64).unsqueeze(0)
+    else:
+        s = (torch.arange(k, dtype=torch.float64) + 0.5) / k
+        c = torch.cos(torch.arange(height + 1, dtype=torch.float64) * (math.pi / height))
+        v = torch.acos(c[:-1] + (c[1:] - c[:-1]) * s.view(k, 1)) / math.pi  # (k, H)
+        u = (torch.arange(2 * height, dtype=torch.float64) + s.view(k, 1)) / (2 * height)  # (k, W)
+        uv = torch.stack(torch.broadcast_tensors(u.view(1, k, 1, -1), v.view(k, 1, -1, 1)), -1)
+        d = uv_to_dir(uv).view(k * k, height, 2 * height, 3)
+    return d.permute(0, 3, 1, 2).reshape(-1, 3, d.shape[1] * d.shape[2]).to(device, dtype).contiguous()
 
 
-def _grid_rows(p: Tensor, q: Tensor, sin_t: Tensor, r0: int, r1: int,
-               out: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """Normalised ``grid_sample`` coordinates ``(gx, gy)``, each ``(B, r1 - r0, W)``, of rows ``r0:r1``.
-
-    The looked-up direction of texel ``(i, j)`` is ``e = sin(t_i) p_j + q_i`` (with ``x, z`` negated), so each
-    component is one broadcast product and sum; ``gx = atan2(-z, -x) / pi`` is ``lon / pi - 1`` with ``lon``
-    in ``[0, 2pi]`` and no wrapping branch. ``out``: ``(2, B, r1 - r0, W)`` planes to write into.
-    """
-    st = sin_t[r0:r1]
-    nx, y, nz = ((st * p[:, k, None, :]).add_(q[:, k, r0:r1, None]) for k in range(3))
-    gx = torch.atan2(nz, nx, out=None if out is None else out[0]).mul_(1 / math.pi)
-    # colat = atan2(|(x, z)|, y): accurate at the poles, where acos(y) is not.
-    r = torch.addcmul(nx * nx, nz, nz).sqrt_()
-    gy = torch.atan2(r, y, out=None if out is None else out[1]).mul_(2 / math.pi).sub_(1)
-    return gx, gy
-
-
-def _pq(rot: Tensor, tabs: tuple[Tensor, ...]) -> tuple[Tensor, Tensor]:
-    # e = R^T d, d = (sin t cos p, cos t, sin t sin p): e_k = sin t (m_k0 cos p + m_k2 sin p) + m_k1 cos t.
-    m = rot.transpose(1, 2) * rot.new_tensor([-1.0, 1.0, -1.0]).view(1, 3, 1)
-    _, cos_t, cos_p, sin_p = tabs
-    return m[:, :, 0:1] * cos_p + m[:, :, 2:3] * sin_p, m[:, :, 1:2] * cos_t
-
-
-def _sparse_nonzero(mask: Tensor) -> Tensor:
-    """Flat indices of the ``True`` entries of a contiguous, mostly false bool tensor."""
-    flat = mask.view(-1)
-    if flat.numel() % 8:
-        return flat.nonzero().squeeze(1)
-    # Scan 8 flags per int64 word (5x faster than nonzero over the bytes), then test the bytes of the hits.
-    words = flat.view(torch.int64).nonzero().squeeze(1)
-    candidates = (words.unsqueeze(1) * 8 + torch.arange(8, device=mask.device)).view(-1)
-    return candidates[flat[candidates]]
-
-
-def _fix_seams(tex: Tensor, out: Tensor, planes: Tensor, band: Tensor) -> None:
-    """Redo in place the bilinear lookups in ``band``: all those whose footprint crosses the seam or a pole.
-
-    The main pass samples the unpadded map with border clamping, which is exact except for lookups within half
-    a texel of the seam or of a pole row (a thin band: a few ``H`` texels per map). Those are recomputed here
-    with the taps of the padded map of :func:`torchenv.sampling.pad_equirect` (wrapped columns; beyond a pole,
-    the pole row shifted by ``W / 2``), which saves padding, i.e. copying, the whole batch. ``planes`` is the
-    ``(2, B, H, W)`` grid.
+def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
+    """``tex (B, C, H, W)`` looked up along ``R^T d`` for ``rot (B or 1, 3, 3)``, one ``grid_sample`` of the
+    padded map (:func:`torchenv.sampling.pad_equirect`) per stratum of ``dirs`` (see :func:`_output_dirs`).
     """
     b, _, h, w = tex.shape
-    flat = _sparse_nonzero(band)
-    if flat.numel() == 0:
-        return
-    bi, pi = flat // (h * w), flat % (h * w)
-    gx, gy = planes.view(2, -1)[:, flat]
-    if band.shape[0] < b:  # one grid shared by the batch
-        bi = torch.arange(b, device=tex.device).repeat_interleave(flat.numel())
-        pi, gx, gy = pi.repeat(b), gx.repeat(b), gy.repeat(b)
-    # Padded-texel coordinates: padded texel k is centred at k (the unpadded map starts at padded texel 1).
-    x = (gx + 1) * (w / 2) + 0.5
-    y = (gy + 1) * (h / 2) + 0.5
-    x0, y0 = x.floor(), y.floor()
-    fx, fy = x - x0, y - y0
-    # The four taps (N, 4): padded rows y0, y0+1 and columns x0, x0+1, mapped to texels of the map.
-    yp = y0.long().clamp(0, h).unsqueeze(1) + torch.tensor([0, 0, 1, 1], device=tex.device)
-    xp = x0.long().unsqueeze(1) + torch.tensor([0, 1, 0, 1], device=tex.device)
-    shift = torch.where((yp == 0) | (yp == h + 1), w // 2, 0)
-    weights = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1).unsqueeze(-1)
-    rows, cols = (yp - 1).clamp(0, h - 1), (xp - 1 + shift) % w
-    taps = tex.permute(0, 2, 3, 1)[bi.unsqueeze(1), rows, cols]  # (N, 4, C)
-    out.permute(0, 2, 3, 1)[bi, pi // w, pi % w] = (taps * weights).sum(1)
-
-
-def _run_split(fn: Callable[[list], None], jobs: list) -> None:
-    """``fn`` over interleaved shares of ``jobs`` on ``torch.get_num_threads()`` threads."""
-    k = min(torch.get_num_threads(), len(jobs))
-    if k <= 1:
-        fn(jobs)
-        return
-    key = (os.getpid(), k)  # a pool per process: a forked DataLoader worker cannot use its parent's threads
-    if key not in _POOLS:
-        _POOLS[key] = ThreadPoolExecutor(k, thread_name_prefix="torchenv")
-    inference = torch.is_inference_mode_enabled()
-
-    def share(part: list) -> None:
-        with torch.inference_mode(inference), torch.no_grad():  # grad modes are per thread
-            fn(part)
-
-    for f in [_POOLS[key].submit(share, jobs[i::k]) for i in range(k)]:
-        f.result()
-
-
-def _rotate_eager(tex: Tensor, rot: Tensor, strata: tuple[tuple[Tensor, ...], ...], kernel: str,
-                  steps_on_threads: bool | None = None) -> Tensor:
-    """Fast path: the grid built in cache-sized steps, one ``grid_sample`` of the unpadded map a stratum.
-
-    ``steps_on_threads`` (default: on CPUs) builds the grid in steps of rows of one map, on a few threads;
-    otherwise at once for the whole batch (a GPU wants few, large kernels).
-    """
-    b, _, h, w = tex.shape
-    steps_on_threads = tex.device.type == "cpu" if steps_on_threads is None else steps_on_threads
     # One rotation for the whole batch (same_on_batch, a fixed EquirectRotation): one grid, broadcast.
-    if b > 1 and bool((rot == rot[:1]).all()):
-        rot, b = rot[:1], 1
-    # Planar (gx, gy): grid_sample reads the strided (B, H, W, 2) view almost as fast as a contiguous one, and
-    # interleaving the planes would cost more than a third of the sampling.
-    planes = tex.new_empty(2, b, h, w)
-    grid = planes.permute(1, 2, 3, 0).expand(tex.shape[0], -1, -1, -1)
-    band = torch.empty(b, h, w, dtype=torch.bool, device=tex.device) if kernel == "bilinear" else None
-    # |gx| > 1 - 1/W is within half a texel of the seam, |gy| > 1 - 1/H of a pole row; one threshold for both
-    # flags a few more texels near the seam, which the exact fix-up does not mind.
-    thresh = 1 - 1 / h
-    rows = max(1, _CHUNK // w) if steps_on_threads else h
-    maps = [slice(s, s + 1) for s in range(b)] if steps_on_threads else [slice(0, b)]
-
-    def steps(jobs: list[tuple[Tensor, Tensor, Tensor, slice, int]]) -> None:
-        for p, q, sin_t, m, r0 in jobs:
-            r1 = min(h, r0 + rows)
-            gx, gy = _grid_rows(p[m], q[m], sin_t, r0, r1, planes[:, m, r0:r1])
-            if band is not None:
-                torch.gt(torch.maximum(gx.abs(), gy.abs()), thresh, out=band[m, r0:r1])
-
+    if b > 1 and not capturing_graph() and not rot.requires_grad and bool((rot == rot[:1]).all()):
+        rot = rot[:1]
+    n = rot.shape[0]
+    # e = R^T d as one (3 n, 3) @ (3, H W) product, laid out (3, n, H, W): dir_to_lonlat reads the planes.
+    m = rot.permute(2, 0, 1).reshape(3 * n, 3)
+    padded = pad_equirect(tex)
+    rows = h if capturing_graph() else max(1, _STEP // w)
     acc = None
-    for tabs in strata:
-        p, q = _pq(rot, tabs)
-        jobs = [(p, q, tabs[0], m, r0) for m in maps for r0 in range(0, h, rows)]
-        if steps_on_threads:
-            _run_split(steps, jobs)
-        else:
-            steps(jobs)
-        out = grid_sample_parallel(tex, grid, kernel)
-        if band is not None:
-            _fix_seams(tex, out, planes, band)
-        acc = out if acc is None else acc.add_(out)
-    return acc if len(strata) == 1 else acc.div_(len(strata))
+    for d in dirs.unbind(0):
+        grid = tex.new_empty(n, h, w, 2)
+        maps = [slice(0, n)] if _PERMAP == 0 else [slice(s, s + 1) for s in range(n)]
+        for sl in maps:
+            ms = rot[sl].permute(2, 0, 1).reshape(-1, 3)
+            for r0 in range(0, h, rows):
+                r1 = min(h, r0 + rows)
+                e = (ms @ d[:, r0 * w:r1 * w]).view(3, -1, r1 - r0, w).movedim(0, -1)
+                lon, colat = dir_to_lonlat(e, from_minus_x=True)
+                grid[sl, r0:r1] = equirect_grid(lon, colat, 0, 0, w, h, w + 2, h + 2, lon_offset=math.pi)
+        out = grid_sample_parallel(padded, grid.expand(b, -1, -1, -1), kernel)
+        acc = out if acc is None else acc + out
+    return acc if len(dirs) == 1 else acc / len(dirs)
 
 
 def _shift_columns(x: Tensor, shift: float, nearest: bool, out: Tensor | None = None) -> Tensor:
@@ -284,22 +182,6 @@ def _shift_columns(x: Tensor, shift: float, nearest: bool, out: Tensor | None = 
     return out
 
 
-def _rotate_graph(tex: Tensor, rot: Tensor, strata: tuple[tuple[Tensor, ...], ...], kernel: str) -> Tensor:
-    """The same lookups, functional and branch-free (export, compile, gradients to ``R``): padded map."""
-    h, w = tex.shape[-2:]
-    padded = pad_equirect(tex)
-    acc = None
-    for tabs in strata:
-        p, q = _pq(rot, tabs)
-        gx, gy = _grid_rows(p, q, tabs[0], 0, h)
-        # The padded map's normalised coordinates are the unpadded ones scaled (both are centred). colat is
-        # >= 0; abs() undoes the sign an exported atan2 may give at r = +0 (it cannot see signed zeros).
-        grid = torch.stack([gx * (w / (w + 2)), (gy + 1).abs() * (h / (h + 2)) - h / (h + 2)], -1)
-        out = F.grid_sample(padded, grid, mode=kernel, padding_mode="border", align_corners=False)
-        acc = out if acc is None else acc + out
-    return acc if len(strata) == 1 else acc / len(strata)
-
-
 def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area_samples: int = 3) -> Tensor:
     r"""Rotate equirect maps: ``out(d) = equi(R^T d)`` at the output texel centres (module docstring).
 
@@ -316,10 +198,9 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     A rotation about +Y alone (a pure yaw, the identity included) keeps the lookups on the row centres: it is
     done as a shift of the columns (the lerp of two of them), exactly, with no grid: the identity gives an
     exact copy and a yaw of whole texels an exact ``torch.roll``. Other rotations build the sampling grid
-    (two ``atan2`` per texel) and make one ``grid_sample`` of the map, redoing the lookups within half a texel
-    of the seam or the poles with wrapped taps, so the map is never padded; on a CPU that costs about 1.5 to
-    2 bare ``grid_sample`` of the same size, and a pure yaw less than one. Gradients flow to ``equi`` and to
-    ``rotation``.
+    (two ``atan2`` per texel) and make one ``grid_sample`` of the padded map of
+    :func:`torchenv.sampling.pad_equirect`, exact across the seam and the poles by construction; rotations
+    that are the same for the whole batch share one grid. Gradients flow to ``equi`` and to ``rotation``.
 
     Args:
         equi: ``(B, C, H, 2H)`` maps (any channel count; half types are filtered in float32).
@@ -349,32 +230,33 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
         raise ValueError(f"rotation is on {rotation.device} but equi is on {equi.device}: "
                          "move them to one device")
     dtype = compute_dtype(equi)
-    tex = equi.to(dtype)
-    rot = rotation.to(dtype).reshape(-1, 3, 3).expand(b, 3, 3)
-    strata = _strata(equi.shape[-2], k, tex.device, dtype)
+    tex, rot = equi.to(dtype), rotation.to(dtype).reshape(-1, 3, 3)
+    dirs = _output_dirs(equi.shape[-2], k, tex.device, dtype)
     kernel = "nearest" if mode == "nearest" else "bilinear"
     if capturing_graph() or (torch.is_grad_enabled() and rot.requires_grad):
-        return _rotate_graph(tex, rot, strata, kernel).to(equi.dtype)
-    # Rotations about +Y alone (row and column 1 exactly e_y; the identity among them) shift columns: rolled
-    # copies, exactly (see _shift_columns). The others are rotated as one batch.
+        return _rotate_grid(tex, rot, dirs, kernel).to(equi.dtype)
+    # Rotations about +Y alone (row and column 1 exactly e_y; the identity among them) shift columns, exactly
+    # (see _shift_columns). The others are rotated as one batch.
+    rot = rot.expand(b, 3, 3)
     e_y = torch.tensor([0.0, 1.0, 0.0], dtype=dtype, device=rot.device)
     about_y = (rot[:, 1] == e_y).all(1) & (rot[:, :, 1] == e_y).all(1)
     if mode == "area":  # its strata filter even without a rotation; only the identity is a plain copy
         about_y &= (rot == torch.eye(3, dtype=dtype, device=rot.device)).flatten(1).all(1)
     if not bool(about_y.any()):
-        return _rotate_eager(tex, rot, strata, kernel).to(equi.dtype)
+        return _rotate_grid(tex, rot, dirs, kernel).to(equi.dtype)
     # out(u) = in(u + yaw / 2pi), the yaw of R_Y being atan2(R_02, R_00); in float64 (whole-column exactness).
     yaw = torch.atan2(rot[:, 0, 2].double(), rot[:, 0, 0].double())
     shifts = (yaw * (equi.shape[-1] / (2 * math.pi))).tolist()
     others = (~about_y).nonzero().squeeze(1)
-    rotated = _rotate_eager(tex[others], rot[others], strata, kernel) if others.numel() else None
-    if torch.is_grad_enabled() and tex.requires_grad:  # differentiable: assembled from per-map results
-        out = list(rotated.unbind(0)) if rotated is not None else []
-        return torch.stack([_shift_columns(tex[s], shifts[s], mode == "nearest") if bool(about_y[s])
-                            else out.pop(0) for s in range(b)]).to(equi.dtype)
+    rotated = _rotate_grid(tex[others], rot[others], dirs, kernel) if others.numel() else None
+    nearest = mode == "nearest"
+    if torch.is_grad_enabled() and tex.requires_grad:  # differentiable: stacked from per-map results
+        rest = iter(rotated.unbind(0) if rotated is not None else ())
+        return torch.stack([_shift_columns(tex[s], shifts[s], nearest) if bool(about_y[s]) else next(rest)
+                            for s in range(b)]).to(equi.dtype)
     out = torch.empty_like(tex)
     for s in about_y.nonzero().squeeze(1).tolist():
-        _shift_columns(tex[s], shifts[s], mode == "nearest", out[s])
+        _shift_columns(tex[s], shifts[s], nearest, out[s])
     if rotated is not None:
         out[others] = rotated
     return out.to(equi.dtype)

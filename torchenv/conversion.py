@@ -27,11 +27,11 @@ from torch import Tensor, nn
 from ._checks import check_choice, check_cube, check_equirect, check_size, compute_dtype
 from .geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from .sampling import (
-    _cube_border_ids,
     capturing_graph,
     constant_cache,
     cube_atlas,
     cube_grid,
+    cube_padded_ids,
     equirect_grid,
     grid_sample_parallel,
     pad_equirect,
@@ -43,7 +43,7 @@ CONVERSION_MODES = ("bilinear", "area")
 # Above this, grids are made per chunk of output rows instead of cached, and the cube atlas per channel,
 # so that huge conversions stay within input + output + about 1 GiB.
 _CACHE_BYTES = 256 << 20
-_CHUNK_TEXELS = 1 << 22
+_CHUNK_TEXELS = 1 << 20
 
 
 # --------------------------------------------------------------------------------------------- bilinear
@@ -164,7 +164,7 @@ def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor, box: bool) ->
             + (fs * s).floor().long().clamp(0, s - 1)
         )
         return ids.unsqueeze(-1), torch.ones(ids.shape[0], 1, dtype=fs.dtype)
-    ids_map, members = _cube_border_ids(s, torch.device("cpu"))
+    ids_map, members = cube_padded_ids(s)
     flat_map = ids_map.reshape(6 * (s + 2), s + 2)
     ids, w = _bilinear_taps(fs * s + 1, ft * s + 1 + face * (s + 2), flat_map)
     corner = ids >= 6 * s * s

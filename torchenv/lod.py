@@ -20,10 +20,11 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_float, check_size
-from .geometry import dir_to_uv, sanitize_dirs
+from ._checks import check_choice, check_float, check_size, compute_dtype
+from .geometry import dir_to_uv
 
 __all__ = ["LOD_MODES", "pixel_lod", "PixelLod", "ObjectMipLevel"]
 
@@ -32,27 +33,49 @@ MIN_LOD = -16.0  # floor of a zero footprint (constant or invalid directions): l
 _LN2 = math.log(2.0)
 
 
-def _safe_norm(v: Tensor) -> Tensor:
-    """``|v|`` over the last axis with a zero (not NaN) gradient at ``v = 0``."""
-    n2 = (v * v).sum(-1)
-    pos = n2 > 0
-    return torch.where(pos, torch.sqrt(torch.where(pos, n2, torch.ones_like(n2))), torch.zeros_like(n2))
+def _safe_sqrt(x: Tensor) -> Tensor:
+    """``sqrt(max(x, 0))`` with a zero (not infinite) gradient at 0."""
+    pos = x > 0
+    return torch.where(pos, torch.sqrt(torch.where(pos, x, 1.0)), 0.0)
 
 
-def _arc(a: Tensor, b: Tensor) -> Tensor:
-    """Angle between unit vectors ``(..., 3)``: ``2 atan2(|a - b|, |a + b|)``.
+def _unit_planes(d: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor]:
+    """Unit directions as three ``(B, h, w)`` planes, and validity; zero or non-finite directions -> +Y.
+
+    Component planes rather than ``(..., 3)`` tensors: reductions over a trailing axis of 3 are several times
+    slower on CPU than plane arithmetic. Invalid components are replaced before any arithmetic (their gradient
+    is zero, not NaN), and the vectors are scaled by their largest component so that huge ones do not overflow.
+    """
+    x, y, z = d.to(compute_dtype(d)).movedim(-1, 0).contiguous().unbind(0)
+    valid = torch.isfinite(x + y + z) & ((x != 0) | (y != 0) | (z != 0))  # NaN and inf make the sum non-finite
+    x, y, z = torch.where(valid, x, 0.0), torch.where(valid, y, 1.0), torch.where(valid, z, 0.0)
+    m = torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs())
+    x, y, z = x / m, y / m, z / m
+    n = torch.sqrt(x * x + y * y + z * z)  # in [1, sqrt(3)] after the scaling
+    return (x / n, y / n, z / n), valid
+
+
+def _arc(a: tuple[Tensor, ...], b: tuple[Tensor, ...]) -> Tensor:
+    """Angle between unit vectors given as planes: ``2 atan2(|a - b|, |a + b|)``, ``|a + b|^2 = 4 - |a - b|^2``.
 
     As accurate as ``atan2(|a x b|, a . b)`` for tiny and large angles (``acos(a . b)`` loses everything below
     ~1e-4 rad in float32), and never on atan2's branch cut: for antipodal neighbours the cross-product form
     computes ``atan2(+0, -1)``, which exported to ONNX gives ``-pi`` (onnxruntime drops the sign of zero).
     """
-    return 2.0 * torch.atan2(_safe_norm(a - b), _safe_norm(a + b))
+    d2 = sum((p - q) * (p - q) for p, q in zip(a, b, strict=True))
+    return 2.0 * torch.atan2(_safe_sqrt(d2), _safe_sqrt(4.0 - d2))
 
 
-def _unit(d: Tensor) -> tuple[Tensor, Tensor]:
-    """Unit directions ``(..., 3)`` and validity of raw ones (zero or non-finite -> +Y, invalid)."""
-    d, valid = sanitize_dirs(d)
-    return d / _safe_norm(d).unsqueeze(-1), valid
+def _shift(t: tuple[Tensor, ...], dim: int, first: bool) -> tuple[Tensor, ...]:
+    """All but the last (``first``) or all but the first entries of each plane along ``dim``."""
+    n = t[0].shape[dim]
+    return tuple(p.narrow(dim, 0, n - 1) if first else p.narrow(dim, 1, n - 1) for p in t)
+
+
+def _pad1(t: Tensor, dim: int, before: bool) -> Tensor:
+    """``t`` with one zero slice added before (or after) it along ``dim`` (1 or 2 of a ``(B, h, w)`` tensor)."""
+    pad = (1, 0) if before else (0, 1)
+    return F.pad(t, pad if dim == 2 else (0, 0, *pad))
 
 
 def _both_sides(diff: Tensor, ok: Tensor, dim: int) -> Tensor:
@@ -62,12 +85,9 @@ def _both_sides(diff: Tensor, ok: Tensor, dim: int) -> Tensor:
     with one invalid neighbour use the one side they have; pixels with none get 0.
     """
     okf = ok.to(diff.dtype)
-    val = torch.where(ok, diff, torch.zeros_like(diff))
-    shape = list(diff.shape)
-    shape[dim] = 1
-    zero = diff.new_zeros(shape)  # also for a 1-pixel-wide image (no differences at all)
-    num = torch.cat([zero, val], dim) + torch.cat([val, zero], dim)
-    cnt = torch.cat([zero, okf], dim) + torch.cat([okf, zero], dim)
+    val = torch.where(ok, diff, 0.0)
+    num = _pad1(val, dim, True) + _pad1(val, dim, False)
+    cnt = _pad1(okf, dim, True) + _pad1(okf, dim, False)
     return num / cnt.clamp_min(1)
 
 
@@ -110,17 +130,20 @@ def pixel_lod(dirs: Tensor, tex_height: int, bias: float = 0.0, mode: str = "arc
     if dirs.dim() != 4 or dirs.shape[-1] != 3:
         raise ValueError(f"dirs must be (B, h, w, 3), got shape {tuple(dirs.shape)}")
     tex_height = check_size(tex_height, "tex_height")
-    n, valid = _unit(dirs)
+    n, valid = _unit_planes(dirs)
     ok_x = valid[:, :, 1:] & valid[:, :, :-1]
     ok_y = valid[:, 1:] & valid[:, :-1]
     if mode == "arc":
-        fx = _both_sides(_arc(n[:, :, 1:], n[:, :, :-1]), ok_x, 2)
-        fy = _both_sides(_arc(n[:, 1:], n[:, :-1]), ok_y, 1)
+        fx = _both_sides(_arc(_shift(n, 2, False), _shift(n, 2, True)), ok_x, 2)
+        fy = _both_sides(_arc(_shift(n, 1, False), _shift(n, 1, True)), ok_y, 1)
     else:
-        uv = dir_to_uv(n) * torch.tensor([2.0 * tex_height, tex_height], dtype=n.dtype, device=n.device)
-        gx = torch.stack([_both_sides(uv[:, :, 1:, c] - uv[:, :, :-1, c], ok_x, 2) for c in (0, 1)], -1)
-        gy = torch.stack([_both_sides(uv[:, 1:, :, c] - uv[:, :-1, :, c], ok_y, 1) for c in (0, 1)], -1)
-        fx, fy = _safe_norm(gx) * (math.pi / tex_height), _safe_norm(gy) * (math.pi / tex_height)
+        uv = dir_to_uv(torch.stack(n, -1))
+        s, t = uv[..., 0] * (2.0 * tex_height), uv[..., 1] * tex_height
+        gx = [_both_sides(c[:, :, 1:] - c[:, :, :-1], ok_x, 2) for c in (s, t)]
+        gy = [_both_sides(c[:, 1:] - c[:, :-1], ok_y, 1) for c in (s, t)]
+        texel = math.pi / tex_height
+        fx = _safe_sqrt(gx[0] * gx[0] + gx[1] * gx[1]) * texel
+        fy = _safe_sqrt(gy[0] * gy[0] + gy[1] * gy[1]) * texel
     return _level(torch.maximum(fx, fy), tex_height, bias)
 
 
@@ -189,16 +212,15 @@ class ObjectMipLevel(nn.Module):
         if not isinstance(mask, Tensor) or tuple(mask.shape) != (b, 1, h, w):
             got = tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__
             raise ValueError(f"mask must be a (B, 1, h, w) = ({b}, 1, {h}, {w}) tensor, got {got}")
-        n, valid = _unit(dirs.permute(0, 2, 3, 1))
+        n, valid = _unit_planes(dirs.permute(0, 2, 3, 1))
         inside = valid & ((mask[:, 0] > 0.5) if mask.dtype != torch.bool else mask[:, 0])
         means, counts = [], []
-        for a, c, ok in (
-            (n[:, :, 1:], n[:, :, :-1], inside[:, :, 1:] & inside[:, :, :-1]),
-            (n[:, 1:], n[:, :-1], inside[:, 1:] & inside[:, :-1]),
-        ):
-            ang = torch.where(ok, _arc(a, c).clamp(max=self.max_jump), torch.zeros_like(ok, dtype=n.dtype))
-            cnt = ok.to(n.dtype).sum((1, 2))
+        for dim in (2, 1):
+            ok = inside.narrow(dim, 1, inside.shape[dim] - 1) & inside.narrow(dim, 0, inside.shape[dim] - 1)
+            arc = _arc(_shift(n, dim, False), _shift(n, dim, True)).clamp(max=self.max_jump)
+            ang = torch.where(ok, arc, 0.0)
+            cnt = ok.to(arc.dtype).sum((1, 2))
             means.append(ang.sum((1, 2)) / cnt.clamp_min(1))
             counts.append(cnt)
         level = _level(torch.maximum(means[0], means[1]), self.tex_height, self.bias)
-        return torch.where(counts[0] + counts[1] > 0, level, torch.zeros_like(level))
+        return torch.where(counts[0] + counts[1] > 0, level, 0.0)

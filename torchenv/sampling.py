@@ -90,86 +90,102 @@ def constant_cache(maxsize: int) -> Callable[[_F], _F]:
 
 def pad_equirect(tex: Tensor) -> Tensor:
     """Pad ``(B, C, H, W)`` to ``(B, C, H+2, W+2)``: wrapped columns, and pole rows from across the pole."""
-    w = tex.shape[-1]
-    top = torch.roll(tex[:, :, :1], w // 2, -1)
-    bottom = torch.roll(tex[:, :, -1:], w // 2, -1)
-    t = torch.cat([top, tex, bottom], -2)
-    return torch.cat([t[..., -1:], t, t[..., :1]], -1)
+    h, w = tex.shape[-2:]
+    if capturing_graph():  # concatenations export cleanly
+        top = torch.roll(tex[:, :, :1], w // 2, -1)
+        bottom = torch.roll(tex[:, :, -1:], w // 2, -1)
+        t = torch.cat([top, tex, bottom], -2)
+        return torch.cat([t[..., -1:], t, t[..., :1]], -1)
+    # Eager: one pass over the texture instead of two concatenations.
+    out = tex.new_empty(*tex.shape[:-2], h + 2, w + 2)
+    out[..., 1:-1, 1:-1] = tex
+    half = w // 2
+    for row, src in ((0, 0), (h + 1, h - 1)):  # pole rows: the edge row seen from across the pole
+        out[..., row, 1 : 1 + w - half] = tex[..., src, half:]
+        out[..., row, 1 + w - half : 1 + w] = tex[..., src, :half]
+    out[..., 0] = out[..., w]  # wrapped columns (pole rows included)
+    out[..., w + 1] = out[..., 1]
+    return out
 
 
 @constant_cache(maxsize=64)
-def _cube_border_ids(size: int, device: torch.device) -> tuple[Tensor, Tensor]:
-    """Texel ids of the padded faces ``(6, S+2, S+2)`` and the three texels of each of the 8 cube corners.
+def _cube_border_ids(size: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
+    """What the border ring of each padded face ``(S+2, S+2)`` reads.
 
-    A texel id is ``f * S * S + i * S + j``; ids ``>= 6 S^2`` name cube corners (``6 S^2 + k``).
+    Returns ``(border, ids, members)``: the ``(S+2, S+2)`` border mask, the texel ids ``(6, nb)`` of the border
+    texels in the mask's row-major order, and the three texels ``(8, 3)`` of each cube corner. A texel id is
+    ``f * S * S + i * S + j``; ids ``>= 6 S^2`` name cube corners (``6 S^2 + k``).
     """
     s = size
-    ip, jp = torch.meshgrid(torch.arange(s + 2), torch.arange(s + 2), indexing="ij")
-    interior = (torch.arange(6).view(6, 1, 1) * s + (ip - 1).clamp(0, s - 1)) * s + (jp - 1).clamp(0, s - 1)
-    border = (ip == 0) | (ip == s + 1) | (jp == 0) | (jp == s + 1)
-    bi, bj = ip[border], jp[border]  # the 4 (S + 1) border texels of a face
+    border = torch.ones(s + 2, s + 2, dtype=torch.bool)
+    border[1:-1, 1:-1] = False
+    bi, bj = torch.nonzero(border).unbind(-1)  # the 4 (S + 1) border texels of a face, row-major
     face = torch.arange(6).view(6, 1).expand(6, bi.numel())
     st = torch.stack([(bj - 0.5) / s, (bi - 0.5) / s], -1).double().expand(6, -1, 2)
     # The extended texel centre of a border texel projects into the neighbour's edge texel (the projection
     # shrinks toward the face centre by S/(S+1) < half a texel, so rounding picks the right row).
     cd = cube_to_dir(face, st)
     f2, s2, t2 = cube_coords(cd)
-    b_ids = f2 * s * s + (t2 * s).floor().clamp(0, s - 1).long() * s + (s2 * s).floor().clamp(0, s - 1).long()
+    ids = f2 * s * s + (t2 * s).floor().clamp(0, s - 1).long() * s + (s2 * s).floor().clamp(0, s - 1).long()
     # Cube corners: id from the signs of the corner direction; members are the corner texels of the faces.
     key = (cd[..., 0] > 0).long() * 4 + (cd[..., 1] > 0).long() * 2 + (cd[..., 2] > 0).long()
     at_corner = ((bi == 0) | (bi == s + 1)) & ((bj == 0) | (bj == s + 1))
-    b_ids = torch.where(at_corner, 6 * s * s + key, b_ids)
-    ids = interior.clone()
-    ids[:, border] = b_ids
-    corner_key = torch.zeros(6, s + 2, s + 2, dtype=torch.long)
-    corner_key[:, border] = key
+    ids = torch.where(at_corner, 6 * s * s + key, ids)
     members: list[list[int]] = [[] for _ in range(8)]
     for f in range(6):
-        for a in (0, s + 1):
-            for b in (0, s + 1):
-                i, j = (0 if a == 0 else s - 1), (0 if b == 0 else s - 1)
-                members[int(corner_key[f, a, b])].append(f * s * s + i * s + j)
+        for n in torch.nonzero(at_corner).flatten().tolist():
+            i, j = min(max(int(bi[n]) - 1, 0), s - 1), min(max(int(bj[n]) - 1, 0), s - 1)
+            members[int(key[f, n])].append(f * s * s + i * s + j)
     members = torch.tensor(members, dtype=torch.long)  # (8, 3): every cube corner touches three faces
-    return ids.to(device), members.to(device)
+    return border.to(device), ids.to(device), members.to(device)
+
+
+def cube_padded_ids(size: int) -> tuple[Tensor, Tensor]:
+    """Texel ids ``(6, S+2, S+2)`` of the padded faces (the atlas as ids) and the cube corners ``(8, 3)``."""
+    border, b_ids, members = _cube_border_ids(size, torch.device("cpu"))
+    ids = torch.arange(6 * size * size).view(6, size, size)
+    ids = torch.nn.functional.pad(ids, (1, 1, 1, 1))
+    ids[:, border] = b_ids
+    return ids, members
 
 
 @constant_cache(maxsize=64)
-def _cube_atlas_border(size: int, channels: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor]:
-    """Where the border texels of the ``(C, 6, S+2, S+2)`` atlas go, and what they copy.
+def _cube_atlas_border(size: int, channels: int, device: torch.device) -> tuple[Tensor, ...]:
+    """Where the border texels of the ``(C, 6, S+2, S+2)`` atlas go, and what they copy, as flat indices.
 
-    Returns flat border positions in the atlas, their flat sources in ``cat([cube[b].flatten(), corners])``
-    (``cube[b]`` laid out ``(6, C, S, S)``, ``corners`` ``(8, C)``), and the ``(8, C, 3)`` flat indices of
-    the three texels averaged into each cube corner.
+    Returns ``(edge_pos, edge_src, corner_pos, corner_src, members)``: edge borders copy an interior texel of
+    the atlas itself; corner borders copy entry ``c * 8 + k`` of the ``(C, 8)`` cube-corner values, each the
+    mean of the three interior texels ``members (C, 8, 3)``.
     """
-    ids, members = _cube_border_ids(size, device)
-    s2, c = size * size, channels
-    border = torch.ones(size + 2, size + 2, dtype=torch.bool, device=device)
-    border[1:-1, 1:-1] = False
-    ids = ids[:, border]  # (6, nb): only the border texels of each face
-    f, rest = ids // s2, ids % s2
+    border, ids, members = _cube_border_ids(size, device)
+    s2, c, p = size * size, channels, size + 2
     c_idx = torch.arange(c, device=device).view(c, 1, 1)
-    texel = (f * c + c_idx) * s2 + rest  # into the (6, C, S, S) layout
-    corner = 6 * c * s2 + (ids - 6 * s2) * c + c_idx
-    src = torch.where(ids >= 6 * s2, corner, texel)  # (C, 6, nb)
+
+    def interior(texel_ids: Tensor) -> Tensor:  # texel id f S^2 + i S + j -> flat atlas index, per channel
+        f, i, j = texel_ids // s2, (texel_ids % s2) // size, texel_ids % size
+        return ((c_idx * 6 + f) * p + i + 1) * p + j + 1
+
+    ids = ids.unsqueeze(0)  # (1, 6, nb): the border texels of each face
     flat_border = torch.nonzero(border.reshape(-1)).reshape(1, 1, -1)
-    pos = (c_idx * 6 + torch.arange(6, device=device).view(1, 6, 1)) * (size + 2) ** 2 + flat_border
-    mf, mrest = members // s2, members % s2
-    member_flat = (mf.unsqueeze(1) * c + torch.arange(c, device=device).view(1, c, 1)) * s2 + mrest.unsqueeze(
-        1
-    )
-    return pos.reshape(-1), src.reshape(-1), member_flat.reshape(-1)
+    pos = ((c_idx * 6 + torch.arange(6, device=device).view(1, 6, 1)) * p * p + flat_border).expand(c, -1, -1)
+    is_corner = (ids >= 6 * s2).expand(c, -1, -1)
+    edge_src = interior(torch.where(ids >= 6 * s2, 0, ids))
+    corner_src = (c_idx * 8 + (ids - 6 * s2)).expand(c, -1, -1)
+    member_flat = interior(members.view(1, 8, 3))  # (C, 8, 3)
+    return (pos[~is_corner], edge_src.expand(c, -1, -1)[~is_corner], pos[is_corner], corner_src[is_corner],
+            member_flat.reshape(-1))
 
 
 def cube_atlas(cube: Tensor) -> Tensor:
     """Padded cube atlas ``(B, C, 6 (S+2), S+2)`` of ``(B, 6, C, S, S)`` (see the module docstring)."""
     b, _, c, s, _ = cube.shape
-    pos, src_idx, members = _cube_atlas_border(s, c, cube.device)
-    src = cube.reshape(b, -1)
-    corners = src.index_select(1, members).view(b, 8 * c, 3).mean(-1)
-    border = torch.cat([src, corners], 1).index_select(1, src_idx)
-    # One strided copy for the interior, then the (few) border texels written in place.
+    edge_pos, edge_src, corner_pos, corner_src, members = _cube_atlas_border(s, c, cube.device)
+    # One strided copy for the interior; the (few) border texels are then copied from it in place, so no
+    # other copy of the cube is made (huge conversions stay within their memory budget).
     atlas = F.pad(cube.transpose(1, 2), (1, 1, 1, 1)).reshape(b, -1)
-    atlas.index_copy_(1, pos, border)
+    corners = atlas.index_select(1, members).view(b, c * 8, 3).mean(-1)
+    atlas.index_copy_(1, edge_pos, atlas.index_select(1, edge_src))
+    atlas.index_copy_(1, corner_pos, corners.index_select(1, corner_src))
     return atlas.view(b, c, 6 * (s + 2), s + 2)
 
 
@@ -298,7 +314,7 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
         return gs(tex, grid)
     if b == 1 and c > 1 and tex.is_contiguous():
         return gs(tex.view(c, 1, *tex.shape[2:]), grid.expand(c, -1, -1, -1)).view(1, c, h, w)
-    if h % k:
+    if h % k or b > 1:  # a batch of several maps cannot share one view across pseudo-batches
         return gs(tex, grid)
     t = tex.unsqueeze(1).expand(b, k, *tex.shape[1:]).reshape(b * k, *tex.shape[1:])
     out = gs(t, grid.reshape(b * k, h // k, w, 2))
