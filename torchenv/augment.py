@@ -67,8 +67,6 @@ __all__ = [
 ]
 
 ROTATION_MODES = ("bilinear", "nearest", "area")
-_STEP = 1 << 30
-_PERMAP = 0
 # OpenCV camera axes (right, down, forward) of the panorama's viewer (-Z, -Y, -X), as the columns of a matrix.
 _VIEWER_AXES = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0))
 
@@ -128,6 +126,14 @@ def _output_dirs(height: int, k: int, device: torch.device, dtype: torch.dtype) 
     return d.permute(0, 3, 1, 2).reshape(-1, 3, d.shape[1] * d.shape[2]).to(device, dtype).contiguous()
 
 
+def _grid(rot: Tensor, d: Tensor, h: int, w: int) -> Tensor:
+    """``grid_sample`` coordinates ``(n, H, W, 2)`` in the padded map of ``R^T d``, ``rot (n, 3, 3)``."""
+    # e = R^T d as one (3 n, 3) @ (3, H W) product, laid out (3, n, H, W): dir_to_lonlat reads the planes.
+    e = (rot.permute(2, 0, 1).reshape(-1, 3) @ d).view(3, -1, h, w).movedim(0, -1)
+    lon, colat = dir_to_lonlat(e, from_minus_x=True)
+    return equirect_grid(lon, colat, 0, 0, w, h, w + 2, h + 2, lon_offset=math.pi)
+
+
 def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
     """``tex (B, C, H, W)`` looked up along ``R^T d`` for ``rot (B or 1, 3, 3)``, one ``grid_sample`` of the
     padded map (:func:`torchenv.sampling.pad_equirect`) per stratum of ``dirs`` (see :func:`_output_dirs`).
@@ -136,22 +142,14 @@ def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
     # One rotation for the whole batch (same_on_batch, a fixed EquirectRotation): one grid, broadcast.
     if b > 1 and not capturing_graph() and not rot.requires_grad and bool((rot == rot[:1]).all()):
         rot = rot[:1]
-    n = rot.shape[0]
-    # e = R^T d as one (3 n, 3) @ (3, H W) product, laid out (3, n, H, W): dir_to_lonlat reads the planes.
-    m = rot.permute(2, 0, 1).reshape(3 * n, 3)
+    one_pass = rot.shape[0] == 1 or capturing_graph() or tex.device.type != "cpu"
     padded = pad_equirect(tex)
-    rows = h if capturing_graph() else max(1, _STEP // w)
     acc = None
     for d in dirs.unbind(0):
-        grid = tex.new_empty(n, h, w, 2)
-        maps = [slice(0, n)] if _PERMAP == 0 else [slice(s, s + 1) for s in range(n)]
-        for sl in maps:
-            ms = rot[sl].permute(2, 0, 1).reshape(-1, 3)
-            for r0 in range(0, h, rows):
-                r1 = min(h, r0 + rows)
-                e = (ms @ d[:, r0 * w:r1 * w]).view(3, -1, r1 - r0, w).movedim(0, -1)
-                lon, colat = dir_to_lonlat(e, from_minus_x=True)
-                grid[sl, r0:r1] = equirect_grid(lon, colat, 0, 0, w, h, w + 2, h + 2, lon_offset=math.pi)
+        if one_pass:
+            grid = _grid(rot, d, h, w)
+        else:  # on a CPU, a map at a time: the grid's temporaries stay in the caches (a 2-3x faster grid)
+            grid = torch.cat([_grid(r, d, h, w) for r in rot.split(1)])
         out = grid_sample_parallel(padded, grid.expand(b, -1, -1, -1), kernel)
         acc = out if acc is None else acc + out
     return acc if len(dirs) == 1 else acc / len(dirs)
