@@ -13,8 +13,9 @@ Writes ``docs/bench_mip.json`` and the speed-versus-accuracy chart ``docs/bench_
 * Isotropy: a disc of radius 1.25 degrees at latitudes 0, 45, 75, 85 filtered to level 4 of a 576x1152 map
   (5-degree texels, so every latitude sits on a texel edge; 8 longitudes across one texel average out the
   horizontal sampling): second moment of the angle to the disc centre, weighted by value and solid angle.
-* Speed: the full pyramid of a 2048x4096 RGB float32 map against the avg-pool chain (interleaved runs: the
-  best of them, the least disturbed by other jobs on a shared machine, and the median; also on 1 thread);
+* Speed: the full pyramid of a 2048x4096 RGB float32 map against the avg-pool chain (interleaved rounds;
+  ratios are the median of the per-round ratios, which load coming and going on a shared machine disturbs
+  least; also on 1 thread);
   trilinear ``RadialSample`` (the module, which keeps the packed pyramid) of 1920x1080 directions of a
   90-degree view into a 1024x2048 pyramid with a per-pixel level, against one bare bilinear ``F.grid_sample``
   of the same output; the function form (which packs the pyramid on every call) and the parts beside it.
@@ -42,7 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import torchenv.mip as mip  # noqa: E402
-from torchenv.geometry import dir_to_lonlat, equirect_dirs, equirect_texel_solid_angle, sanitize_dirs  # noqa: E402
+from torchenv.geometry import dir_to_lonlat, equirect_dirs, equirect_texel_solid_angle  # noqa: E402
 from torchenv.lod import pixel_lod  # noqa: E402
 from torchenv.mip import brute_force_level, naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
 from torchenv.reference import caps_env, psnr, smooth_env  # noqa: E402
@@ -111,11 +112,8 @@ def maketx_seconds(x: torch.Tensor) -> float | None:
         return time.perf_counter() - t
 
 
-def interleaved_times(fns: dict, repeat: int) -> tuple[dict[str, float], dict[str, float]]:
-    """Median and minimum seconds of each function, run in turn (load on a shared machine hits all alike).
-
-    The minimum is the run least disturbed by other jobs: the targets are judged on it, medians are reported.
-    """
+def interleaved_times(fns: dict, repeat: int) -> dict[str, list[float]]:
+    """Seconds of each function over ``repeat`` rounds, run in turn (load on a shared machine hits all alike)."""
     for f in fns.values():
         f()
     times = {k: [] for k in fns}
@@ -124,7 +122,16 @@ def interleaved_times(fns: dict, repeat: int) -> tuple[dict[str, float], dict[st
             t = time.perf_counter()
             f()
             times[k].append(time.perf_counter() - t)
-    return {k: sorted(v)[len(v) // 2] for k, v in times.items()}, {k: min(v) for k, v in times.items()}
+    return times
+
+
+def median(v: list[float]) -> float:
+    return sorted(v)[len(v) // 2]
+
+
+def paired_ratio(times: dict[str, list[float]], a: str, b: str) -> float:
+    """Median over rounds of ``a / b`` within each round: robust to load that comes and goes."""
+    return median([x / y for x, y in zip(times[a], times[b], strict=True)])
 
 
 def perspective(h: int, w: int, forward, fov_deg: float = 90.0) -> torch.Tensor:
@@ -223,13 +230,14 @@ def pyramid_speed(height: int, repeat: int) -> dict:
     pole_aware_pyramid(x)
     cold = time.perf_counter() - t
     fns = {k: (lambda fn=fn: fn(x)) for k, fn in METHODS.items()}
-    med, best = interleaved_times(fns, repeat)
-    med1, best1 = one_thread(lambda: interleaved_times(fns, repeat))
-    return {"size": f"{height}x{2 * height} RGB f32", "seconds": best, "seconds_1_thread": best1,
-            "seconds_median": med, "seconds_median_1_thread": med1, "ours_first_call_s": cold,
-            "ratio_ours_to_naive": best["ours"] / best["naive"],
-            "ratio_ours_to_naive_1_thread": best1["ours"] / best1["naive"],
-            "ratio_ours_to_naive_median": med["ours"] / med["naive"],
+    t2 = interleaved_times(fns, repeat)
+    t1 = one_thread(lambda: interleaved_times(fns, repeat))
+    return {"size": f"{height}x{2 * height} RGB f32",
+            "seconds": {k: median(v) for k, v in t2.items()},
+            "seconds_best": {k: min(v) for k, v in t2.items()},
+            "seconds_1_thread": {k: median(v) for k, v in t1.items()},
+            "ours_first_call_s": cold, "ratio_ours_to_naive": paired_ratio(t2, "ours", "naive"),
+            "ratio_ours_to_naive_1_thread": paired_ratio(t1, "ours", "naive"),
             "maketx_s_with_file_io": maketx_seconds(x)}
 
 
@@ -248,8 +256,7 @@ def trilinear_speed(height: int, h: int, w: int, repeat: int) -> dict:
     pyr = pole_aware_pyramid(tex)
     dirs = perspective(h, w, (0.3, 0.25, 1.0))
     lod = pixel_lod(dirs, height)
-    d, _ = sanitize_dirs(dirs)
-    lon, colat = dir_to_lonlat(d)
+    lon, colat = dir_to_lonlat(dirs)
     # The same lookups into the bare level-0 texture: align_corners=False coordinates of (u, v).
     grid = torch.stack([lon / math.pi - 1, colat * (2 / math.pi) - 1], -1).contiguous()
     trilinear = RadialSample("linear-mipmap-linear")  # keeps the packed pyramid atlas between calls
@@ -262,15 +269,15 @@ def trilinear_speed(height: int, h: int, w: int, repeat: int) -> dict:
         "bilinear_radial_sample": lambda: radial_sample(tex, dirs, "bilinear"),
         "pixel_lod": lambda: pixel_lod(dirs, height),
         "pack_pyramid_atlas": lambda: _equirect_atlas(pyr),
-        "dirs_to_lonlat": lambda: dir_to_lonlat(sanitize_dirs(dirs)[0]),
+        "dirs_to_lonlat": lambda: dir_to_lonlat(dirs, from_minus_x=True),
     }
-    med, best = interleaved_times(fns, repeat)
-    med1, best1 = one_thread(lambda: interleaved_times(fns, repeat))
-    return {"size": f"{w}x{h} dirs into {height}x{2 * height} pyramid", "seconds": best, "seconds_1_thread": best1,
-            "seconds_median": med, "seconds_median_1_thread": med1,
-            "ratio_trilinear_to_bare": best["trilinear_per_pixel_lod"] / best["bare_grid_sample"],
-            "ratio_trilinear_to_bare_1_thread": best1["trilinear_per_pixel_lod"] / best1["bare_grid_sample"],
-            "ratio_trilinear_to_bare_median": med["trilinear_per_pixel_lod"] / med["bare_grid_sample"]}
+    t2 = interleaved_times(fns, repeat)
+    t1 = one_thread(lambda: interleaved_times(fns, repeat))
+    return {"size": f"{w}x{h} dirs into {height}x{2 * height} pyramid",
+            "seconds": {k: median(v) for k, v in t2.items()},
+            "seconds_1_thread": {k: median(v) for k, v in t1.items()},
+            "ratio_trilinear_to_bare": paired_ratio(t2, "trilinear_per_pixel_lod", "bare_grid_sample"),
+            "ratio_trilinear_to_bare_1_thread": paired_ratio(t1, "trilinear_per_pixel_lod", "bare_grid_sample")}
 
 
 # --------------------------------------------------------------------------------------------- report
@@ -329,8 +336,8 @@ def chart(acc: dict, speed: dict, path: Path) -> None:
         ax1.plot(ks, [v if v is not None else np.nan for v in res[m]["equator"]], "--", color=c, alpha=0.6)
     ax0.set_xscale("log")
     ax0.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
-    ax0.set_xlabel(f"full pyramid of a {speed['size']} map (ms, log; filled: "
-                   f"{torch.get_num_threads()} threads, hollow: 1)")
+    ax0.set_xlabel(f"full pyramid of a {speed['size']} map (ms, log)\n"
+                   f"filled: {torch.get_num_threads()} threads, hollow: 1 thread")
     ax0.set_ylabel("worst polar-band PSNR over levels >= 1 (dB)")
     ax0.set_title("mip pyramids: speed vs accuracy (caps map)")
     ax0.grid(alpha=0.3)
@@ -385,17 +392,17 @@ def main() -> None:
         print(f"{m:<14}" + " ".join(f"{v:8.2f}" for v in r["m2_deg2"].values()) +
               f"   max deviation from the equator {100 * r['max_rel_dev']:5.1f}%")
     nt = torch.get_num_threads()
-    print(f"\nPyramid of {speed['size']} (interleaved runs; best of them, median in brackets; "
+    print(f"\nPyramid of {speed['size']} (medians of interleaved rounds, best in brackets; "
           f"{nt} threads | 1 thread):")
     for m, s in speed["seconds"].items():
-        print(f"  {m:<14}{1e3 * s:8.1f} ms ({1e3 * speed['seconds_median'][m]:6.1f}) |"
-              f" {1e3 * speed['seconds_1_thread'][m]:7.1f} ms ({1e3 * speed['seconds_median_1_thread'][m]:6.1f})")
+        print(f"  {m:<14}{1e3 * s:8.1f} ms ({1e3 * speed['seconds_best'][m]:6.1f}) |"
+              f" {1e3 * speed['seconds_1_thread'][m]:7.1f} ms")
     print(f"  ours, first call (tables built) {1e3 * speed['ours_first_call_s']:.1f} ms;"
-          f" ours / naive = {speed['ratio_ours_to_naive']:.2f}x ({speed['ratio_ours_to_naive_median']:.2f}x)"
+          f" ours / naive (median of per-round ratios) = {speed['ratio_ours_to_naive']:.2f}x"
           f" | {speed['ratio_ours_to_naive_1_thread']:.2f}x")
     if speed["maketx_s_with_file_io"] is not None:
         print(f"  maketx --envlatl (EXR in, .tx out, multithreaded C++): {speed['maketx_s_with_file_io']:.2f} s")
-    print(f"\nLookups, {tri['size']} (best of interleaved runs; {nt} threads | 1 thread):")
+    print(f"\nLookups, {tri['size']} (medians of interleaved rounds; {nt} threads | 1 thread):")
     bare, bare1 = tri["seconds"]["bare_grid_sample"], tri["seconds_1_thread"]["bare_grid_sample"]
     for m, s in tri["seconds"].items():
         s1 = tri["seconds_1_thread"][m]

@@ -52,9 +52,13 @@ def sanitize_dirs(d: Tensor) -> tuple[Tensor, Tensor]:
         ``valid`` is the ``(...)`` boolean mask of directions that were kept.
     """
     d = d.to(compute_dtype(d))
-    valid = torch.isfinite(d).all(-1) & ((d * d).sum(-1) > 0)
-    up = torch.tensor([0.0, 1.0, 0.0], dtype=d.dtype, device=d.device)
-    return torch.where(valid.unsqueeze(-1), d, up), valid
+    # Per-component planes: reductions over a last axis of 3 are very slow on CPU.
+    x, y, z = components(d)
+    valid = torch.isfinite(x + y + z) & ((x != 0) | (y != 0) | (z != 0))  # inf - inf is NaN: caught too
+    x = torch.where(valid, x, torch.zeros_like(x))
+    y = torch.where(valid, y, torch.ones_like(y))
+    z = torch.where(valid, z, torch.zeros_like(z))
+    return torch.stack([x, y, z], -1), valid
 
 
 def components(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -30,7 +30,7 @@ How the fast path gets it in ``O(log W)`` per texel (row FFTs; no loop over the 
   block-banded ``matmul``; each source row weighted by the pair factor, its solid angle and the mass of its
   row kernel, so a map constant along rows comes out exact), then one row kernel of concentration
   ``kappa sin^2 t_c`` per output row. What is left is the spread of the row widths across the taps, relative
-  size ~ ``sigma / colatitude``: the first 8 rows at each pole (and every row of levels of <= 16 rows) use
+  size ~ ``sigma / colatitude``: the first 4 rows at each pole (and every row of levels of <= 16 rows) use
   the exact per-pair weights instead.
 * **Levels are built recursively**, level ``k`` from level ``k-1`` with an increment ``kappa_inc`` chosen so
   that the composition matches ``K_k`` (exactly in the first spherical harmonic: ``A(kappa_inc) =
@@ -69,8 +69,8 @@ __all__ = [
 ]
 
 _TAIL = 4.5  # vertical taps reach 4.5 sigma: the dropped tail weighs < 1e-5
-_POLE_ROWS = 8  # rows per pole (at least) with exact per-pair weights: the bulk error ~ sigma / colatitude
-_BLOCK = 32  # output rows per block of the banded vertical matmul
+_POLE_ROWS = 4  # rows per pole (at least) with exact per-pair weights: the bulk error ~ sigma / colatitude
+_BLOCK = 16  # output rows per block of the banded vertical matmul
 _DENSE = 8  # levels of at most this many rows: one dense step from the last level of >= _DENSE_SRC rows
 _DENSE_SRC = 64
 _SMALL = 16  # levels of at most this many rows are computed exactly, row pair by row pair

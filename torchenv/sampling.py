@@ -204,6 +204,11 @@ class _Atlas:
     def levels(self) -> int:
         return len(self.rows)
 
+    @property
+    def columns(self) -> tuple[Tensor, ...]:
+        """``x0, y0, w, h`` of every level as four contiguous ``(L,)`` tables."""
+        return tuple(self.table[:, k].contiguous() for k in range(4))
+
     def broadcast(self, batch: int) -> _Atlas:
         """The atlas with a batch of 1 expanded (a view) to ``batch``."""
         if self.tex.shape[0] == batch:
@@ -267,7 +272,8 @@ def _level_params(atlas: _Atlas, level: Tensor | int) -> tuple:
     aw, ah = atlas.tex.shape[-1], atlas.tex.shape[-2]
     if isinstance(level, int):
         return (*atlas.rows[level], aw, ah)
-    return (*atlas.table[level].unbind(-1), aw, ah)
+    # One 1-D gather per field: indexing the (L, 4) table would give strided (..., 4) views, slow downstream.
+    return (*(torch.take(col, level) for col in atlas.columns), aw, ah)
 
 
 def equirect_grid(
