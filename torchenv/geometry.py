@@ -72,7 +72,8 @@ def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor
     ``lon = atan2(-z, -x) + pi`` (which is ``atan2(z, x)`` wrapped to ``[0, 2pi]`` with no branch: on the seam
     ``z = +-0, x < 0`` both signed zeros give ``pi``; ``2pi`` can occur for ``z = -0, x > 0`` and means 0),
     ``colat = atan2(sqrt(x^2 + z^2), y)``, which equals ``acos(y / |d|)`` without its infinite slope at the poles.
-    At the poles longitude is 0. Zero and non-finite directions give ``(0, 0)``, the +Y pole. Gradients are finite
+    At the poles longitude is 0. Invalid directions give ``(0, 0)``, the +Y pole: zero or non-finite ones, and
+    those whose squared length under- or overflows (``|d|`` beyond about 1e-19 .. 1e19 in float32). Gradients are finite
     everywhere: zero at the poles (for longitude) and for zero or non-finite directions.
 
     ``from_minus_x=True`` returns ``lon - pi`` (in ``[-pi, pi]``) without rounding it through the addition, for
@@ -80,17 +81,18 @@ def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor
     """
     d = d.to(compute_dtype(d))
     x, y, z = components(d)
-    finite = torch.isfinite(x + y + z)  # NaN or inf in any component (inf - inf is NaN)
+    r2 = torch.addcmul(x * x, z, z)
+    n2 = torch.addcmul(r2, y, y)
+    valid = (n2 > 0) & (n2 < math.inf)  # NaN and inf fail both tests, zero vectors the first
     onnx = torch.onnx.is_in_onnx_export()
     safe = onnx or (torch.is_grad_enabled() and d.requires_grad)
     if safe:
         # Double-where: feed atan2/sqrt harmless values on the axis and for bad input, so no NaN/inf reaches
         # the backward pass (and exported graphs see no NaN).
-        x = torch.where(finite, x, torch.zeros_like(x))
-        z = torch.where(finite, z, torch.zeros_like(z))
-        y = torch.where(finite, y, torch.ones_like(y))
-    r2 = torch.addcmul(x * x, z, z)
-    if safe:
+        x = torch.where(valid, x, torch.zeros_like(x))
+        z = torch.where(valid, z, torch.zeros_like(z))
+        y = torch.where(valid, y, torch.ones_like(y))
+        r2 = torch.addcmul(x * x, z, z)
         off = r2 > 0
         x = torch.where(off, x, torch.ones_like(x))
         z = torch.where(off, z, torch.zeros_like(z))
@@ -114,9 +116,8 @@ def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor
     if not safe:
         # The same values as the safe branch: longitude 0 on the axis (atan2 of signed zeros could give pi),
         # and the +Y pole for bad input (atan2(0, -0) is pi: a -0 zero vector must not pick -Y).
-        off = finite & (r2 > 0)
-        lon = torch.where(off, lon, torch.full_like(lon, -math.pi if from_minus_x else 0.0))
-        colat = torch.where(off | (finite & (y != 0)), colat, torch.zeros_like(colat))
+        lon = torch.where(valid & (r2 > 0), lon, -math.pi if from_minus_x else 0.0)
+        colat = torch.where(valid, colat, 0.0)
     return lon, colat
 
 

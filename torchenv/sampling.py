@@ -318,7 +318,7 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
 
     if capturing_graph() or b >= k or h * w < 65536:
         return gs(tex, grid)
-    if b == 1 and c > 1 and tex.is_contiguous():
+    if b == 1 and c % k == 0 and tex.is_contiguous():  # channels share out evenly: no copy of the output
         return gs(tex.view(c, 1, *tex.shape[2:]), grid.expand(c, -1, -1, -1)).view(1, c, h, w)
     if h % k or b > 1:  # a batch of several maps cannot share one view across pseudo-batches
         return gs(tex, grid)
