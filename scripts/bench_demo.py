@@ -42,14 +42,13 @@ from torchenv.mesh import default_horse, load_mesh, make_sphere, normalize_mesh,
 from torchenv.mip import cube_mip_chain, naive_pyramid, pole_aware_pyramid  # noqa: E402
 from torchenv.procedural import default_cube_map  # noqa: E402
 from torchenv.raster import Camera, rasterize  # noqa: E402
-from torchenv.reference import psnr, smooth_env  # noqa: E402
+from torchenv.reference import psnr, smooth_env, sphere_gbuffer  # noqa: E402
 from torchenv.sampling import radial_sample  # noqa: E402
 from torchenv.shading import (  # noqa: E402
     DeferredShading,
     ShadingEnvironment,
     _forward_diff,
     orange_book_coords,
-    reflect,
     reflection_lod,
     shade,
 )
@@ -65,18 +64,6 @@ def timed(fn, repeat: int = 1):
         out = fn()
         ts.append(time.perf_counter() - t)
     return out, sorted(ts)[len(ts) // 2]
-
-
-def sphere_gbuffer(cam: Camera, size: int):
-    """Exact G-buffer of the unit sphere (float64 ray-sphere intersection): normal, mask, rays, R."""
-    rays = cam.rays(size, size).double()
-    eye = cam.eye.double().view(-1, 1, 1, 3)
-    b = (eye * rays).sum(-1)
-    disc = b * b - ((eye * eye).sum(-1) - 1)
-    hit = disc > 0
-    p = eye + (-b - disc.clamp_min(0).sqrt()).unsqueeze(-1) * rays
-    n = torch.where(hit.unsqueeze(-1), p, torch.zeros_like(p))
-    return n.permute(0, 3, 1, 2).float(), hit.unsqueeze(1).float(), rays.float(), reflect(rays, n)
 
 
 def facet_masks(g):

@@ -43,10 +43,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import torchenv.mip as mip  # noqa: E402
-from torchenv.geometry import dir_to_lonlat, equirect_dirs, equirect_texel_solid_angle  # noqa: E402
+from torchenv.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
 from torchenv.lod import pixel_lod  # noqa: E402
 from torchenv.mip import brute_force_level, naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
-from torchenv.reference import caps_env, psnr, smooth_env  # noqa: E402
+from torchenv.reference import caps_env, disc_maps, psnr, second_moment, smooth_env  # noqa: E402
 from torchenv.sampling import RadialSample, _equirect_atlas, radial_sample  # noqa: E402
 
 METHODS = {"ours": pole_aware_pyramid, "naive": naive_pyramid, "sin-weighted": sin_weighted_pyramid}
@@ -170,37 +170,6 @@ def accuracy(height: int) -> dict:
                 float((a - b).abs().max()) for a, b in zip(tx, pyramids["sin-weighted"], strict=False))
         out[name] = res
     return out
-
-
-def disc_maps(height: int, lat_deg: float, radius: float, lons: list[float], ss: int = 4):
-    colat = math.radians(90 - lat_deg)
-    w = 2 * height
-    r0 = max(0, int((colat - radius) / math.pi * height) - 1)
-    r1 = min(height, int((colat + radius) / math.pi * height) + 2)
-    u = (torch.arange(w * ss, dtype=torch.float64) + 0.5) / (w * ss)
-    v = (torch.arange(r0 * ss, r1 * ss, dtype=torch.float64) + 0.5) / (height * ss)
-    lon_g, colat_g = torch.meshgrid(u * 2 * math.pi, v * math.pi, indexing="xy")
-    d = torch.stack([colat_g.sin() * lon_g.cos(), colat_g.cos(), colat_g.sin() * lon_g.sin()], -1)
-    maps, centres = [], []
-    for lon in lons:
-        p = torch.tensor([math.sin(colat) * math.cos(lon), math.cos(colat), math.sin(colat) * math.sin(lon)],
-                         dtype=torch.float64)
-        m = torch.zeros(height, w, dtype=torch.float64)
-        m[r0:r1] = ((d @ p) > math.cos(radius)).double().view(r1 - r0, ss, w, ss).mean((1, 3))
-        maps.append(m)
-        centres.append(p)
-    return torch.stack(maps).unsqueeze(1), torch.stack(centres)
-
-
-def second_moment(level: torch.Tensor, centres: torch.Tensor) -> float:
-    h = level.shape[-2]
-    c = equirect_dirs(h, dtype=torch.float64)
-    v = level[:, 0].double() * equirect_texel_solid_angle(h).view(1, -1, 1)
-    dots = (c.unsqueeze(0) * centres.view(-1, 1, 1, 3)).sum(-1).clamp(-1, 1)
-    crosses = torch.linalg.cross(c.unsqueeze(0).expand(len(centres), -1, -1, -1),
-                                 centres.view(-1, 1, 1, 3).expand(-1, h, 2 * h, -1)).norm(dim=-1)
-    g = torch.atan2(crosses, dots)
-    return float((v * g * g).sum() / v.sum())
 
 
 def isotropy(height: int, n_lons: int) -> dict:

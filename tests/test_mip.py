@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import torchenv.mip as mip
-from torchenv.geometry import equirect_dirs, equirect_texel_solid_angle, uv_to_dir
+from torchenv.geometry import equirect_dirs
 from torchenv.mip import (
     CubeMipChain,
     PoleAwareMipPyramid,
@@ -18,7 +18,7 @@ from torchenv.mip import (
     pole_aware_pyramid,
     sin_weighted_pyramid,
 )
-from torchenv.reference import caps_env, psnr, smooth_env
+from torchenv.reference import caps_env, disc_maps, psnr, second_moment, smooth_env
 from torchenv.sampling import CubeSample, RadialSample, cube_sample, radial_sample
 
 PYRAMIDS = (pole_aware_pyramid, naive_pyramid, sin_weighted_pyramid)
@@ -165,39 +165,6 @@ def test_exact_and_bulk_paths_agree(small_blocks) -> None:
 
 
 # --------------------------------------------------------------------------------------------- isotropy
-
-
-def disc_maps(height: int, lat_deg: float, radius: float, lons: list[float], ss: int = 4):
-    """Maps ``(len(lons), 1, H, 2H)`` of a bright disc (coverage by ``ss x ss`` supersampling) and its centres."""
-    colat = math.radians(90 - lat_deg)
-    w = 2 * height
-    # Only the rows the disc can touch are supersampled.
-    r0 = max(0, int((colat - radius) / math.pi * height) - 1)
-    r1 = min(height, int((colat + radius) / math.pi * height) + 2)
-    u = (torch.arange(w * ss, dtype=torch.float64) + 0.5) / (w * ss)
-    v = (torch.arange(r0 * ss, r1 * ss, dtype=torch.float64) + 0.5) / (height * ss)
-    d = uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1))
-    maps, centres = [], []
-    for lon in lons:
-        p = torch.tensor([math.sin(colat) * math.cos(lon), math.cos(colat), math.sin(colat) * math.sin(lon)],
-                         dtype=torch.float64)
-        m = torch.zeros(height, w, dtype=torch.float64)
-        m[r0:r1] = ((d @ p) > math.cos(radius)).double().view(r1 - r0, ss, w, ss).mean((1, 3))
-        maps.append(m)
-        centres.append(p)
-    return torch.stack(maps).unsqueeze(1), torch.stack(centres)
-
-
-def second_moment(level: torch.Tensor, centres: torch.Tensor) -> float:
-    """``sum v omega gamma^2 / sum v omega`` over the texels of ``level`` (``gamma``: angle to the centre)."""
-    h = level.shape[-2]
-    c = equirect_dirs(h, dtype=torch.float64)
-    v = level[:, 0].double() * equirect_texel_solid_angle(h).view(1, -1, 1)
-    dots = (c.unsqueeze(0) * centres.view(-1, 1, 1, 3)).sum(-1).clamp(-1, 1)
-    crosses = torch.linalg.cross(c.unsqueeze(0).expand(len(centres), -1, -1, -1),
-                                 centres.view(-1, 1, 1, 3).expand(-1, h, 2 * h, -1)).norm(dim=-1)
-    g = torch.atan2(crosses, dots)
-    return float((v * g * g).sum() / v.sum())
 
 
 def test_isotropy_of_a_disc_at_level_4() -> None:

@@ -15,7 +15,7 @@ from torchenv.lod import pixel_lod
 from torchenv.mesh import default_horse, make_sphere, normalize_mesh, vertex_normals
 from torchenv.mip import cube_mip_chain, naive_pyramid, pole_aware_pyramid
 from torchenv.raster import Camera, orbit_cameras, rasterize
-from torchenv.reference import psnr, smooth_env
+from torchenv.reference import psnr, smooth_env, sphere_gbuffer
 from torchenv.sampling import radial_sample
 from torchenv.shading import (
     DeferredShading,
@@ -24,7 +24,6 @@ from torchenv.shading import (
     derivative_lod,
     orange_book_coords,
     orange_book_uv,
-    reflect,
     reflection_lod,
     schlick_fresnel,
     shade,
@@ -37,18 +36,6 @@ def _smooth_map(height: int = H) -> torch.Tensor:
     return smooth_env(equirect_dirs(height, dtype=torch.float64)).permute(2, 0, 1)[None].float()
 
 
-def _sphere_gbuffer(cam: Camera, size: int):
-    """Exact G-buffer of the unit sphere by ray-sphere intersection (float64): normal, mask, rays, R."""
-    rays = cam.rays(size, size).double()
-    eye = cam.eye.double().view(-1, 1, 1, 3)
-    b = (eye * rays).sum(-1)
-    disc = b * b - ((eye * eye).sum(-1) - 1)
-    hit = disc > 0
-    p = eye + (-b - disc.clamp_min(0).sqrt()).unsqueeze(-1) * rays
-    n = torch.where(hit.unsqueeze(-1), p, torch.zeros_like(p))
-    return n.permute(0, 3, 1, 2).float(), hit.unsqueeze(1).float(), rays.float(), reflect(rays, n)
-
-
 CAM = Camera.look_at((0.0, 0.4, 3.0), (0.0, 0.0, 0.0), fov_y_deg=45.0)
 
 
@@ -57,7 +44,7 @@ CAM = Camera.look_at((0.0, 0.4, 3.0), (0.0, 0.0, 0.0), fov_y_deg=45.0)
 
 def test_mirror_sphere_analytic_gbuffer():
     env = _smooth_map(128)
-    normal, mask, rays, r_true = _sphere_gbuffer(CAM, 96)
+    normal, mask, rays, r_true = sphere_gbuffer(CAM, 96)
     img = shade(normal, mask, rays, env, background=False)
     want = radial_sample(env.double(), r_true) * mask.double()
     db = psnr(img[0], want[0], mask[0, 0] > 0)
@@ -69,7 +56,7 @@ def test_mirror_sphere_rasterized_icosphere():
     env = _smooth_map(128)
     sphere = make_sphere(4)
     g = rasterize(sphere.vertices, sphere.faces, CAM, 96, 96, sphere.vertices)  # vertex normal = position
-    _, mask, rays, r_true = _sphere_gbuffer(CAM, 96)
+    _, mask, rays, r_true = sphere_gbuffer(CAM, 96)
     both = (g.mask[0, 0] > 0.5) & (mask[0, 0] > 0.5)
     assert both.sum() > 0.95 * (mask > 0.5).sum()
     img = shade(g.normal, g.mask, rays, env, background=False)
@@ -79,7 +66,7 @@ def test_mirror_sphere_rasterized_icosphere():
 
 def test_mirror_sphere_per_pixel_lod_matches_direct_lookup():
     pyr = pole_aware_pyramid(_smooth_map(128))
-    normal, mask, rays, r_true = _sphere_gbuffer(CAM, 64)
+    normal, mask, rays, r_true = sphere_gbuffer(CAM, 64)
     img = shade(normal, mask, rays, pyr, lod="pixel", bias=0.5, background=False)
     inside = mask[0, 0] > 0
     lvl = pixel_lod(torch.where(inside[None, ..., None], r_true, torch.zeros_like(r_true)).float(), 128, 0.5)
@@ -89,7 +76,7 @@ def test_mirror_sphere_per_pixel_lod_matches_direct_lookup():
 
 def test_background_is_the_view_lookup():
     env = _smooth_map()
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 32)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 32)
     img = shade(normal, mask, rays, env)
     outside = mask[0, 0] == 0
     want = radial_sample(env, rays)
@@ -101,7 +88,7 @@ def test_cube_vs_radial_psnr_grows_with_the_radial_size():
     from torchenv.procedural import default_cube_map
 
     cube = default_cube_map(64)
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 64)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 64)
     ref = tonemap(shade(normal, mask, rays, cube_mip_chain(cube), "cube"))
     dbs = []
     for h in (32, 64, 128, 256):
@@ -175,7 +162,7 @@ def test_per_object_render_has_no_facet_lines(flat_horse):
 
 def test_lod_modes_pick_levels():
     pyr = pole_aware_pyramid(_smooth_map())
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 32)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 32)
     base = shade(normal, mask, rays, pyr)
     assert torch.allclose(shade(normal, mask, rays, pyr, lod="bias", bias=0.0), base, atol=1e-6)
     coarse = shade(normal, mask, rays, pyr, lod="bias", bias=len(pyr) - 1, background=False)
@@ -212,7 +199,7 @@ def test_orange_book_smears_a_seam_line():
     """Mirror sphere seen from -X: where R crosses the half-plane z = 0, x < 0 the book's s jumps by 1, the
     derivative level hits the coarsest mip and the pixels there read the map's mean; ours has no such line."""
     cam = Camera.look_at((-3.0, 0.2, 0.3), (0.0, 0.0, 0.0), fov_y_deg=45.0)
-    normal, mask, rays, r = _sphere_gbuffer(cam, 96)
+    normal, mask, rays, r = sphere_gbuffer(cam, 96)
     inside = mask[0, 0] > 0
     top = math.log2(H)  # the coarsest level of the 64-row pyramid (1 x 2 texels)
     book = reflection_lod(normal, mask, rays, H, "pixel", lookup="orange-book")[0]
@@ -258,7 +245,7 @@ def test_orange_book_needs_a_radial_map():
 
 def test_fresnel_mixes_base_colour():
     env = _smooth_map()
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 32)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 32)
     base = (0.2, 0.3, 0.4)
     img = shade(normal, mask, rays, env, fresnel=True, f0=0.1, base_color=base, background=False)
     mirror = shade(normal, mask, rays, env, background=False)
@@ -274,7 +261,7 @@ def test_fresnel_mixes_base_colour():
 def test_module_equals_function(opts):
     cube = torch.rand(1, 6, 3, 16, 16)
     env = ShadingEnvironment(cube=cube)
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 24)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 24)
     mod = DeferredShading(env, **opts)
     kind = "cube" if opts.get("source") == "cube" else ("box" if opts.get("lookup") == "orange-book" else "radial")
     want = shade(normal, mask, rays, env.pyramid(kind), **opts)
@@ -293,7 +280,7 @@ def test_environment_pyramids_are_made_once():
 def test_views_share_one_environment():
     pyr = pole_aware_pyramid(_smooth_map())
     cam = orbit_cameras(3, radius=3.0)
-    normal, mask, rays, _ = _sphere_gbuffer(cam, 20)
+    normal, mask, rays, _ = sphere_gbuffer(cam, 20)
     for lod in ("none", "pixel", "object"):
         batched = shade(normal, mask, rays, pyr, lod=lod)
         one = torch.cat([shade(normal[k : k + 1], mask[k : k + 1], rays[k : k + 1], pyr, lod=lod) for k in range(3)])
@@ -302,7 +289,7 @@ def test_views_share_one_environment():
 
 def test_gradients_reach_normals_and_environment():
     env = _smooth_map(32).requires_grad_()
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 16)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 16)
     normal = (normal * 1.3).requires_grad_()
     normal_in = normal.detach().clone()
     normal_in[0, :, 8, 8] = 0  # a zero normal inside the mask: no NaN in the gradient either
@@ -338,7 +325,7 @@ def test_gbuffer_sizes_must_agree():
 
 def test_bad_normals_give_no_nan():
     env = _smooth_map()
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 24)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 24)
     unit = shade(normal, mask, rays, env, lod="pixel")
     assert torch.allclose(shade(normal * 7.5, mask, rays, env, lod="pixel"), unit, atol=1e-5)  # normalised
     bad = normal.clone()
@@ -376,7 +363,7 @@ def test_onnx_export_matches(tmp_path, opts):
     env = ShadingEnvironment(cube=cube)
     kind = "cube" if opts.get("source") == "cube" else ("box" if opts.get("lookup") == "orange-book" else "radial")
     levels = env.pyramid(kind)
-    normal, mask, rays, _ = _sphere_gbuffer(CAM, 24)
+    normal, mask, rays, _ = sphere_gbuffer(CAM, 24)
     normal[0, :, 3, 3] = 0.0  # a zero normal, exported too
     module = ShadePyramid(**opts)
     path = export_onnx(module, (normal, mask, rays, levels), tmp_path / "shade.onnx")

@@ -15,7 +15,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from .geometry import cube_to_dir, uv_to_dir
+from .geometry import cube_to_dir, equirect_dirs, equirect_texel_solid_angle, uv_to_dir
 
 __all__ = [
     "smooth_env",
@@ -241,3 +241,55 @@ def cube_bilinear_reference(cube: Tensor, dirs: Tensor) -> Tensor:
                     ]
             out += val * (wx * wy)
     return out
+
+
+# ---- isotropy of a filtered disc (mip pyramids) and an exact sphere G-buffer (shading)
+
+
+def disc_maps(height: int, lat_deg: float, radius: float, lons: list[float], ss: int = 4):
+    """Maps ``(len(lons), 1, H, 2H)`` of a bright disc (coverage by ``ss x ss`` supersampling) and its centres."""
+    colat = math.radians(90 - lat_deg)
+    w = 2 * height
+    # Only the rows the disc can touch are supersampled.
+    r0 = max(0, int((colat - radius) / math.pi * height) - 1)
+    r1 = min(height, int((colat + radius) / math.pi * height) + 2)
+    u = (torch.arange(w * ss, dtype=torch.float64) + 0.5) / (w * ss)
+    v = (torch.arange(r0 * ss, r1 * ss, dtype=torch.float64) + 0.5) / (height * ss)
+    d = uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1))
+    maps, centres = [], []
+    for lon in lons:
+        p = torch.tensor([math.sin(colat) * math.cos(lon), math.cos(colat), math.sin(colat) * math.sin(lon)],
+                         dtype=torch.float64)
+        m = torch.zeros(height, w, dtype=torch.float64)
+        m[r0:r1] = ((d @ p) > math.cos(radius)).double().view(r1 - r0, ss, w, ss).mean((1, 3))
+        maps.append(m)
+        centres.append(p)
+    return torch.stack(maps).unsqueeze(1), torch.stack(centres)
+
+
+def second_moment(level: torch.Tensor, centres: torch.Tensor) -> float:
+    """``sum v omega gamma^2 / sum v omega`` over the texels of ``level`` (``gamma``: angle to the centre)."""
+    h = level.shape[-2]
+    c = equirect_dirs(h, dtype=torch.float64)
+    v = level[:, 0].double() * equirect_texel_solid_angle(h).view(1, -1, 1)
+    dots = (c.unsqueeze(0) * centres.view(-1, 1, 1, 3)).sum(-1).clamp(-1, 1)
+    crosses = torch.linalg.cross(c.unsqueeze(0).expand(len(centres), -1, -1, -1),
+                                 centres.view(-1, 1, 1, 3).expand(-1, h, 2 * h, -1)).norm(dim=-1)
+    g = torch.atan2(crosses, dots)
+    return float((v * g * g).sum() / v.sum())
+
+
+def sphere_gbuffer(cam, size: int):
+    """Exact G-buffer of the unit sphere seen by a ``torchenv.raster.Camera``, by ray-sphere intersection in float64.
+
+    Returns normal ``(B, 3, h, w)``, mask ``(B, 1, h, w)``, rays ``(B, h, w, 3)`` and the reflection ``(B, h, w, 3)``.
+    """
+    rays = cam.rays(size, size).double()
+    eye = cam.eye.double().view(-1, 1, 1, 3)
+    b = (eye * rays).sum(-1)
+    disc = b * b - ((eye * eye).sum(-1) - 1)
+    hit = disc > 0
+    p = eye + (-b - disc.clamp_min(0).sqrt()).unsqueeze(-1) * rays
+    n = torch.where(hit.unsqueeze(-1), p, torch.zeros_like(p))
+    r = rays - 2 * (rays * n).sum(-1, keepdim=True) * n  # the mirror reflection R = V - 2 (V . N) N
+    return n.permute(0, 3, 1, 2).float(), hit.unsqueeze(1).float(), rays.float(), r
