@@ -142,3 +142,12 @@ def test_inference_and_autograd_paths_agree_on_edge_cases():
     assert same_lon.all()
     assert colat_fast[[2, 3, 8, 9, 10]].eq(0).all()  # bad input looks up +Y
     assert colat_fast[1] == math.pi and lon_fast[4] == lon_fast[5] == math.pi
+
+
+def test_package_exports_resolve():
+    import torchenv
+
+    for name in torchenv.__all__:
+        assert getattr(torchenv, name) is not None, name
+    for name in torchenv._SUBMODULES:
+        assert getattr(torchenv, name).__name__ == f"torchenv.{name}"

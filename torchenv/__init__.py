@@ -31,8 +31,9 @@ _LAZY = {
     "cube_mip_chain": "mip",
     "CubeMipChain": "mip",
     "ObjectMipLevel": "lod",
-    "object_mip_level": "lod",
     "pixel_lod": "lod",
+    "PixelLod": "lod",
+    "sin_weighted_pyramid": "mip",
     "DeferredShading": "shading",
     "shade": "shading",
 }
