@@ -36,6 +36,7 @@ from torchenv.reference import (  # noqa: E402
     cube_bilinear_reference,
     equirect_area_truth,
     equirect_bands,
+    pinhole_dirs,
     psnr,
     radial_bilinear_reference,
     smooth_env,
@@ -72,18 +73,6 @@ def bands_psnr(a, truth, h):
     return {k: round(psnr(a, truth, m), 2) for k, m in equirect_bands(h).items()}
 
 
-def perspective_dirs(h: int, w: int, fov_deg: float = 90.0) -> torch.Tensor:
-    """View rays of a 90-degree camera looking at +X, tilted up 30 degrees (the seam and a pole stay out)."""
-    f = 1 / math.tan(math.radians(fov_deg) / 2)
-    ys = (1 - 2 * (torch.arange(h) + 0.5) / h) * h / w
-    xs = 2 * (torch.arange(w) + 0.5) / w - 1
-    yy, xx = torch.meshgrid(ys, xs, indexing="ij")
-    d = torch.stack([torch.full_like(xx, f), yy, xx], -1)
-    a = math.radians(30)
-    rot = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
-    return (d @ rot.T).unsqueeze(0)
-
-
 # ------------------------------------------------------------------------------------------ speed
 
 
@@ -115,7 +104,8 @@ def speed(args) -> dict:
 
     hh, ww = (1080, 1920) if not args.quick else (270, 480)
     tex = torch.rand(1, 3, h, 2 * h)
-    dirs = perspective_dirs(hh, ww)
+    # a 90-degree view toward +X tilted up 30 degrees (the seam and the poles stay out of it)
+    dirs = pinhole_dirs(hh, ww, (math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0))
     rs = RadialSample()
     t_ours = median_time(lambda: rs(tex, dirs))
     padded = pad_equirect(tex)

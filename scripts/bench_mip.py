@@ -46,7 +46,7 @@ import torchenv.mip as mip  # noqa: E402
 from torchenv.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
 from torchenv.lod import pixel_lod  # noqa: E402
 from torchenv.mip import brute_force_level, naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
-from torchenv.reference import caps_env, disc_maps, psnr, second_moment, smooth_env  # noqa: E402
+from torchenv.reference import caps_env, disc_maps, pinhole_dirs, psnr, second_moment, smooth_env  # noqa: E402
 from torchenv.sampling import RadialSample, _equirect_atlas, radial_sample  # noqa: E402
 
 METHODS = {"ours": pole_aware_pyramid, "naive": naive_pyramid, "sin-weighted": sin_weighted_pyramid}
@@ -134,19 +134,6 @@ def paired_ratio(times: dict[str, list[float]], a: str, b: str) -> float:
     return median([x / y for x, y in zip(times[a], times[b], strict=True)])
 
 
-def perspective(h: int, w: int, forward, fov_deg: float = 90.0) -> torch.Tensor:
-    f = torch.tensor(forward, dtype=torch.float64)
-    f = f / f.norm()
-    r = torch.linalg.cross(f, torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64))
-    r = r / r.norm()
-    u = torch.linalg.cross(r, f)
-    t = math.tan(math.radians(fov_deg) / 2)
-    x = ((torch.arange(w, dtype=torch.float64) + 0.5) / w * 2 - 1) * t
-    y = (1 - (torch.arange(h, dtype=torch.float64) + 0.5) / h * 2) * t * h / w
-    d = f + x.view(1, -1, 1) * r + y.view(-1, 1, 1) * u
-    return (d / d.norm(dim=-1, keepdim=True)).unsqueeze(0).float().contiguous()
-
-
 # --------------------------------------------------------------------------------------------- sections
 
 
@@ -223,7 +210,7 @@ def one_thread(fn):
 def trilinear_speed(height: int, h: int, w: int, repeat: int) -> dict:
     tex = torch.rand(1, 3, height, 2 * height)
     pyr = pole_aware_pyramid(tex)
-    dirs = perspective(h, w, (0.3, 0.25, 1.0))
+    dirs = pinhole_dirs(h, w, (0.3, 0.25, 1.0))
     lod = pixel_lod(dirs, height)
     lon, colat = dir_to_lonlat(dirs)
     # The same lookups into the bare level-0 texture: align_corners=False coordinates of (u, v).

@@ -13,25 +13,12 @@ from torch import Tensor, nn
 from torchenv.geometry import dir_to_uv
 from torchenv.lod import MIN_LOD, ObjectMipLevel, PixelLod, pixel_lod
 from torchenv.mip import pole_aware_pyramid
+from torchenv.reference import pinhole_dirs
 from torchenv.sampling import radial_sample
 
 H = 256  # level-0 map height the levels refer to
 TEXEL = math.pi / H
 NAN, INF = float("nan"), float("inf")
-
-
-def perspective(h: int, w: int, forward, up=(0.0, 1.0, 0.0), fov_deg: float = 90.0) -> Tensor:
-    """``(1, h, w, 3)`` unit view directions of a pinhole camera (horizontal field of view ``fov_deg``)."""
-    f = torch.tensor(forward, dtype=torch.float64)
-    f = f / f.norm()
-    r = torch.linalg.cross(f, torch.tensor(up, dtype=torch.float64))
-    r = r / r.norm()
-    u = torch.linalg.cross(r, f)
-    t = math.tan(math.radians(fov_deg) / 2)
-    x = ((torch.arange(w, dtype=torch.float64) + 0.5) / w * 2 - 1) * t
-    y = (1 - (torch.arange(h, dtype=torch.float64) + 0.5) / h * 2) * t * h / w
-    d = f + x.view(1, -1, 1) * r + y.view(-1, 1, 1) * u
-    return (d / d.norm(dim=-1, keepdim=True)).unsqueeze(0).float()
 
 
 def lonlat_dirs(lon: Tensor, colat: Tensor) -> Tensor:
@@ -59,7 +46,7 @@ def test_arc_level_of_known_steps() -> None:
 
 def test_uv_mode_has_the_seam_line_and_arc_has_none() -> None:
     """Looking at +X, where u wraps from 1 to 0: ``uv`` gives a line of very coarse levels, exactly there."""
-    d = perspective(24, 32, (1.0, 0.0, 0.0))
+    d = pinhole_dirs(24, 32, (1.0, 0.0, 0.0))
     arc, uv = pixel_lod(d, H), pixel_lod(d, H, mode="uv")
     u = dir_to_uv(d)[..., 0]
     jump = (u[..., 1:] - u[..., :-1]).abs() > 0.5  # neighbour pairs across the wrap
@@ -73,14 +60,14 @@ def test_uv_mode_has_the_seam_line_and_arc_has_none() -> None:
     # Elsewhere uv is only coarser by the lat-long stretch 1 / sin(colatitude) (<= 0.3 levels in this view).
     assert ((uv - arc)[~line] > -0.02).all() and ((uv - arc)[~line] < 0.35).all()
     # The arc level is blind to where the view looks: the same view turned to +Z gives the same levels.
-    torch.testing.assert_close(arc, pixel_lod(perspective(24, 32, (0.0, 0.0, 1.0)), H), rtol=0, atol=1e-4)
+    torch.testing.assert_close(arc, pixel_lod(pinhole_dirs(24, 32, (0.0, 0.0, 1.0)), H), rtol=0, atol=1e-4)
     assert (arc[..., 1:] - arc[..., :-1]).abs().max() < 0.1
 
 
 def test_uv_mode_has_pole_wedges_and_arc_has_none() -> None:
-    d = perspective(24, 24, (0.0, 1.0, 0.0), up=(0.0, 0.0, 1.0))  # straight up at the north pole
+    d = pinhole_dirs(24, 24, (0.0, 1.0, 0.0), up=(0.0, 0.0, 1.0))  # straight up at the north pole
     arc, uv = pixel_lod(d, H), pixel_lod(d, H, mode="uv")
-    torch.testing.assert_close(arc, pixel_lod(perspective(24, 24, (0.3, 0.0, -1.0)), H), rtol=0, atol=1e-4)
+    torch.testing.assert_close(arc, pixel_lod(pinhole_dirs(24, 24, (0.3, 0.0, -1.0)), H), rtol=0, atol=1e-4)
     wedge = uv - arc
     assert (wedge[0, 10:14, 10:14] > 2).all() and wedge.max() > 4  # coarse levels all around the pole
     assert (wedge > -0.02).all()
@@ -110,7 +97,7 @@ def test_invalid_directions_give_finite_levels() -> None:
 
 
 def test_dtypes_and_module() -> None:
-    d = perspective(8, 10, (0.2, 0.4, 1.0))
+    d = pinhole_dirs(8, 10, (0.2, 0.4, 1.0))
     want = pixel_lod(d, H)
     half = pixel_lod(d.half(), H)
     assert half.dtype == torch.float32
@@ -127,7 +114,7 @@ def test_dtypes_and_module() -> None:
 
 @pytest.mark.parametrize("mode", ["arc", "uv"])
 def test_gradients_are_finite(mode: str) -> None:
-    d = perspective(6, 8, (0.0, 1.0, 0.0), up=(0.0, 0.0, 1.0)).double()
+    d = pinhole_dirs(6, 8, (0.0, 1.0, 0.0), up=(0.0, 0.0, 1.0)).double()
     d[0, 0, :4] = torch.tensor([[0.0, 1, 0], [0, 1, 0], [0, -1, 0], [0, 0, 0]], dtype=torch.float64)  # same,
     d[0, 1, :2] = torch.tensor([[-1.0, 0, 0.0], [-1.0, 0, -0.0]], dtype=torch.float64)  # antipodal, zero, seam
     d[0, 2, :2] = torch.tensor([[NAN, 0, 1.0], [INF, 1e30, 0.0]], dtype=torch.float64)  # and non-finite ones
@@ -251,7 +238,7 @@ def test_rendering_across_the_wrap_has_no_seam_with_the_arc_level() -> None:
     equi = caps_env(equirect_dirs(64, dtype=torch.float64)).permute(2, 0, 1).unsqueeze(0).float()
     equi = equi + 0.3 * torch.sin(torch.arange(128) * 0.7)  # fine detail along every row
     pyr = pole_aware_pyramid(equi)
-    d = perspective(16, 64, (1.0, 0.05, 0.0), fov_deg=60)
+    d = pinhole_dirs(16, 64, (1.0, 0.05, 0.0), fov_deg=60)
     arc = radial_sample(pyr, d, "linear-mipmap-linear", pixel_lod(d, 64))
     uv = radial_sample(pyr, d, "linear-mipmap-linear", pixel_lod(d, 64, mode="uv"))
     u = dir_to_uv(d)[0, 8, :, 0]
@@ -308,7 +295,7 @@ class _TrilinearLod(nn.Module):
 
 def _screen_dirs(seed: int) -> Tensor:
     g = torch.Generator().manual_seed(seed)
-    near = perspective(3, 7, (0.3, 0.2, 1.0), fov_deg=20)  # close neighbours: real footprints
+    near = pinhole_dirs(3, 7, (0.3, 0.2, 1.0), fov_deg=20)  # close neighbours: real footprints
     return torch.cat([EDGES.unsqueeze(0), near, torch.randn(1, 2, 7, 3, generator=g)], 1)
 
 

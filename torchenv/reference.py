@@ -293,3 +293,17 @@ def sphere_gbuffer(cam, size: int):
     n = torch.where(hit.unsqueeze(-1), p, torch.zeros_like(p))
     r = rays - 2 * (rays * n).sum(-1, keepdim=True) * n  # the mirror reflection R = V - 2 (V . N) N
     return n.permute(0, 3, 1, 2).float(), hit.unsqueeze(1).float(), rays.float(), r
+
+
+def pinhole_dirs(h: int, w: int, forward, up=(0.0, 1.0, 0.0), fov_deg: float = 90.0) -> Tensor:
+    """``(1, h, w, 3)`` unit view directions of a pinhole camera (horizontal field of view ``fov_deg``)."""
+    f = torch.tensor(forward, dtype=torch.float64)
+    f = f / f.norm()
+    r = torch.linalg.cross(f, torch.tensor(up, dtype=torch.float64))
+    r = r / r.norm()
+    u = torch.linalg.cross(r, f)
+    t = math.tan(math.radians(fov_deg) / 2)
+    x = ((torch.arange(w, dtype=torch.float64) + 0.5) / w * 2 - 1) * t
+    y = (1 - (torch.arange(h, dtype=torch.float64) + 0.5) / h * 2) * t * h / w
+    d = f + x.view(1, -1, 1) * r + y.view(-1, 1, 1) * u
+    return (d / d.norm(dim=-1, keepdim=True)).unsqueeze(0).float()
