@@ -221,20 +221,21 @@ def run_demo(
         bar.update(1)
         return t
 
+    # load_environment announces each of its stages; time each up to the next announcement.
     t = time.perf_counter()
-    if env in (None, "@default"):
-        from .conversion import cube_to_equirect
+    stages: list[str] = []
+    keys = {"bake cube map": "bake", "cube -> radial": "cube to radial"}
 
-        step("bake cube map")
-        cube = default_cube_map(env_size)
-        t = tick("bake", t)
-        step("cube -> radial")
-        shading_env = ShadingEnvironment(equirect=cube_to_equirect(cube, env_size), cube=cube)
-        t = tick("cube to radial", t)
-    else:
-        bar.update(1)
-        shading_env = load_environment(env, env_size, layout, step)
-        t = tick("read environment", t)
+    def env_stage(what: str) -> None:
+        nonlocal t
+        if stages:
+            t = tick(keys.get(stages[-1], stages[-1]), t)
+        stages.append(what)
+        step(what)
+
+    shading_env = load_environment(env, env_size, layout, env_stage)
+    t = tick(keys.get(stages[-1], stages[-1]), t)
+    bar.update(2 - len(stages))  # the bar counts two environment stages; a file has one
     step("pyramids")
     for kind in ("radial", "box", "cube"):
         shading_env.pyramid(kind)
