@@ -28,6 +28,9 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_mip import interleaved_times, median, one_thread, paired_ratio  # noqa: E402
+
+from torchenv import native  # noqa: E402
 from torchenv.conversion import CubeToEquirect, EquirectToCube, _c2e_grid  # noqa: E402
 from torchenv.geometry import cube_dirs, dir_to_lonlat, equirect_dirs, sanitize_dirs  # noqa: E402
 from torchenv.reference import (  # noqa: E402
@@ -49,6 +52,12 @@ from torchenv.sampling import (  # noqa: E402
     pad_equirect,
     radial_sample,
 )
+
+
+def torch_path(fn):
+    """``fn()`` on the torch paths only (the native kernels off): what autograd, CUDA and ONNX run."""
+    with native.disabled():
+        return fn()
 
 
 def median_time(fn, repeat: int = 7) -> float:
@@ -77,75 +86,76 @@ def bands_psnr(a, truth, h):
 
 
 def speed(args) -> dict:
+    """Ours against one bare ``grid_sample`` and the peers, interleaved round by round (paired ratios)."""
     s, h = (512, 1024) if not args.quick else (128, 256)
+    reps = 5 if args.quick else 11
     res = {}
     cube = torch.rand(1, 6, 3, s, s)
     c2e = CubeToEquirect(h)
-    t_ours = median_time(lambda: c2e(cube))
     grid = _c2e_grid(h, s, cube.device, torch.float32)
     atlas = cube_atlas(cube)
-    t_bare = median_time(lambda: F.grid_sample(atlas, grid, align_corners=False))
-    res["cube_to_equirect_bilinear"] = {
-        "size": f"6x{s}^2 -> {h}x{2 * h} RGB f32",
-        "ours_s": t_ours,
-        "bare_grid_sample_s": t_bare,
-        "ratio_to_bare": t_ours / t_bare,
-    }
+    fns = {"ours": lambda: c2e(cube), "bare": lambda: F.grid_sample(atlas, grid, align_corners=False)}
+    fns["ours_torch_path"] = lambda: torch_path(lambda: c2e(cube))
     try:
+        import cv2  # noqa: F401  (py360convert uses cv2.remap when OpenCV is installed)
         import py360convert
 
         faces = [f.permute(1, 2, 0).numpy() for f in cube[0]]
-        t_p = median_time(lambda: py360convert.c2e(faces, h, 2 * h, mode="bilinear", cube_format="list"), 5)
-        import cv2  # noqa: F401  (py360convert uses cv2.remap when OpenCV is installed)
-
-        res["cube_to_equirect_bilinear"].update(py360convert_s=t_p, speedup_vs_py360convert=t_p / t_ours)
+        fns["py360convert"] = lambda: py360convert.c2e(faces, h, 2 * h, mode="bilinear", cube_format="list")
     except ImportError:
-        res["cube_to_equirect_bilinear"]["py360convert_s"] = None
+        pass
+    t = interleaved_times(fns, reps)
+    t1 = one_thread(lambda: interleaved_times({k: fns[k] for k in ("ours", "bare")}, reps))
+    res["cube_to_equirect_bilinear"] = {
+        "size": f"6x{s}^2 -> {h}x{2 * h} RGB f32",
+        "native": native.available(),
+        "ours_s": median(t["ours"]),
+        "ours_torch_path_s": median(t["ours_torch_path"]),
+        "bare_grid_sample_s": median(t["bare"]),
+        "ratio_to_bare": paired_ratio(t, "ours", "bare"),
+        "ratio_to_bare_1_thread": paired_ratio(t1, "ours", "bare"),
+        "py360convert_s": median(t["py360convert"]) if "py360convert" in t else None,
+        "speedup_vs_py360convert": paired_ratio(t, "py360convert", "ours") if "py360convert" in t else None,
+    }
 
     hh, ww = (1080, 1920) if not args.quick else (270, 480)
     tex = torch.rand(1, 3, h, 2 * h)
     # a 90-degree view toward +X tilted up 30 degrees (the seam and the poles stay out of it)
     dirs = pinhole_dirs(hh, ww, (math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0))
     rs = RadialSample()
-    t_ours = median_time(lambda: rs(tex, dirs))
     padded = pad_equirect(tex)
     lon, colat = dir_to_lonlat(sanitize_dirs(dirs)[0])
     g = equirect_grid(lon, colat, 0, 0, 2 * h, h, 2 * h + 2, h + 2)
-    t_bare = median_time(lambda: F.grid_sample(padded, g, align_corners=False))
+    fns = {"ours": lambda: rs(tex, dirs), "bare": lambda: F.grid_sample(padded, g, align_corners=False),
+           "ours_torch_path": lambda: torch_path(lambda: rs(tex, dirs))}
+    t = interleaved_times(fns, reps)
+    t1 = one_thread(lambda: interleaved_times({k: fns[k] for k in ("ours", "bare")}, reps))
     res["radial_sample_perspective"] = {
         "size": f"{ww}x{hh} dirs into {h}x{2 * h}",
-        "ours_s": t_ours,
-        "bare_grid_sample_s": t_bare,
-        "ratio_to_bare": t_ours / t_bare,
+        "ours_s": median(t["ours"]),
+        "ours_torch_path_s": median(t["ours_torch_path"]),
+        "bare_grid_sample_s": median(t["bare"]),
+        "ratio_to_bare": paired_ratio(t, "ours", "bare"),
+        "ratio_to_bare_1_thread": paired_ratio(t1, "ours", "bare"),  # grid_sample of one map uses one core
+        "ratio_torch_path_to_bare": paired_ratio(t, "ours_torch_path", "bare"),
     }
 
-    # Area versus bilinear at the same output sizes.
+    # Area versus bilinear at the same output sizes, interleaved.
     out_h, face_out, eq_h = (128, 64, 1024) if not args.quick else (32, 16, 256)
-    a = CubeToEquirect(out_h, "area")
-    t0 = time.perf_counter()
-    a(cube)
-    build = time.perf_counter() - t0
-    b = CubeToEquirect(out_h)
-    res["cube_to_equirect_area"] = {
-        "size": f"6x{s}^2 -> {out_h}x{2 * out_h}",
-        "build_s": build,
-        "area_s": median_time(lambda: a(cube)),
-        "bilinear_s": median_time(lambda: b(cube)),
-    }
     eq = torch.rand(1, 3, eq_h, 2 * eq_h)
-    a = EquirectToCube(face_out, "area")
-    t0 = time.perf_counter()
-    a(eq)
-    build = time.perf_counter() - t0
-    b = EquirectToCube(face_out)
-    res["equirect_to_cube_area"] = {
-        "size": f"{eq_h}x{2 * eq_h} -> 6x{face_out}^2",
-        "build_s": build,
-        "area_s": median_time(lambda: a(eq)),
-        "bilinear_s": median_time(lambda: b(eq)),
-    }
-    for k in ("cube_to_equirect_area", "equirect_to_cube_area"):
-        res[k]["ratio_to_bilinear"] = res[k]["area_s"] / res[k]["bilinear_s"]
+    cases = {"cube_to_equirect_area": (CubeToEquirect(out_h, "area"), CubeToEquirect(out_h), cube,
+                                       f"6x{s}^2 -> {out_h}x{2 * out_h}"),
+             "equirect_to_cube_area": (EquirectToCube(face_out, "area"), EquirectToCube(face_out), eq,
+                                       f"{eq_h}x{2 * eq_h} -> 6x{face_out}^2")}
+    for name, (area, bil, x, size) in cases.items():
+        t0 = time.perf_counter()
+        area(x)
+        build = time.perf_counter() - t0
+        t = interleaved_times({"area": lambda a=area, x=x: a(x), "bilinear": lambda b=bil, x=x: b(x),
+                               "area_torch_path": lambda a=area, x=x: torch_path(lambda: a(x))}, 3 * reps)
+        res[name] = {"size": size, "build_s": build, "area_s": median(t["area"]),
+                     "area_torch_path_s": median(t["area_torch_path"]), "bilinear_s": median(t["bilinear"]),
+                     "ratio_to_bilinear": paired_ratio(t, "area", "bilinear")}
     return res
 
 
@@ -162,6 +172,10 @@ def accuracy(args) -> dict:
         d = equirect_dirs(h).unsqueeze(0)
         out = cube_sample(cube64.float(), d, mode)
         methods[f"cube->equirect {mode}"] = out
+    # the conversion layer itself: native taps (CPU float32 default) and the torch path (autograd, CUDA)
+    c2e = CubeToEquirect(h)
+    methods["CubeToEquirect bilinear"] = c2e(cube64.float())
+    methods["CubeToEquirect bilinear, torch path"] = torch_path(lambda: c2e(cube64.float()))
     # float64 reference implementation of the same (bilinear) method
     ref = cube_bilinear_reference(cube64[0], equirect_dirs(h, dtype=torch.float64).reshape(-1, 3))
     methods["cube->equirect bilinear (f64 reference impl)"] = ref.view(1, -1, h, 2 * h)
@@ -178,9 +192,11 @@ def accuracy(args) -> dict:
     tex = equi_of(smooth_env, h, torch.float64)
     t_pts = smooth_env(d).permute(0, 3, 1, 2)
     ours = radial_sample(tex.float(), d.float()).double()
+    ours_torch = torch_path(lambda: radial_sample(tex.float(), d.float())).double()
     refd = radial_bilinear_reference(tex[0], d.reshape(-1, 3)).view(1, -1, 256, 256)
     res["radial_sample_smooth_point_truth"] = {
         "ours_f32": round(psnr(ours, t_pts), 2),
+        "ours_f32_torch_path": round(psnr(ours_torch, t_pts), 2),
         "f64_reference_impl": round(psnr(refd, t_pts), 2),
     }
 
@@ -294,48 +310,35 @@ def chart(result: dict, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker.FormatStrFormatter below)
 
     sp, acc = result["speed"], result["accuracy"]
     fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
-    c2e = sp["cube_to_equirect_bilinear"]
-    pts = [("ours bilinear", c2e["ours_s"], acc["c2e_smooth_point_truth"]["cube->equirect bilinear"]["all"])]
-    if c2e.get("py360convert_s") and "cube->equirect py360convert" in acc["c2e_smooth_point_truth"]:
-        pts.append(
-            (
-                "py360convert",
-                c2e["py360convert_s"],
-                acc["c2e_smooth_point_truth"]["cube->equirect py360convert"]["all"],
-            )
-        )
-    pts.append(("bare grid_sample", c2e["bare_grid_sample_s"], None))
+    c2e, pt = sp["cube_to_equirect_bilinear"], acc["c2e_smooth_point_truth"]
+    pts = [("ours bilinear (native)", c2e["ours_s"], pt["CubeToEquirect bilinear"]["all"]),
+           ("ours bilinear, torch path", c2e["ours_torch_path_s"], pt["CubeToEquirect bilinear, torch path"]["all"])]
+    if c2e.get("py360convert_s") and "cube->equirect py360convert" in pt:
+        pts.append(("py360convert (OpenCV)", c2e["py360convert_s"], pt["cube->equirect py360convert"]["all"]))
     for name, t, p in pts:
-        if p is None:
-            ax[0].axvline(t * 1e3, ls="--", c="grey")
-            ax[0].text(
-                t * 1e3, ax[0].get_ylim()[0], " bare grid_sample", rotation=90, va="bottom", color="grey"
-            )
-        else:
-            ax[0].scatter(t * 1e3, p, s=50)
-            ax[0].annotate(name, (t * 1e3, p), textcoords="offset points", xytext=(5, 5))
-    ax[0].set(
-        xlabel="time (ms), 6x512^2 -> 1024x2048 RGB",
-        ylabel="PSNR vs point truth (dB), smooth content",
-        title="cube -> equirect, point sampling",
-        xscale="log",
-    )
+        ax[0].scatter(t * 1e3, p, s=50)
+        ax[0].annotate(name, (t * 1e3, p), textcoords="offset points", xytext=(5, -12 if "torch" in name else 5))
+    ax[0].axvline(c2e["bare_grid_sample_s"] * 1e3, ls="--", c="grey")
+    ax[0].text(c2e["bare_grid_sample_s"] * 1e3, 60, " one bare grid_sample", rotation=90, va="bottom", color="grey")
+    ax[0].set(xlabel="time (ms), 6x512^2 -> 1024x2048 RGB", ylabel="PSNR vs point truth (dB), smooth content",
+              title="cube -> equirect, point sampling", xscale="log")
     a = sp["cube_to_equirect_area"]
-    for m, t in (("bilinear", a["bilinear_s"]), ("area", a["area_s"])):
-        p = acc["c2e_sharp_area_truth"][m]
+    for m, t, key in (("bilinear", a["bilinear_s"], "bilinear"), ("area", a["area_s"], "area"),
+                      ("area, torch path", a["area_torch_path_s"], "area")):
+        p = acc["c2e_sharp_area_truth"][key]
         ax[1].scatter(t * 1e3, p["all"], s=50)
-        ax[1].annotate(
-            f"{m} (pole band {p['pole']} dB)", (t * 1e3, p["all"]), textcoords="offset points", xytext=(5, 5)
-        )
-    ax[1].set(
-        xlabel=f"time (ms), {a['size']}",
-        ylabel="PSNR vs area truth (dB), sharp content",
-        title="shrinking: area vs bilinear",
-        xscale="log",
-    )
+        ax[1].annotate(f"{m} (pole band {p['pole']} dB)", (t * 1e3, p["all"]), textcoords="offset points",
+                       xytext=(-5, -14) if "torch" in m else (5, 5), ha="right" if "torch" in m else "left")
+    ax[1].set(xlabel=f"time (ms), {a['size']}", ylabel="PSNR vs area truth (dB), sharp content",
+              title="shrinking: area vs bilinear", xscale="log")
+    for axis in ax:  # plain tick labels: the log axes span less than a decade
+        axis.xaxis.set_major_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        axis.xaxis.set_minor_formatter(matplotlib.ticker.FormatStrFormatter("%g"))
+        axis.tick_params(axis="x", which="minor", labelsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
 

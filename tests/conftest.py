@@ -18,6 +18,20 @@ def smooth_env(d: torch.Tensor) -> torch.Tensor:
     )
 
 
+def native_off(fn):
+    """Run a test on the torch paths only (``torchenv.native`` disabled): for tests of the torch arithmetic."""
+    import functools
+
+    from torchenv import native
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with native.disabled():
+            return fn(*args, **kwargs)
+
+    return wrapper
+
+
 @pytest.fixture
 def shared_data() -> Path:
     if not SHARED.is_dir():

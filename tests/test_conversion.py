@@ -1,7 +1,10 @@
+import contextlib
+
 import pytest
 import torch
 
 import torchenv.conversion as conv
+from torchenv import native
 from torchenv.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
 from torchenv.geometry import cube_dirs, equirect_dirs
 from torchenv.reference import (
@@ -102,18 +105,24 @@ def test_gradcheck_both_modes():
         assert torch.autograd.gradcheck(lambda x, m=mode: equirect_to_cube(x, 2, m), (e,))
 
 
-def test_sampling_state_is_cached_and_reused():
-    conv._c2e_grid.cache_clear()
+@pytest.mark.parametrize("use_native", [True, False])
+def test_sampling_state_is_cached_and_reused(use_native):
+    if use_native and not native.available():
+        pytest.skip("native kernels unavailable")
+    cache = conv._c2e_taps if use_native else conv._c2e_grid  # the native gather's taps, or the torch grid
+    cache.cache_clear()
     m = CubeToEquirect(8)
-    for _ in range(3):
-        m(torch.rand(1, 6, 3, 8, 8))
-    info = conv._c2e_grid.cache_info()
+    with contextlib.nullcontext() if use_native else native.disabled():
+        for _ in range(3):
+            m(torch.rand(1, 6, 3, 8, 8))
+    info = cache.cache_info()
     assert info.misses == 1 and info.hits == 2
 
 
 def test_chunked_path_equals_cached_path(monkeypatch):
     cube = torch.rand(2, 6, 3, 16, 16)
-    ref = cube_to_equirect(cube, 24)
+    with native.disabled():  # the same (torch) arithmetic, cached or in chunks
+        ref = cube_to_equirect(cube, 24)
     monkeypatch.setattr(conv, "_CACHE_BYTES", 0)  # force per-chunk grids and a per-channel atlas
     monkeypatch.setattr(conv, "_CHUNK_TEXELS", 48 * 5)
     assert torch.allclose(cube_to_equirect(cube, 24), ref, atol=1e-6)

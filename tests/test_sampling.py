@@ -2,8 +2,9 @@ import math
 
 import pytest
 import torch
-from conftest import smooth_env
+from conftest import native_off, smooth_env
 
+from torchenv import native
 from torchenv.geometry import cube_coords, cube_dirs, equirect_dirs
 from torchenv.sampling import CubeSample, RadialSample, cube_atlas, cube_sample, radial_sample
 
@@ -321,7 +322,20 @@ def test_texture_batch_broadcasts_over_direction_batch():
     assert torch.allclose(cube_sample(cube, d)[2:], cube_sample(cube, d[2:]))
 
 
+def test_native_pyramid_lookups_reuse_the_module_atlas():
+    if not native.available():
+        pytest.skip("native kernels unavailable")
+    m = RadialSample("linear-mipmap-linear")
+    pyr = [torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)]
+    d = _rand_dirs(1, 5, 5)
+    first = m(pyr, d, lod=0.5)
+    atlas = m._cache.atlas
+    assert atlas is not None and torch.equal(m(pyr, d, lod=0.5), first) and m._cache.atlas is atlas
+
+
+@native_off
 def test_module_reuses_its_atlas_until_the_texture_changes():
+    # The torch path always samples the padded atlas (the native one pads only pyramids).
     m = RadialSample()
     tex = torch.rand(1, 3, 8, 16)
     d = _rand_dirs(1, 5, 5)

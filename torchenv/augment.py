@@ -42,6 +42,7 @@ from kornia.augmentation import random_generator as rg
 from kornia.constants import Resample
 from torch import Tensor, nn
 
+from . import native
 from ._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
 from .geometry import dir_to_lonlat, equirect_dirs, uv_to_dir
 from .mip import pole_aware_pyramid
@@ -126,6 +127,13 @@ def _output_dirs(height: int, k: int, device: torch.device, dtype: torch.dtype) 
     return d.permute(0, 3, 1, 2).reshape(-1, 3, d.shape[1] * d.shape[2]).to(device, dtype).contiguous()
 
 
+@constant_cache(maxsize=32)
+def _output_dirs_interleaved(height: int, k: int) -> Tensor:
+    """:func:`_output_dirs` as ``(k^2, H, W, 3)`` float32 on the CPU, the layout of the native kernel."""
+    d = _output_dirs(height, k, torch.device("cpu"), torch.float32)
+    return d.view(k * k, 3, height, 2 * height).permute(0, 2, 3, 1).contiguous()
+
+
 def _grid(rot: Tensor, d: Tensor, h: int, w: int) -> Tensor:
     """``grid_sample`` coordinates ``(n, H, W, 2)`` in the padded map of ``R^T d``, ``rot (n, 3, 3)``."""
     # e = R^T d as one (3 n, 3) @ (3, H W) product, laid out (3, n, H, W): dir_to_lonlat reads the planes.
@@ -143,6 +151,13 @@ def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
     if b > 1 and not capturing_graph() and not rot.requires_grad and bool((rot == rot[:1]).all()):
         rot = rot[:1]
     one_pass = rot.shape[0] == 1 or capturing_graph() or tex.device.type != "cpu"
+    if native.usable(tex, rot):  # R^T d, uv and the filtering fused, one pass per stratum
+        out = tex.new_empty(tex.shape)  # contiguous whatever the input's layout
+        strata = _output_dirs_interleaved(h, math.isqrt(dirs.shape[0]))
+        for s, d in enumerate(strata.unbind(0)):
+            native.equirect(tex, d.unsqueeze(0), kernel == "nearest", rot=rot.transpose(1, 2), out=out,
+                            alpha=1.0 / len(strata), add=s > 0)
+        return out
     padded = pad_equirect(tex)
     acc = None
     for d in dirs.unbind(0):

@@ -20,10 +20,12 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
+from . import native
 from ._checks import check_choice, check_cube, check_equirect, check_size, compute_dtype
 from .geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from .sampling import (
@@ -75,6 +77,10 @@ def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) 
 
 def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
+    if _native_taps_ok(cube, 2 * height * height):
+        cube = cube if cube[0].is_contiguous() else cube.contiguous()
+        out = cube.new_empty(b, c, height, 2 * height)
+        return _apply_taps(cube, _c2e_taps(height, s, c), out, c * 2 * height * height, 2 * height * height)
     grid_bytes = height * 2 * height * 2 * cube.element_size()
     if grid_bytes <= _CACHE_BYTES:
         grid = _c2e_grid(height, s, cube.device, cube.dtype).expand(b, -1, -1, -1)
@@ -95,6 +101,11 @@ def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
 
 
 def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
+    if _native_taps_ok(equi, 6 * size * size):
+        b, c = equi.shape[:2]
+        equi = equi if equi[0].is_contiguous() else equi.contiguous()
+        out = equi.new_empty(b, 6, c, size, size)
+        return _apply_taps(equi, _e2c_taps(size, equi.shape[-2], c), out, 6 * c * size * size, size * size)
     grid = _e2c_grid(size, equi.shape[-2], equi.device, equi.dtype)  # (6, S, S, 2)
     padded = pad_equirect(equi)
     if capturing_graph():
@@ -105,6 +116,131 @@ def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
     # The six faces are a pseudo-batch sharing one texture view: the kernel runs them in parallel.
     faces = [grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)]
     return torch.stack(faces)
+
+
+# ------------------------------------------------------------------------------- bilinear, native taps
+
+
+@dataclass
+class _Taps:
+    """Bilinear taps of every output texel, for the native gather (``native.taps`` / ``native.gather``).
+
+    ``base, fx, fy``: the top-left texel offset and the weights where the four taps are neighbours in the
+    source layout (``base + {0, 1, row, row + 1}``); ``pix, off, w``: explicit taps for the other texels (the
+    footprint crosses a cube-face edge or corner, the seam or a pole); ``pos``: output offsets, or None.
+    """
+
+    base: Tensor
+    fx: Tensor
+    fy: Tensor
+    pix: Tensor
+    off: Tensor
+    w: Tensor
+    pos: Tensor | None
+    row: int
+    channel_stride: int
+
+    @property
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.base, self.fx, self.fy, self.off, self.w))
+
+
+def _make_taps(px: Tensor, py: Tensor, id_map: Tensor, offset, row: int, channel_stride: int,
+               members: Tensor | None = None, pos: Tensor | None = None) -> _Taps:
+    """Taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]) in a map whose padded texels
+    have source ids ``id_map``; ``offset(ids)`` gives their memory offsets, ids ``>= offset.n`` are cube
+    corners averaging the three ``members`` (what :func:`~torchenv.sampling.cube_atlas` stores there)."""
+    ids, w = _bilinear_taps(px, py, id_map)  # (N, 4)
+    x = px - 0.5
+    fx = x - x.floor()
+    y = py - 0.5
+    fy = y - y.floor()
+    n_src = offset.n
+    real = ids < n_src
+    o = offset(torch.where(real, ids, 0))
+    fast = real.all(1) & (o[:, 1] == o[:, 0] + 1) & (o[:, 2] == o[:, 0] + row) & (o[:, 3] == o[:, 0] + row + 1)
+    pix = torch.nonzero(~fast).squeeze(1)
+    gi, gw = ids[pix], w[pix]
+    if members is not None:  # a corner tap is three texels at a third of its weight each
+        corner = gi >= n_src
+        tri = members[torch.where(corner, gi - n_src, 0)]  # (M, 4, 3)
+        gi = torch.where(corner.unsqueeze(-1), tri, gi.unsqueeze(-1).expand_as(tri)).reshape(len(pix), 12)
+        gw = torch.where(corner.unsqueeze(-1), gw.unsqueeze(-1) / 3,
+                         gw.unsqueeze(-1) * torch.tensor([1.0, 0.0, 0.0], dtype=gw.dtype)).reshape(len(pix), 12)
+    i32 = torch.int32
+    return _Taps(torch.where(fast, o[:, 0], 0).to(i32).contiguous(),
+                 torch.where(fast, fx, 0).float().contiguous(), torch.where(fast, fy, 0).float().contiguous(),
+                 (pos[pix] if pos is not None else pix).to(i32).contiguous(), offset(gi).to(i32).contiguous(),
+                 gw.float().contiguous(), pos.to(i32).contiguous() if pos is not None else None, row, channel_stride)
+
+
+@dataclass(frozen=True)
+class _CubeOffsets:
+    """Memory offsets, channel 0 of map 0, of cube texel ids ``f S^2 + i S + j`` in ``(B, 6, C, S, S)``.
+
+    Frozen (hashable by value): a key of the cached tables.
+    """
+
+    size: int
+    channels: int
+
+    @property
+    def n(self) -> int:
+        return 6 * self.size * self.size
+
+    def __call__(self, ids: Tensor) -> Tensor:
+        s2 = self.size * self.size
+        return (ids // s2) * (self.channels * s2) + ids % s2
+
+
+@dataclass(frozen=True)
+class _PlainOffsets:
+    """Ids are offsets (an equirect ``(B, C, H, W)``: id ``i W + j``)."""
+
+    n: int
+
+    def __call__(self, ids: Tensor) -> Tensor:
+        return ids
+
+
+@constant_cache(maxsize=8)
+def _c2e_taps(height: int, size: int, channels: int) -> _Taps:
+    w = 2 * height
+    u = (torch.arange(w, dtype=torch.float64) + 0.5) / w
+    v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
+    face, fs, ft = cube_coords(uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1)).reshape(-1, 3))
+    ids_map, members = cube_padded_ids(size)
+    return _make_taps(fs * size + 1, ft * size + 1 + face * (size + 2), ids_map.reshape(6 * (size + 2), size + 2),
+                      _CubeOffsets(size, channels), size, size * size, members)
+
+
+@constant_cache(maxsize=16)
+def _face_positions(size: int, channels: int) -> Tensor:
+    """Offsets in a ``(6, C, S, S)`` cube map of its texels ``f S^2 + i S + j``, channel 0 (int32)."""
+    p = torch.arange(6 * size * size)
+    return ((p // (size * size)) * (channels * size * size) + p % (size * size)).to(torch.int32)
+
+
+@constant_cache(maxsize=8)
+def _e2c_taps(size: int, height: int, channels: int) -> _Taps:
+    w = 2 * height
+    lon, colat = dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3))
+    ids_map = pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
+    pos = _face_positions(size, channels).long()  # into (B, 6, C, S, S)
+    return _make_taps(lon * (w / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map,
+                      _PlainOffsets(height * w), w, height * w, pos=pos)
+
+
+def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_stride: int) -> Tensor:
+    native.taps(src, taps.channel_stride, taps.row, taps.base, taps.fx, taps.fy, taps.pos, out, map_stride,
+                channel_stride)
+    native.gather(src, taps.channel_stride, taps.pix, taps.off, taps.w, out, map_stride, channel_stride)
+    return out
+
+
+def _native_taps_ok(x: Tensor, n_out: int) -> bool:
+    # The taps cost 12 bytes per output texel (int32 offsets): within the cache budget and the int32 range.
+    return native.usable(x) and n_out * 12 <= _CACHE_BYTES and x[0].numel() < 2**31
 
 
 # --------------------------------------------------------------------------------------------- area
@@ -277,8 +413,40 @@ def _area_apply(build, n: int, m: int, x: Tensor, n_out: int) -> Tensor:
     return x.new_zeros(x.shape[0], n_out).index_add(1, rows, x.index_select(1, cols) * values)
 
 
+@constant_cache(maxsize=8)
+def _area_native(build, n: int, m: int, offset) -> tuple[Tensor, ...]:
+    """The area matrix ``build(n, m)`` for the native kernel: int32 CSR ``(rowptr, col, w)`` with its columns
+    mapped to memory offsets by ``offset``, and its rows sorted by their first source offset, ``order`` giving
+    the output texel of each. Sorted, the rows sweep the source once, in memory order: each source texel is
+    fetched while its neighbours are still in cache (the sum is memory-bound)."""
+    mat = build(n, m, torch.device("cpu"), torch.float32)
+    rowptr, col, w = mat.crow_indices(), offset(mat.col_indices()), mat.values()
+    counts = rowptr.diff()
+    order = torch.argsort(col[rowptr[:-1].clamp(max=max(col.numel() - 1, 0))], stable=True)
+    sel = torch.repeat_interleave(rowptr[:-1][order], counts[order]) + (
+        torch.arange(col.numel()) - torch.repeat_interleave(torch.cumsum(counts[order], 0) - counts[order],
+                                                            counts[order]))
+    new_ptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts[order], 0)])
+    i32 = torch.int32
+    return new_ptr.to(i32), col[sel].to(i32).contiguous(), w[sel].contiguous(), order.to(i32)
+
+
+@constant_cache(maxsize=8)
+def _sorted_face_positions(size: int, height: int, channels: int) -> Tensor:
+    """Where the sorted rows of the native equirect -> cube area matrix go in a ``(6, C, S, S)`` output."""
+    order = _area_native(_area_e2c, size, height, _PlainOffsets(2 * height * height))[-1]
+    return _face_positions(size, channels)[order.long()].contiguous()
+
+
 def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
+    if native.usable(cube) and cube[0].numel() < 2**31:
+        cube = cube if cube[0].is_contiguous() else cube.contiguous()
+        out = cube.new_empty(b, c, height, 2 * height)
+        n = 2 * height * height
+        *csr, order = _area_native(_area_c2e, height, s, _CubeOffsets(s, c))
+        native.csr(cube, s * s, csr, order, out, c * n, n)
+        return out
     x = cube.transpose(1, 2).reshape(b * c, 6 * s * s)
     out = _area_apply(_area_c2e, height, s, x, 2 * height * height)
     return out.view(b, c, height, 2 * height)
@@ -286,6 +454,12 @@ def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
 
 def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
     b, c, h, w = equi.shape
+    if native.usable(equi) and equi[0].numel() < 2**31:
+        equi = equi if equi[0].is_contiguous() else equi.contiguous()
+        out = equi.new_empty(b, 6, c, size, size)
+        *csr, _ = _area_native(_area_e2c, size, h, _PlainOffsets(h * w))
+        native.csr(equi, h * w, csr, _sorted_face_positions(size, h, c), out, 6 * c * size * size, size * size)
+        return out
     out = _area_apply(_area_e2c, size, h, equi.reshape(b * c, h * w), 6 * size * size)  # (B C, 6 S S)
     return out.view(b, c, 6, size, size).transpose(1, 2).contiguous()
 

@@ -11,6 +11,11 @@ Both samplers reduce to one ``F.grid_sample`` over a *padded* texture, so the ke
 
 A mip pyramid (a list of levels, finest first) is packed the same way into one atlas, so a per-pixel level of
 detail costs two ``grid_sample`` calls whatever the number of levels.
+
+That is the definition, and what runs for autograd, CUDA, float64 and ONNX export. On the CPU, float32 lookups
+that need no gradient take the fused kernel of :mod:`torchenv.native` instead: the same lookup in one pass per
+pixel (reading level 0 straight from the unpadded map, pyramids from the atlas), with equal results to float32
+rounding.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from . import native
 from ._checks import check_choice, check_cube, check_dirs, check_equirect, check_float, compute_dtype
 from .geometry import TWO_PI, cube_coords, cube_to_dir, dir_to_lonlat, sanitize_dirs
 
@@ -327,26 +333,31 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
     return out.view(b, k, c, h // k, w).transpose(1, 2).reshape(b, c, h, w)
 
 
-def _resolve_level(lod: Lod, bias: float, levels: int, b: int, h: int, w: int, device, dtype):
-    """Level of detail clamped to the pyramid: a Python float, or a ``(B, h, w)`` tensor."""
+def _check_lod(lod: Lod, b: int, h: int, w: int, device, dtype) -> float | Tensor:
+    """``lod`` as a float or a ``(B or 1, h or 1, w or 1)`` tensor, before the bias and clamping."""
     if lod is None:
-        lod = 0.0
+        return 0.0
+    if not isinstance(lod, Tensor):
+        return float(lod)
+    lod = check_float(lod, "lod").to(device=device, dtype=dtype)
+    if lod.dim() == 0:
+        return lod.view(1, 1, 1)
+    if lod.dim() == 1:
+        if lod.shape[0] not in (1, b):
+            raise ValueError(f"lod of shape (B,) must have B = {b} (or 1), got {tuple(lod.shape)}")
+        return lod.view(-1, 1, 1)
+    if lod.dim() != 3 or lod.shape[0] not in (1, b) or tuple(lod.shape[1:]) != (h, w):
+        raise ValueError(f"lod must be a float, (B,) or (B, h, w) = ({b}, {h}, {w}), got {tuple(lod.shape)}")
+    return lod
+
+
+def _resolve_level(lod: float | Tensor, bias: float, levels: int, b: int, h: int, w: int):
+    """A checked level of detail plus ``bias``, clamped to the pyramid: a Python float or a ``(B, h, w)`` tensor."""
     if isinstance(lod, Tensor):
-        lod = check_float(lod, "lod").to(device=device, dtype=dtype)
-        if lod.dim() == 0:
-            lod = lod.view(1, 1, 1)
-        elif lod.dim() == 1:
-            if lod.shape[0] not in (1, b):
-                raise ValueError(f"lod of shape (B,) must have B = {b} (or 1), got {tuple(lod.shape)}")
-            lod = lod.view(-1, 1, 1)
-        elif lod.dim() != 3 or lod.shape[0] not in (1, b) or tuple(lod.shape[1:]) != (h, w):
-            raise ValueError(
-                f"lod must be a float, (B,) or (B, h, w) = ({b}, {h}, {w}), got {tuple(lod.shape)}"
-            )
         # NaN levels (from NaN footprints) fall back to level 0 rather than poisoning the lookup.
         lod = torch.nan_to_num(lod + bias, nan=0.0, posinf=levels - 1.0, neginf=0.0)
         return lod.clamp(0, levels - 1).expand(b, h, w)
-    lvl = float(lod) + float(bias)
+    lvl = lod + float(bias)
     if math.isnan(lvl):
         raise ValueError("lod + bias is NaN")
     return min(max(lvl, 0.0), levels - 1.0)
@@ -355,7 +366,7 @@ def _resolve_level(lod: Lod, bias: float, levels: int, b: int, h: int, w: int, d
 def _sample(atlas: _Atlas, grid_fn, mode: str, lod: Lod, bias: float, shape, out_dtype) -> Tensor:
     b, h, w = shape
     tex = atlas.tex
-    lvl = _resolve_level(lod, bias, atlas.levels, b, h, w, tex.device, tex.dtype)  # validates lod always
+    lvl = _resolve_level(lod, bias, atlas.levels, b, h, w)
     if mode not in _MIP_MODES or atlas.levels == 1:
         kernel = "nearest" if mode == "nearest" else "bilinear"
         return grid_sample_parallel(tex, grid_fn(0), kernel).to(out_dtype)
@@ -429,13 +440,32 @@ def radial_sample(
     check_choice(mode, MODES, "mode")
     levels = _as_levels(tex, check_equirect, "tex")
     dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
-    atlas = _equirect_atlas(levels if mode in _MIP_MODES else levels[:1])
-    return _radial(atlas, dirs, mode, lod, bias, levels_dtype(tex))
+    levels = levels if mode in _MIP_MODES else levels[:1]
+    return _radial(levels, lambda: _equirect_atlas(levels), dirs, mode, lod, bias, levels_dtype(tex))
 
 
-def _radial(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
-    atlas = atlas.broadcast(dirs.shape[0])
-    lon, colat = dir_to_lonlat(dirs.to(atlas.tex.dtype), from_minus_x=True)
+def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, mode: str, lod: Lod, bias: float,
+            out_dtype: torch.dtype, cached: bool = False) -> Tensor:
+    """The lookup; ``atlas_fn()`` gives the padded atlas of ``levels``, kept between calls if ``cached``."""
+    b, h, w = dirs.shape[:3]
+    tex0 = levels[0]
+    lod = _check_lod(lod, b, h, w, tex0.device, tex0.dtype)
+    if mode not in _MIP_MODES or len(levels) == 1:
+        mode = "nearest" if mode == "nearest" else "bilinear"
+    d = dirs.to(tex0.dtype)
+    if native.usable(*levels, d, *([lod] if isinstance(lod, Tensor) else [])):
+        # The fused CPU kernel (torchenv.native): level 0 straight from the map, pyramids from the atlas.
+        if not isinstance(lod, Tensor) and math.isnan(lod + float(bias)):
+            raise ValueError("lod + bias is NaN")
+        if mode in ("nearest", "bilinear") and not cached and tex0[0, 0].numel() < 2**31:
+            # No padded copy to make: the kernel reads the wrap and the far side of the poles where they are
+            # (a kept atlas, as in the modules, is a little faster still).
+            return native.equirect(tex0, d, mode == "nearest").to(out_dtype)
+        atlas = atlas_fn()
+        if atlas.tex[0, 0].numel() < 2**31:
+            return native.radial(atlas.tex, atlas.table, d, mode, lod, bias).to(out_dtype)
+    atlas = atlas_fn().broadcast(b)
+    lon, colat = dir_to_lonlat(d, from_minus_x=True)
     return _sample(
         atlas,
         lambda lvl: equirect_grid(lon, colat, *_level_params(atlas, lvl), lon_offset=math.pi),
@@ -481,6 +511,7 @@ def cube_sample(
 
 
 def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
+    lod = _check_lod(lod, *dirs.shape[:3], atlas.tex.device, atlas.tex.dtype)
     atlas = atlas.broadcast(dirs.shape[0])
     d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
     face, s, t = cube_coords(d)
@@ -538,8 +569,8 @@ class RadialSample(nn.Module):
         levels = _as_levels(tex, check_equirect, "tex")
         levels = levels if self.mode in _MIP_MODES else levels[:1]
         dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
-        atlas = self._cache.get(levels, _equirect_atlas)
-        return _radial(atlas, dirs, self.mode, lod, self.bias, levels_dtype(tex))
+        return _radial(levels, lambda: self._cache.get(levels, _equirect_atlas), dirs, self.mode, lod, self.bias,
+                       levels_dtype(tex), cached=True)
 
 
 class CubeSample(nn.Module):

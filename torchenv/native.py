@@ -1,0 +1,331 @@
+"""Native CPU kernels: the float32 fast paths of sampling and conversion when no gradient is needed.
+
+Eager torch spends most of a direction lookup in its temporaries: some fifteen elementwise passes over the
+pixels (two ``atan2``, the validity tests, the grid) for one ``grid_sample``. ``native.c`` does the direction
+-> uv math and the bilinear (or trilinear) filtering of the padded textures in one pass per pixel, and the
+conversions as a gather of precomputed taps. The torch code stays the definition: it runs for autograd, CUDA,
+float64, ONNX export and graph capture, and the tests pin the kernels to it.
+
+The kernels are compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into
+``$TORCHENV_CACHE`` (default ``~/.cache/torchenv``), a second or so once per machine; the work is split over
+``torch.get_num_threads()`` threads (``ctypes`` releases the GIL). Without a compiler, or with
+``TORCHENV_NATIVE=0``, everything runs on the torch paths, only slower.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+__all__ = ["available", "disabled", "usable", "radial", "equirect", "taps", "gather", "csr"]
+
+_SOURCE = Path(__file__).with_name("native.c")
+_FLAGS = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=c11"]
+_MIN_PARALLEL = 32768  # pixels below which one thread is faster than handing work out
+_MAX_CHANNELS = 64  # te_radial_f32 keeps a level's channels on the stack
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_tried = False
+_off = 0  # nesting depth of disabled()
+_pool: tuple[int, int, ThreadPoolExecutor] | None = None  # (pid, workers, pool)
+
+_i64, _i32, _f64, _f32, _p = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_float, ctypes.c_void_p
+_SIGNATURES = {
+    "te_radial_f32": [_p, _i64, _i32, _i64, _i64, _p, _i32, _p, _i64, _p, _i64, _p, _i64, _i64, _f64, _f64, _i32,
+                      _p, _i64, _i64, _f32, _i32, _i64, _i64, _i64, _i32],
+    "te_equirect_f32": [_p, _i64, _i64, _i32, _i32, _i32, _p, _i64, _p, _i64, _i32, _p, _i64, _i64, _f32, _i32,
+                        _i64, _i64, _i64, _i32],
+    "te_csr_f32": [_p, _i64, _i32, _i64, _p, _p, _p, _p, _i64, _p, _i64, _i64, _i64, _i64, _i32],
+    "te_taps_f32": [_p, _i64, _i32, _i64, _i64, _p, _p, _p, _p, _p, _i64, _i64, _i64, _i64, _i64, _i32],
+    "te_gather_f32": [_p, _i64, _i32, _i64, _p, _p, _p, _i32, _p, _i64, _i64, _i64, _i64, _i64, _i32],
+}
+
+
+def _cpu_tag() -> str:
+    # -march=native code must not be loaded on another CPU sharing the cache directory.
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+        flags = next((ln for ln in info.splitlines() if ln.startswith(("flags", "Features"))), "")
+    except OSError:
+        flags = ""
+    return f"{platform.machine()}|{platform.processor()}|{flags}"
+
+
+def _compiler() -> str | None:
+    for cc in (os.environ.get("CC"), "cc", "gcc", "clang"):
+        if cc and shutil.which(cc):
+            return cc
+    return None
+
+
+def _build() -> ctypes.CDLL | None:
+    cc = _compiler()
+    if cc is None:
+        warnings.warn("torchenv: no C compiler found; the CPU fast paths fall back to torch (slower)", stacklevel=3)
+        return None
+    src = _SOURCE.read_bytes()
+    key = hashlib.sha256(src + cc.encode() + _cpu_tag().encode() + " ".join(_FLAGS).encode()).hexdigest()[:16]
+    cache = Path(os.environ.get("TORCHENV_CACHE", Path.home() / ".cache" / "torchenv"))
+    lib = cache / f"native-{key}.so"
+    if not lib.exists():
+        cache.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
+        os.close(fd)
+        try:
+            # Some compilers or CPUs have no -march=native; without OpenMP, Python threads split the work.
+            # 512-bit vectors where the CPU has them (the direction math gains ~20%); elsewhere the flag is inert
+            # or unknown, and the next set is tried.
+            for extra in (["-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-march=native", "-fopenmp"],
+                          ["-fopenmp"], ["-march=native"], []):
+                r = subprocess.run([cc, *_FLAGS, *extra, "-o", tmp, str(_SOURCE), "-lm"], capture_output=True,
+                                   text=True)
+                if r.returncode == 0:
+                    break
+            else:
+                warnings.warn(f"torchenv: compiling {_SOURCE.name} failed, the CPU fast paths fall back to torch "
+                              f"(slower):\n{r.stderr[-2000:]}", stacklevel=3)
+                return None
+            os.replace(tmp, lib)  # atomic: concurrent first uses (DataLoader workers) never load half a file
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+    dll = ctypes.CDLL(str(lib))
+    for name, args in _SIGNATURES.items():
+        fn = getattr(dll, name)
+        fn.argtypes, fn.restype = args, None
+    dll.te_openmp.restype = ctypes.c_int
+    dll.openmp = bool(dll.te_openmp())
+    return dll
+
+
+def _load() -> ctypes.CDLL | None:
+    global _lib, _tried
+    if not _tried:
+        with _lock:
+            if not _tried:
+                if os.environ.get("TORCHENV_NATIVE", "1") != "0":
+                    try:
+                        _lib = _build()
+                    except OSError as e:  # unwritable cache, unloadable library: stay on the torch paths
+                        warnings.warn(f"torchenv: native kernels unavailable ({e}); using torch", stacklevel=2)
+                _tried = True
+    return _lib
+
+
+def available() -> bool:
+    """Whether the native kernels are in use (built, loaded and not :func:`disabled`)."""
+    return _off == 0 and _load() is not None
+
+
+@contextlib.contextmanager
+def disabled() -> Iterator[None]:
+    """Run the torch paths only, inside the block (to compare them, or to rule the kernels out)."""
+    global _off
+    _off += 1
+    try:
+        yield
+    finally:
+        _off -= 1
+
+
+def usable(*tensors: Tensor) -> bool:
+    """The fast path applies: native kernels available, float32 CPU tensors, no autograd graph to record."""
+    if not tensors or not available() or torch.compiler.is_compiling() or torch.jit.is_tracing():
+        return False
+    if torch.onnx.is_in_onnx_export():
+        return False
+    grad = torch.is_grad_enabled()
+    for t in tensors:
+        if t.device.type != "cpu" or t.dtype != torch.float32 or (grad and t.requires_grad):
+            return False
+        if isinstance(t, torch._subclasses.FakeTensor):
+            return False
+    return True
+
+
+def _parallel(fn: Callable[[int, int, int], None], total: int, grain: int = _MIN_PARALLEL) -> None:
+    """Run ``fn(q0, q1, threads)`` over ``[0, total)`` on ``torch.get_num_threads()`` threads.
+
+    With OpenMP the kernel splits the range itself, on the runtime torch uses; otherwise the range is split
+    over a small pool of Python threads (``ctypes`` releases the GIL).
+    """
+    global _pool
+    k = min(torch.get_num_threads(), max(1, total // grain))
+    if k <= 1 or _lib.openmp:
+        fn(0, total, k)
+        return
+    if _pool is None or _pool[0] != os.getpid() or _pool[1] < k - 1:  # a forked child has no threads: new pool
+        _pool = (os.getpid(), k - 1, ThreadPoolExecutor(k - 1, thread_name_prefix="torchenv"))
+    cuts = [total * i // k for i in range(k + 1)]
+    futures = [_pool[2].submit(fn, cuts[i], cuts[i + 1], 1) for i in range(1, k)]
+    fn(cuts[0], cuts[1], 1)
+    for f in futures:
+        f.result()
+
+
+def _batch_stride(t: Tensor, batch: int) -> int:
+    return 0 if t.shape[0] == 1 and batch > 1 else t.stride(0)
+
+
+def _rows_contiguous(t: Tensor) -> Tensor:
+    """``t`` with every dimension but the batch contiguous (a broadcast batch stays a view)."""
+    if t[:1].is_contiguous():
+        return t
+    return t.contiguous()
+
+
+_MODES = {"nearest": 0, "bilinear": 1, "linear-mipmap-nearest": 2, "linear-mipmap-linear": 3}
+
+
+def radial(tex: Tensor, table: Tensor, dirs: Tensor, mode: str, lod: Tensor | float, bias: float,
+           rot: Tensor | None = None, out: Tensor | None = None, alpha: float = 1.0, add: bool = False) -> Tensor:
+    """Look up a padded equirect atlas along directions (the kernel behind :func:`torchenv.sampling._radial`).
+
+    Args:
+        tex: ``(B or 1, C, AH, AW)`` float32 atlas; ``table``: ``(L, 4)`` ``(x0, y0, w, h)`` of its levels.
+        dirs: ``(B or 1, h, w, 3)`` float32 directions; ``rot``: optional ``(B or 1, 3, 3)`` applied first.
+        mode: one of ``nearest``, ``bilinear``, ``linear-mipmap-nearest``, ``linear-mipmap-linear``.
+        lod: a float or a ``(B or 1, h or 1, w or 1)`` float32 level, before ``bias`` and clamping.
+        out: ``(B, C, h, w)`` contiguous float32 to write (or, with ``add``, accumulate ``alpha *`` sample) into.
+    """
+    lib = _load()
+    b = max(tex.shape[0], dirs.shape[0], rot.shape[0] if rot is not None else 1)
+    c, ah, aw = tex.shape[1:]
+    h, w = dirs.shape[1:3]
+    n = h * w
+    tex, dirs = _rows_contiguous(tex), _rows_contiguous(dirs)
+    if out is None:
+        out = tex.new_empty(b, c, h, w)
+    if not out.is_contiguous() or out.shape != (b, c, h, w):
+        raise ValueError(f"out must be a contiguous ({b}, {c}, {h}, {w}) tensor, got {tuple(out.shape)}")
+    tab = table.detach().to(torch.float32).contiguous()
+    lod_t = None
+    lbs = lps = 0
+    if isinstance(lod, Tensor):
+        lod_t = lod.detach().to(torch.float32)
+        if lod_t.shape[-2:] == (1, 1):  # per map
+            lod_t = lod_t.reshape(-1).contiguous()
+            lbs = 0 if lod_t.shape[0] == 1 else 1
+        else:
+            lod_t = _rows_contiguous(lod_t)
+            lbs, lps = _batch_stride(lod_t, b), 1
+    if rot is not None:
+        rot = rot.detach().to(torch.float32).reshape(-1, 9).contiguous()
+    tbs, dbs = _batch_stride(tex, b), _batch_stride(dirs, b)
+    keep = (tex, dirs, out, tab, lod_t, rot)  # noqa: F841  (alive while the threads read them)
+    scalar = 0.0 if isinstance(lod, Tensor) else float(lod)
+    for c0 in range(0, c, _MAX_CHANNELS):
+        c1 = min(c, c0 + _MAX_CHANNELS)
+        tptr = tex.data_ptr() + c0 * ah * aw * 4
+        optr = out.data_ptr() + c0 * n * 4
+
+        def run(q0: int, q1: int, nt: int, tptr=tptr, optr=optr, nc=c1 - c0) -> None:
+            lib.te_radial_f32(tptr, tbs, nc, ah, aw, tab.data_ptr(), tab.shape[0], dirs.data_ptr(), dbs,
+                              rot.data_ptr() if rot is not None else None, 9 if rot is not None and rot.shape[0] > 1
+                              else 0, lod_t.data_ptr() if lod_t is not None else None, lbs, lps, scalar,
+                              float(bias), _MODES[mode], optr, c * n, n, alpha, int(add), n, q0, q1, nt)
+
+        _parallel(run, b * n)
+    return out
+
+
+def equirect(tex: Tensor, dirs: Tensor, nearest: bool, rot: Tensor | None = None, out: Tensor | None = None,
+             alpha: float = 1.0, add: bool = False) -> Tensor:
+    """Look up an (unpadded) equirect map ``(B or 1, C, H, W)`` along ``(B or 1, h, w, 3)`` directions.
+
+    Level 0, nearest or bilinear: :func:`radial` without the padded copy (the kernel reads the wrapped columns
+    and the rows across the poles where they are). ``rot``, ``out``, ``alpha``, ``add`` as in :func:`radial`.
+    """
+    lib = _load()
+    b = max(tex.shape[0], dirs.shape[0], rot.shape[0] if rot is not None else 1)
+    c, th, tw = tex.shape[1:]
+    h, w = dirs.shape[1:3]
+    n = h * w
+    if tex.stride(-1) != 1 or tex.stride(-2) != tw:
+        tex = tex.contiguous()
+    dirs = _rows_contiguous(dirs)
+    if out is None:
+        out = tex.new_empty(b, c, h, w)
+    if not out.is_contiguous() or out.shape != (b, c, h, w):
+        raise ValueError(f"out must be a contiguous ({b}, {c}, {h}, {w}) tensor, got {tuple(out.shape)}")
+    if rot is not None:
+        rot = rot.detach().to(torch.float32).reshape(-1, 9).contiguous()
+    tbs, cs, dbs = _batch_stride(tex, b), tex.stride(1), _batch_stride(dirs, b)
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_equirect_f32(tex.data_ptr(), tbs, cs, c, th, tw, dirs.data_ptr(), dbs,
+                            rot.data_ptr() if rot is not None else None, 9 if rot is not None and rot.shape[0] > 1
+                            else 0, int(nearest), out.data_ptr(), c * n, n, alpha, int(add), n, q0, q1, nt)
+
+    _parallel(run, b * n)
+    return out
+
+
+def taps(tex: Tensor, channel_stride: int, row: int, base: Tensor, fx: Tensor, fy: Tensor, pos: Tensor | None,
+         out: Tensor, map_stride: int, out_channel_stride: int) -> None:
+    """``out[b, c, pos[p]]``: bilinear mixes of precomputed taps (``te_taps_f32`` in ``native.c``).
+
+    ``out`` is written through ``map_stride`` and ``out_channel_stride`` (elements) from its first element.
+    """
+    lib = _load()
+    b, c = out.shape[0], tex.shape[1] if tex.dim() == 4 else tex.shape[2]
+    n = base.shape[0]
+    tbs = _batch_stride(tex, b)
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_taps_f32(tex.data_ptr(), tbs, c, channel_stride, row, base.data_ptr(), fx.data_ptr(),
+                        fy.data_ptr(), pos.data_ptr() if pos is not None else None, out.data_ptr(), map_stride,
+                        out_channel_stride, n, q0, q1, nt)
+
+    _parallel(run, b * n)
+
+
+def gather(tex: Tensor, channel_stride: int, pix: Tensor, off: Tensor, w: Tensor, out: Tensor, map_stride: int,
+           out_channel_stride: int) -> None:
+    """``out[b, c, pix[g]] = sum_k w[g, k] tex[b, c, off[g, k]]`` (``te_gather_f32`` in ``native.c``)."""
+    lib = _load()
+    b, c = out.shape[0], tex.shape[1] if tex.dim() == 4 else tex.shape[2]
+    m, k = off.shape
+    if m == 0:
+        return
+    tbs = _batch_stride(tex, b)
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_gather_f32(tex.data_ptr(), tbs, c, channel_stride, pix.data_ptr(), off.data_ptr(), w.data_ptr(), k,
+                          out.data_ptr(), map_stride, out_channel_stride, m, q0, q1, nt)
+
+    _parallel(run, b * m)
+
+
+def csr(tex: Tensor, channel_stride: int, table: tuple[Tensor, Tensor, Tensor], pos: Tensor | None, out: Tensor,
+        map_stride: int, out_channel_stride: int) -> None:
+    """``out[b, c, pos[r]] = sum_k w[k] tex[b, c, col[k]]`` over the rows ``r`` of an int32 CSR matrix
+    ``table = (rowptr, col, w)`` (``te_csr_f32`` in ``native.c``)."""
+    lib = _load()
+    rowptr, col, w = table
+    b, c = out.shape[0], tex.shape[1] if tex.dim() == 4 else tex.shape[2]
+    rows = rowptr.shape[0] - 1
+    tbs = _batch_stride(tex, b)
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_csr_f32(tex.data_ptr(), tbs, c, channel_stride, rowptr.data_ptr(), col.data_ptr(), w.data_ptr(),
+                       pos.data_ptr() if pos is not None else None, rows, out.data_ptr(), map_stride,
+                       out_channel_stride, q0, q1, nt)
+
+    # rows are ~50-100 taps: hand out rows, not pixels, in the usual chunks
+    _parallel(run, b * rows, grain=_MIN_PARALLEL // 64)
