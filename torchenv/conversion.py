@@ -240,7 +240,8 @@ def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_
 
 def _native_taps_ok(x: Tensor, n_out: int) -> bool:
     # The taps cost 12 bytes per output texel (int32 offsets): within the cache budget and the int32 range.
-    return native.usable(x) and n_out * 12 <= _CACHE_BYTES and x[0].numel() < 2**31
+    # Unused fast taps read texels 0, 1, row, row + 1 of a channel plane: planes of one row are left to torch.
+    return native.usable(x) and n_out * 12 <= _CACHE_BYTES and x[0].numel() < 2**31 and x.shape[-2] >= 2
 
 
 # --------------------------------------------------------------------------------------------- area

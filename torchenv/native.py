@@ -36,7 +36,6 @@ __all__ = ["available", "disabled", "usable", "radial", "equirect", "taps", "gat
 _SOURCE = Path(__file__).with_name("native.c")
 _FLAGS = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=c11"]
 _MIN_PARALLEL = 32768  # pixels below which one thread is faster than handing work out
-_MAX_CHANNELS = 64  # te_radial_f32 keeps a level's channels on the stack
 
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
@@ -192,55 +191,45 @@ def _rows_contiguous(t: Tensor) -> Tensor:
 _MODES = {"nearest": 0, "bilinear": 1, "linear-mipmap-nearest": 2, "linear-mipmap-linear": 3}
 
 
-def radial(tex: Tensor, table: Tensor, dirs: Tensor, mode: str, lod: Tensor | float, bias: float,
-           rot: Tensor | None = None, out: Tensor | None = None, alpha: float = 1.0, add: bool = False) -> Tensor:
+def radial(tex: Tensor, table: Tensor, dirs: Tensor, mode: str, lod: Tensor | float, bias: float) -> Tensor:
     """Look up a padded equirect atlas along directions (the kernel behind :func:`torchenv.sampling._radial`).
 
     Args:
         tex: ``(B or 1, C, AH, AW)`` float32 atlas; ``table``: ``(L, 4)`` ``(x0, y0, w, h)`` of its levels.
-        dirs: ``(B or 1, h, w, 3)`` float32 directions; ``rot``: optional ``(B or 1, 3, 3)`` applied first.
+        dirs: ``(B or 1, h, w, 3)`` float32 directions.
         mode: one of ``nearest``, ``bilinear``, ``linear-mipmap-nearest``, ``linear-mipmap-linear``.
         lod: a float or a ``(B or 1, h or 1, w or 1)`` float32 level, before ``bias`` and clamping.
-        out: ``(B, C, h, w)`` contiguous float32 to write (or, with ``add``, accumulate ``alpha *`` sample) into.
+
+    Returns:
+        ``(B, C, h, w)`` float32.
     """
     lib = _load()
-    b = max(tex.shape[0], dirs.shape[0], rot.shape[0] if rot is not None else 1)
+    b = max(tex.shape[0], dirs.shape[0])
     c, ah, aw = tex.shape[1:]
     h, w = dirs.shape[1:3]
     n = h * w
     tex, dirs = _rows_contiguous(tex), _rows_contiguous(dirs)
-    if out is None:
-        out = tex.new_empty(b, c, h, w)
-    if not out.is_contiguous() or out.shape != (b, c, h, w):
-        raise ValueError(f"out must be a contiguous ({b}, {c}, {h}, {w}) tensor, got {tuple(out.shape)}")
+    out = tex.new_empty(b, c, h, w)
     tab = table.detach().to(torch.float32).contiguous()
     lod_t = None
     lbs = lps = 0
     if isinstance(lod, Tensor):
         lod_t = lod.detach().to(torch.float32)
-        if lod_t.shape[-2:] == (1, 1):  # per map
+        if lod_t.shape[-2:] == (1, 1):  # one level per map
             lod_t = lod_t.reshape(-1).contiguous()
             lbs = 0 if lod_t.shape[0] == 1 else 1
         else:
             lod_t = _rows_contiguous(lod_t)
             lbs, lps = _batch_stride(lod_t, b), 1
-    if rot is not None:
-        rot = rot.detach().to(torch.float32).reshape(-1, 9).contiguous()
     tbs, dbs = _batch_stride(tex, b), _batch_stride(dirs, b)
-    keep = (tex, dirs, out, tab, lod_t, rot)  # noqa: F841  (alive while the threads read them)
     scalar = 0.0 if isinstance(lod, Tensor) else float(lod)
-    for c0 in range(0, c, _MAX_CHANNELS):
-        c1 = min(c, c0 + _MAX_CHANNELS)
-        tptr = tex.data_ptr() + c0 * ah * aw * 4
-        optr = out.data_ptr() + c0 * n * 4
 
-        def run(q0: int, q1: int, nt: int, tptr=tptr, optr=optr, nc=c1 - c0) -> None:
-            lib.te_radial_f32(tptr, tbs, nc, ah, aw, tab.data_ptr(), tab.shape[0], dirs.data_ptr(), dbs,
-                              rot.data_ptr() if rot is not None else None, 9 if rot is not None and rot.shape[0] > 1
-                              else 0, lod_t.data_ptr() if lod_t is not None else None, lbs, lps, scalar,
-                              float(bias), _MODES[mode], optr, c * n, n, alpha, int(add), n, q0, q1, nt)
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_radial_f32(tex.data_ptr(), tbs, c, ah, aw, tab.data_ptr(), tab.shape[0], dirs.data_ptr(), dbs, None,
+                          0, lod_t.data_ptr() if lod_t is not None else None, lbs, lps, scalar, float(bias),
+                          _MODES[mode], out.data_ptr(), c * n, n, 1.0, 0, n, q0, q1, nt)
 
-        _parallel(run, b * n)
+    _parallel(run, b * n)
     return out
 
 
@@ -249,7 +238,9 @@ def equirect(tex: Tensor, dirs: Tensor, nearest: bool, rot: Tensor | None = None
     """Look up an (unpadded) equirect map ``(B or 1, C, H, W)`` along ``(B or 1, h, w, 3)`` directions.
 
     Level 0, nearest or bilinear: :func:`radial` without the padded copy (the kernel reads the wrapped columns
-    and the rows across the poles where they are). ``rot``, ``out``, ``alpha``, ``add`` as in :func:`radial`.
+    and the rows across the poles where they are). ``rot``: optional ``(B or 1, 3, 3)`` applied to the
+    directions first; ``out``: a contiguous ``(B, C, h, w)`` float32 tensor to write ``alpha *`` the lookup into
+    (or, with ``add``, to accumulate it into).
     """
     lib = _load()
     b = max(tex.shape[0], dirs.shape[0], rot.shape[0] if rot is not None else 1)
