@@ -46,7 +46,7 @@ def test_level_zero_lookups_match_torch(mode, shape):
     tex = torch.rand(*shape)
     d = _dirs(shape[0], 9, 11)
     out, ref = _both(lambda: radial_sample(tex, d, mode))
-    tol = 0.0 if mode == "nearest" else 1e-5  # nearest picks the same texel, ties included
+    tol = 0.0 if mode == "nearest" else 1e-5  # nearest picks the same texel (ties on the axes included)
     assert torch.isfinite(out).all() and (out - ref).abs().max() <= tol
 
 
@@ -155,6 +155,45 @@ def test_conversions_match_torch(s, h, c):
     assert out.shape == ref.shape and out.is_contiguous() and (out - ref).abs().max() < 1e-5
     out, ref = _both(lambda: cube_to_equirect(cube.transpose(3, 4), h))  # non-contiguous faces
     assert (out - ref).abs().max() < tol
+
+
+def test_infinite_texels_stay_infinite():
+    # Weighted mixes, not a + f (b - a): inf - inf would turn an infinite (HDR overflow) texel into NaN.
+    e = torch.full((1, 3, 8, 16), math.inf)
+    cube = torch.full((1, 6, 3, 4, 4), math.inf)
+    pyr = [e, e[..., ::2, ::2]]
+    d = _dirs(1, 6, 6)
+    for out in (radial_sample(e, d), RadialSample()(e, d), radial_sample(pyr, d, "linear-mipmap-linear", lod=0.5),
+                cube_to_equirect(cube, 4), equirect_to_cube(e, 4), cube_to_equirect(cube, 2, "area")):
+        assert torch.isposinf(out).all()
+
+
+def test_level_plus_bias_rounds_like_torch():
+    # lod + bias of a level tensor is a float32 sum in torch: the kernel adds in float32 too, so the level
+    # nearest to 0.4 + 0.09999999 (0.5 in float32) is the same.
+    pyr = [torch.rand(1, 3, 16, 32), torch.rand(1, 3, 8, 16)]
+    d = _dirs(1, 5, 5)
+    out, ref = _both(lambda: radial_sample(pyr, d, "linear-mipmap-nearest", lod=torch.tensor([0.4]), bias=0.09999999))
+    assert (out - ref).abs().max() < 1e-5
+
+
+def test_int32_offsets_guard_the_native_path():
+    from torchenv.conversion import _native_ok
+
+    assert _native_ok(torch.rand(1, 3, 2, 4), 6 * 3 * 70 * 70)
+    assert not _native_ok(torch.rand(1, 3, 2, 4), 6 * 1000 * 700 * 700)  # output offsets beyond int32
+
+
+def test_disabled_is_per_thread():
+    import threading
+
+    seen = []
+    with native.disabled():
+        t = threading.Thread(target=lambda: seen.append(native.available()))
+        t.start()
+        t.join()
+        assert not native.available()
+    assert seen == [True] and native.available()
 
 
 def test_gradients_take_the_torch_path():

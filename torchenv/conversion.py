@@ -77,7 +77,7 @@ def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) 
 
 def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
-    if _native_taps_ok(cube, 2 * height * height):
+    if _native_taps_ok(cube, 2 * height * height, 2 * height * height * c):
         cube = cube if cube[0].is_contiguous() else cube.contiguous()
         out = cube.new_empty(b, c, height, 2 * height)
         return _apply_taps(cube, _c2e_taps(height, s, c), out, c * 2 * height * height, 2 * height * height)
@@ -101,8 +101,8 @@ def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
 
 
 def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
-    if _native_taps_ok(equi, 6 * size * size):
-        b, c = equi.shape[:2]
+    b, c = equi.shape[:2]
+    if _native_taps_ok(equi, 6 * size * size, 6 * size * size * c):
         equi = equi if equi[0].is_contiguous() else equi.contiguous()
         out = equi.new_empty(b, 6, c, size, size)
         return _apply_taps(equi, _e2c_taps(size, equi.shape[-2], c), out, 6 * c * size * size, size * size)
@@ -238,10 +238,16 @@ def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_
     return out
 
 
-def _native_taps_ok(x: Tensor, n_out: int) -> bool:
-    # The taps cost 12 bytes per output texel (int32 offsets): within the cache budget and the int32 range.
-    # Unused fast taps read texels 0, 1, row, row + 1 of a channel plane: planes of one row are left to torch.
-    return native.usable(x) and n_out * 12 <= _CACHE_BYTES and x[0].numel() < 2**31 and x.shape[-2] >= 2
+def _native_ok(x: Tensor, out_numel: int) -> bool:
+    """The native kernels can take this map: their int32 offsets reach every texel of one input and one output
+    map."""
+    return native.usable(x) and x[0].numel() < 2**31 and out_numel < 2**31
+
+
+def _native_taps_ok(x: Tensor, n_out: int, out_numel: int) -> bool:
+    # The taps cost 12 bytes per output texel: within the cache budget. Unused fast taps read texels 0, 1, row
+    # and row + 1 of a channel plane: planes of one row are left to torch.
+    return _native_ok(x, out_numel) and n_out * 12 <= _CACHE_BYTES and x.shape[-2] >= 2
 
 
 # --------------------------------------------------------------------------------------------- area
@@ -415,13 +421,15 @@ def _area_apply(build, n: int, m: int, x: Tensor, n_out: int) -> Tensor:
 
 
 @constant_cache(maxsize=8)
-def _area_native(build, n: int, m: int, offset) -> tuple[Tensor, ...]:
+def _area_native(build, n: int, m: int, offset) -> tuple[Tensor, ...] | None:
     """The area matrix ``build(n, m)`` for the native kernel: int32 CSR ``(rowptr, col, w)`` with its columns
     mapped to memory offsets by ``offset``, and its rows sorted by their first source offset, ``order`` giving
     the output texel of each. Sorted, the rows sweep the source once, in memory order: each source texel is
     fetched while its neighbours are still in cache (the sum is memory-bound)."""
     mat = build(n, m, torch.device("cpu"), torch.float32)
     rowptr, col, w = mat.crow_indices(), offset(mat.col_indices()), mat.values()
+    if col.numel() >= 2**31:  # beyond int32 row pointers (tens of GiB of weights): left to torch
+        return None
     counts = rowptr.diff()
     order = torch.argsort(col[rowptr[:-1].clamp(max=max(col.numel() - 1, 0))], stable=True)
     sel = torch.repeat_interleave(rowptr[:-1][order], counts[order]) + (
@@ -441,11 +449,13 @@ def _sorted_face_positions(size: int, height: int, channels: int) -> Tensor:
 
 def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
-    if native.usable(cube) and cube[0].numel() < 2**31:
+    native_ok = _native_ok(cube, 2 * height * height * c)
+    table = _area_native(_area_c2e, height, s, _CubeOffsets(s, c)) if native_ok else None
+    if table is not None:
         cube = cube if cube[0].is_contiguous() else cube.contiguous()
         out = cube.new_empty(b, c, height, 2 * height)
         n = 2 * height * height
-        *csr, order = _area_native(_area_c2e, height, s, _CubeOffsets(s, c))
+        *csr, order = table
         native.csr(cube, s * s, csr, order, out, c * n, n)
         return out
     x = cube.transpose(1, 2).reshape(b * c, 6 * s * s)
@@ -455,10 +465,12 @@ def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
 
 def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
     b, c, h, w = equi.shape
-    if native.usable(equi) and equi[0].numel() < 2**31:
+    native_ok = _native_ok(equi, 6 * size * size * c)
+    table = _area_native(_area_e2c, size, h, _PlainOffsets(h * w)) if native_ok else None
+    if table is not None:
         equi = equi if equi[0].is_contiguous() else equi.contiguous()
         out = equi.new_empty(b, 6, c, size, size)
-        *csr, _ = _area_native(_area_e2c, size, h, _PlainOffsets(h * w))
+        *csr, _ = table
         native.csr(equi, h * w, csr, _sorted_face_positions(size, h, c), out, 6 * c * size * size, size * size)
         return out
     out = _area_apply(_area_e2c, size, h, equi.reshape(b * c, h * w), 6 * size * size)  # (B C, 6 S S)

@@ -70,7 +70,7 @@ static inline void lonlat1(float x, float y, float z, float *uq, float *ua, floa
     float ax = fabsf(x), az = fabsf(z);
     float hi = ax > az ? ax : az, lo = ax > az ? az : ax;
     float t = lo / (hi > 0.0f ? hi : 1.0f);
-    float a = t == 1.0f ? 0.125f : atan01(t) * turn;  /* diagonals exact: nearest ties as in torch */
+    float a = t == 1.0f ? 0.125f : atan01(t) * turn;  /* the diagonals exactly */
     float q = az > ax ? 0.25f : 0.0f, sg = az > ax ? -1.0f : 1.0f;
     q = x < 0.0f ? 0.5f - q : q;
     sg = x < 0.0f ? -sg : sg;
@@ -156,7 +156,8 @@ static void coords(const float *restrict uq, const float *restrict ua, const flo
 }
 
 /* out[c * ocs + i] (=, or += with add) alpha * the bilinear mix of the taps k[i] + {0, 1, aw, aw + 1} (or
- * the texel k[i] alone with nearest) of channel plane c. */
+ * the texel k[i] alone with nearest) of channel plane c. Mixes are weighted sums, not a + f (b - a): infinite
+ * texels stay infinite. */
 static void mix(const float *restrict tex, int64_t plane, int channels, int64_t aw, const int32_t *restrict k,
                 const float *restrict fx, const float *restrict fy, int nearest, int64_t len, float *restrict out,
                 int64_t ocs, float alpha, int add) {
@@ -176,16 +177,16 @@ static void mix(const float *restrict tex, int64_t plane, int channels, int64_t 
         for (int64_t i = 0; i < len; i++) {                                           \
             int32_t j = k[i];                                                         \
             float t00 = t[j], t01 = t[j + 1], t10 = t[j + a], t11 = t[j + a + 1];     \
-            float top = t00 + fx[i] * (t01 - t00);                                    \
-            float bot = t10 + fx[i] * (t11 - t10);                                    \
+            float top = (1.0f - fx[i]) * t00 + fx[i] * t01;                                    \
+            float bot = (1.0f - fx[i]) * t10 + fx[i] * t11;                                    \
             STORE;                                                                    \
         }
         if (add) {
-            MIX(o[i] += alpha * (top + fy[i] * (bot - top)))
+            MIX(o[i] += alpha * ((1.0f - fy[i]) * top + fy[i] * bot))
         } else if (alpha == 1.0f) {
-            MIX(o[i] = top + fy[i] * (bot - top))
+            MIX(o[i] = (1.0f - fy[i]) * top + fy[i] * bot)
         } else {
-            MIX(o[i] = alpha * (top + fy[i] * (bot - top)))
+            MIX(o[i] = alpha * ((1.0f - fy[i]) * top + fy[i] * bot))
         }
 #undef MIX
     }
@@ -224,7 +225,8 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
         }
         int any = 0;  /* any pixel between two levels */
         for (int64_t i = 0; i < len; i++) {
-            double l = (lod ? (double)lod[b * lbs + (p0 + i) * lps] : lod_scalar) + bias;
+            /* lod + bias in the precision torch uses: float32 for a level tensor, double for a number */
+            double l = lod ? (double)(lod[b * lbs + (p0 + i) * lps] + (float)bias) : lod_scalar + bias;
             l = isnan(l) ? 0.0 : (l < 0 ? 0.0 : (l > top ? top : l));
             double lf = floor(mode == 2 ? l + 0.5 : l);
             l0[i] = (int32_t)lf;
@@ -244,7 +246,7 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
             mix(t + c * plane, plane, 1, aw, k1, fx1, fy1, 0, len, s1, 0, 1.0f, 0);
             float *oc = o + c * ocs;
             for (int64_t i = 0; i < len; i++) {
-                float val = alpha * (s0[i] + f[i] * (s1[i] - s0[i]));
+                float val = alpha * ((1.0f - f[i]) * s0[i] + f[i] * s1[i]);
                 oc[i] = add ? oc[i] + val : val;
             }
         }
@@ -269,9 +271,9 @@ static void taps_range(const float *tex, int64_t tbs, int channels, int64_t cs, 
             float *oc = o + c * ocs;
             for (int64_t p = p0; p < p0 + len; p++) {
                 const float *s = tc + base[p];
-                float top = s[0] + fx[p] * (s[1] - s[0]);
-                float bot = s[row] + fx[p] * (s[row + 1] - s[row]);
-                oc[pos ? pos[p] : p] = top + fy[p] * (bot - top);
+                float top = (1.0f - fx[p]) * s[0] + fx[p] * s[1];
+                float bot = (1.0f - fx[p]) * s[row] + fx[p] * s[row + 1];
+                oc[pos ? pos[p] : p] = (1.0f - fy[p]) * top + fy[p] * bot;
             }
         }
         q += len;
@@ -338,16 +340,16 @@ static inline void mix4(const float *restrict t, const int32_t *restrict k00, co
 #define MIX4(STORE)                                                                   \
     for (int64_t i = 0; i < len; i++) {                                               \
         float t00 = t[k00[i]], t01 = t[k01[i]], t10 = t[k10[i]], t11 = t[k11[i]];    \
-        float top = t00 + fx[i] * (t01 - t00);                                        \
-        float bot = t10 + fx[i] * (t11 - t10);                                        \
+        float top = (1.0f - fx[i]) * t00 + fx[i] * t01;                                        \
+        float bot = (1.0f - fx[i]) * t10 + fx[i] * t11;                                        \
         STORE;                                                                        \
     }
     if (add) {
-        MIX4(o[i] += alpha * (top + fy[i] * (bot - top)))
+        MIX4(o[i] += alpha * ((1.0f - fy[i]) * top + fy[i] * bot))
     } else if (alpha == 1.0f) {
-        MIX4(o[i] = top + fy[i] * (bot - top))
+        MIX4(o[i] = (1.0f - fy[i]) * top + fy[i] * bot)
     } else {
-        MIX4(o[i] = alpha * (top + fy[i] * (bot - top)))
+        MIX4(o[i] = alpha * ((1.0f - fy[i]) * top + fy[i] * bot))
     }
 #undef MIX4
 }

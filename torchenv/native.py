@@ -10,6 +10,10 @@ The kernels are compiled on first use with the system C compiler (``$CC``, else 
 ``$TORCHENV_CACHE`` (default ``~/.cache/torchenv``), a second or so once per machine; the work is split over
 ``torch.get_num_threads()`` threads (``ctypes`` releases the GIL). Without a compiler, or with
 ``TORCHENV_NATIVE=0``, everything runs on the torch paths, only slower.
+
+Threads come from the OpenMP runtime torch uses, so the kernels share torch's fork rules: forked
+``DataLoader`` workers run one thread (and no parallel region at all); a forked child that raises its thread
+count can hang in OpenMP, as torch's own kernels do there (use the ``spawn`` or ``forkserver`` start method).
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ _MIN_PARALLEL = 32768  # pixels below which one thread is faster than handing wo
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
 _tried = False
-_off = 0  # nesting depth of disabled()
+_off = threading.local()  # .depth: nesting of disabled() in this thread
 _pool: tuple[int, int, ThreadPoolExecutor] | None = None  # (pid, workers, pool)
 
 _i64, _i32, _f64, _f32, _p = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_float, ctypes.c_void_p
@@ -55,14 +59,19 @@ _SIGNATURES = {
 }
 
 
-def _cpu_tag() -> str:
-    # -march=native code must not be loaded on another CPU sharing the cache directory.
+def _cpu_tag(cc: str) -> str:
+    # -march=native code must not be loaded on another CPU sharing the cache directory: key it on the CPU's
+    # feature flags, or where those cannot be read, on the ISA macros the compiler enables for this CPU.
     try:
         info = Path("/proc/cpuinfo").read_text()
         flags = next((ln for ln in info.splitlines() if ln.startswith(("flags", "Features"))), "")
     except OSError:
         flags = ""
-    return f"{platform.machine()}|{platform.processor()}|{flags}"
+    if not flags:
+        with contextlib.suppress(OSError, subprocess.SubprocessError):
+            flags = subprocess.run([cc, "-march=native", "-E", "-dM", "-"], input="", capture_output=True,
+                                   text=True, timeout=60).stdout
+    return f"{platform.machine()}|{flags}"
 
 
 def _compiler() -> str | None:
@@ -72,38 +81,56 @@ def _compiler() -> str | None:
     return None
 
 
+def _compile(cc: str, lib: Path) -> bool:
+    """Compile ``native.c`` into ``lib`` (atomically: written beside it, synced, then renamed)."""
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+    os.close(fd)
+    try:
+        # Some compilers or CPUs have no -march=native; without OpenMP, Python threads split the work.
+        # 512-bit vectors where the CPU has them (the direction math gains ~20%); elsewhere the flag is inert
+        # or unknown, and the next set is tried.
+        err = ""
+        for extra in (["-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-march=native", "-fopenmp"],
+                      ["-fopenmp"], ["-march=native"], []):
+            try:
+                r = subprocess.run([cc, *_FLAGS, *extra, "-o", tmp, str(_SOURCE), "-lm"], capture_output=True,
+                                   text=True, timeout=300)
+            except subprocess.TimeoutExpired:
+                err = f"{cc} timed out"
+                continue
+            if r.returncode == 0:
+                with open(tmp, "rb") as f:
+                    os.fsync(f.fileno())
+                os.replace(tmp, lib)  # concurrent first uses (DataLoader workers) never load half a file
+                return True
+            err = r.stderr[-2000:]
+        warnings.warn(f"torchenv: compiling {_SOURCE.name} failed, the CPU fast paths fall back to torch "
+                      f"(slower):\n{err}", stacklevel=4)
+        return False
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
 def _build() -> ctypes.CDLL | None:
     cc = _compiler()
     if cc is None:
         warnings.warn("torchenv: no C compiler found; the CPU fast paths fall back to torch (slower)", stacklevel=3)
         return None
     src = _SOURCE.read_bytes()
-    key = hashlib.sha256(src + cc.encode() + _cpu_tag().encode() + " ".join(_FLAGS).encode()).hexdigest()[:16]
-    cache = Path(os.environ.get("TORCHENV_CACHE", Path.home() / ".cache" / "torchenv"))
-    lib = cache / f"native-{key}.so"
-    if not lib.exists():
-        cache.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=cache)
-        os.close(fd)
-        try:
-            # Some compilers or CPUs have no -march=native; without OpenMP, Python threads split the work.
-            # 512-bit vectors where the CPU has them (the direction math gains ~20%); elsewhere the flag is inert
-            # or unknown, and the next set is tried.
-            for extra in (["-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-march=native", "-fopenmp"],
-                          ["-fopenmp"], ["-march=native"], []):
-                r = subprocess.run([cc, *_FLAGS, *extra, "-o", tmp, str(_SOURCE), "-lm"], capture_output=True,
-                                   text=True)
-                if r.returncode == 0:
-                    break
-            else:
-                warnings.warn(f"torchenv: compiling {_SOURCE.name} failed, the CPU fast paths fall back to torch "
-                              f"(slower):\n{r.stderr[-2000:]}", stacklevel=3)
-                return None
-            os.replace(tmp, lib)  # atomic: concurrent first uses (DataLoader workers) never load half a file
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-    dll = ctypes.CDLL(str(lib))
+    key = hashlib.sha256(src + cc.encode() + _cpu_tag(cc).encode() + " ".join(_FLAGS).encode()).hexdigest()[:16]
+    cache = os.environ.get("TORCHENV_CACHE") or Path.home() / ".cache" / "torchenv"
+    lib = Path(cache) / f"native-{key}.so"
+    if not lib.exists() and not _compile(cc, lib):
+        return None
+    try:
+        dll = ctypes.CDLL(str(lib))
+    except OSError:  # a damaged cached library: build it again, once
+        lib.unlink(missing_ok=True)
+        if not _compile(cc, lib):
+            return None
+        dll = ctypes.CDLL(str(lib))
     for name, args in _SIGNATURES.items():
         fn = getattr(dll, name)
         fn.argtypes, fn.restype = args, None
@@ -120,26 +147,25 @@ def _load() -> ctypes.CDLL | None:
                 if os.environ.get("TORCHENV_NATIVE", "1") != "0":
                     try:
                         _lib = _build()
-                    except OSError as e:  # unwritable cache, unloadable library: stay on the torch paths
-                        warnings.warn(f"torchenv: native kernels unavailable ({e}); using torch", stacklevel=2)
+                    except Exception as e:  # no home or cache directory, unloadable library: stay on torch
+                        warnings.warn(f"torchenv: native kernels unavailable ({e!r}); using torch", stacklevel=2)
                 _tried = True
     return _lib
 
 
 def available() -> bool:
-    """Whether the native kernels are in use (built, loaded and not :func:`disabled`)."""
-    return _off == 0 and _load() is not None
+    """Whether the native kernels are in use (built, loaded and not :func:`disabled` in this thread)."""
+    return getattr(_off, "depth", 0) == 0 and _load() is not None
 
 
 @contextlib.contextmanager
 def disabled() -> Iterator[None]:
-    """Run the torch paths only, inside the block (to compare them, or to rule the kernels out)."""
-    global _off
-    _off += 1
+    """Run the torch paths only, in this thread, inside the block (to compare them, or to rule the kernels out)."""
+    _off.depth = getattr(_off, "depth", 0) + 1
     try:
         yield
     finally:
-        _off -= 1
+        _off.depth -= 1
 
 
 def usable(*tensors: Tensor) -> bool:
@@ -168,8 +194,11 @@ def _parallel(fn: Callable[[int, int, int], None], total: int, grain: int = _MIN
     if k <= 1 or _lib.openmp:
         fn(0, total, k)
         return
-    if _pool is None or _pool[0] != os.getpid() or _pool[1] < k - 1:  # a forked child has no threads: new pool
-        _pool = (os.getpid(), k - 1, ThreadPoolExecutor(k - 1, thread_name_prefix="torchenv"))
+    with _lock:
+        if _pool is None or _pool[0] != os.getpid() or _pool[1] < k - 1:  # a forked child has no threads: new pool
+            if _pool is not None and _pool[0] == os.getpid():
+                _pool[2].shutdown(wait=False)
+            _pool = (os.getpid(), k - 1, ThreadPoolExecutor(k - 1, thread_name_prefix="torchenv"))
     cuts = [total * i // k for i in range(k + 1)]
     futures = [_pool[2].submit(fn, cuts[i], cuts[i + 1], 1) for i in range(1, k)]
     fn(cuts[0], cuts[1], 1)
