@@ -213,7 +213,9 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     exact copy and a yaw of whole texels an exact ``torch.roll``. Other rotations build the sampling grid
     (two ``atan2`` per texel) and make one ``grid_sample`` of the padded map of
     :func:`torchenv.sampling.pad_equirect`, exact across the seam and the poles by construction; rotations
-    that are the same for the whole batch share one grid. Gradients flow to ``equi`` and to ``rotation``.
+    that are the same for the whole batch share one grid. On the CPU in float32 without gradients the rotation,
+    the lookup and the filtering are one fused pass of :mod:`torchenv.native` instead (the same result to
+    float32 rounding). Gradients flow to ``equi`` and to ``rotation``.
 
     Args:
         equi: ``(B, C, H, 2H)`` maps (any channel count; half types are filtered in float32).

@@ -4,7 +4,8 @@ Two modes:
 
 * ``"bilinear"``: point sampling at the output texel centres through the seamless padded textures of
   :mod:`torchenv.sampling`. The sampling grid depends only on the sizes, so it is computed once per
-  (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample``.
+  (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample`` (on the
+  CPU in float32 without gradients, one gather of cached bilinear taps in :mod:`torchenv.native`).
 * ``"area"``: each output texel is the solid-angle-weighted mean of the source texels over the texel's
   footprint on the sphere, each source texel weighted by the solid angle it shares with the footprint. The
   footprint is cut into equal-solid-angle strata finer than half a source texel, each stratum credited to the
@@ -13,7 +14,8 @@ Two modes:
   finer there) the strata take bilinear taps instead, so magnified regions are not blocky. Use it wherever the
   output is coarser than the source anywhere: equirect rows near the poles are heavily oversampled, and a
   cube-face corner texel covers less solid angle than a centre one. Building the weights costs seconds for
-  megapixel maps (once per size pair and device); the product itself is about as fast as bilinear sampling.
+  megapixel maps (once per size pair and device); the product itself costs 2-3x bilinear sampling (it reads
+  every source texel; on the CPU in float32 it is a native sparse-row kernel).
 """
 
 from __future__ import annotations
