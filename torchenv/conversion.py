@@ -147,22 +147,25 @@ class _Taps:
         return sum(t.numel() * t.element_size() for t in (self.base, self.fx, self.fy, self.off, self.w))
 
 
-def _make_taps(px: Tensor, py: Tensor, id_map: Tensor, offset, row: int, channel_stride: int,
-               members: Tensor | None = None, pos: Tensor | None = None) -> _Taps:
-    """Taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]) in a map whose padded texels
-    have source ids ``id_map``; ``offset(ids)`` gives their memory offsets, ids ``>= offset.n`` are cube
-    corners averaging the three ``members`` (what :func:`~torchenv.sampling.cube_atlas` stores there)."""
-    ids, w = _bilinear_taps(px, py, id_map)  # (N, 4)
-    x = px - 0.5
-    fx = x - x.floor()
-    y = py - 0.5
-    fy = y - y.floor()
-    n_src = offset.n
-    real = ids < n_src
-    o = offset(torch.where(real, ids, 0))
-    fast = real.all(1) & (o[:, 1] == o[:, 0] + 1) & (o[:, 2] == o[:, 0] + row) & (o[:, 3] == o[:, 0] + row + 1)
+def _make_taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, first_id, id_map: Tensor, offset,
+               row: int, channel_stride: int, members: Tensor | None = None, pos: Tensor | None = None) -> _Taps:
+    """Taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]).
+
+    The real texels of the pixel's map are columns ``1..nx`` and rows ``y_base + 1..ny`` of the padding;
+    where all four taps are real the top-left one is ``first_id(x0, y0)`` (0-based in that map), the others
+    its neighbours. The rest (a few percent: taps in the padding) take their ids from ``id_map`` (source ids of
+    the padded texels; ids ``>= offset.n`` are cube corners, the mean of the three ``members``, as
+    :func:`~torchenv.sampling.cube_atlas` stores them). ``offset(ids)`` gives memory offsets.
+    """
+    x, y = px - 0.5, py - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    xl, yl = x0.long() - 1, (y0 - y_base).long() - 1  # top-left tap in the map's own texels
+    fast = (xl >= 0) & (xl <= nx - 2) & (yl >= 0) & (yl <= ny - 2)
+    base = offset(first_id(xl.clamp(0, max(nx - 2, 0)), yl.clamp(0, max(ny - 2, 0))))
     pix = torch.nonzero(~fast).squeeze(1)
-    gi, gw = ids[pix], w[pix]
+    gi, gw = _bilinear_taps(px[pix], py[pix], id_map)  # (M, 4)
+    n_src = offset.n
     if members is not None:  # a corner tap is three texels at a third of its weight each
         corner = gi >= n_src
         tri = members[torch.where(corner, gi - n_src, 0)]  # (M, 4, 3)
@@ -170,7 +173,7 @@ def _make_taps(px: Tensor, py: Tensor, id_map: Tensor, offset, row: int, channel
         gw = torch.where(corner.unsqueeze(-1), gw.unsqueeze(-1) / 3,
                          gw.unsqueeze(-1) * torch.tensor([1.0, 0.0, 0.0], dtype=gw.dtype)).reshape(len(pix), 12)
     i32 = torch.int32
-    return _Taps(torch.where(fast, o[:, 0], 0).to(i32).contiguous(),
+    return _Taps(torch.where(fast, base, 0).to(i32).contiguous(),
                  torch.where(fast, fx, 0).float().contiguous(), torch.where(fast, fy, 0).float().contiguous(),
                  (pos[pix] if pos is not None else pix).to(i32).contiguous(), offset(gi).to(i32).contiguous(),
                  gw.float().contiguous(), pos.to(i32).contiguous() if pos is not None else None, row, channel_stride)
@@ -212,7 +215,8 @@ def _c2e_taps(height: int, size: int, channels: int) -> _Taps:
     v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
     face, fs, ft = cube_coords(uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1)).reshape(-1, 3))
     ids_map, members = cube_padded_ids(size)
-    return _make_taps(fs * size + 1, ft * size + 1 + face * (size + 2), ids_map.reshape(6 * (size + 2), size + 2),
+    return _make_taps(fs * size + 1, ft * size + 1 + face * (size + 2), face * (size + 2), size, size,
+                      lambda x, y: face * size * size + y * size + x, ids_map.reshape(6 * (size + 2), size + 2),
                       _CubeOffsets(size, channels), size, size * size, members)
 
 
@@ -229,8 +233,8 @@ def _e2c_taps(size: int, height: int, channels: int) -> _Taps:
     lon, colat = dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3))
     ids_map = pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
     pos = _face_positions(size, channels).long()  # into (B, 6, C, S, S)
-    return _make_taps(lon * (w / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map,
-                      _PlainOffsets(height * w), w, height * w, pos=pos)
+    return _make_taps(lon * (w / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, 0, w, height,
+                      lambda x, y: y * w + x, ids_map, _PlainOffsets(height * w), w, height * w, pos=pos)
 
 
 def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_stride: int) -> Tensor:
