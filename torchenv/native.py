@@ -170,9 +170,7 @@ def disabled() -> Iterator[None]:
 
 def usable(*tensors: Tensor) -> bool:
     """The fast path applies: native kernels available, float32 CPU tensors, no autograd graph to record."""
-    if not tensors or not available() or torch.compiler.is_compiling() or torch.jit.is_tracing():
-        return False
-    if torch.onnx.is_in_onnx_export():
+    if not tensors or torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
         return False
     grad = torch.is_grad_enabled()
     for t in tensors:
@@ -180,7 +178,7 @@ def usable(*tensors: Tensor) -> bool:
             return False
         if isinstance(t, torch._subclasses.FakeTensor):
             return False
-    return True
+    return available()  # last: CUDA-only or autograd-only work never builds the kernels
 
 
 def _parallel(fn: Callable[[int, int, int], None], total: int, grain: int = _MIN_PARALLEL) -> None:
