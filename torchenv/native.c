@@ -155,40 +155,25 @@ static void coords(const float *restrict uq, const float *restrict ua, const flo
     }
 }
 
-/* out[c * ocs + i] (=, or += with add) alpha * the bilinear mix of the taps k[i] + {0, 1, aw, aw + 1} (or
- * the texel k[i] alone with nearest) of channel plane c. Mixes are weighted sums, not a + f (b - a): infinite
- * texels stay infinite. */
+/* out[c * ocs + i] = the bilinear mix of the taps k[i] + {0, 1, aw, aw + 1} (or the texel k[i] alone with
+ * nearest) of channel plane c. Mixes are weighted sums, not a + f (b - a): infinite texels stay infinite. */
 static void mix(const float *restrict tex, int64_t plane, int channels, int64_t aw, const int32_t *restrict k,
                 const float *restrict fx, const float *restrict fy, int nearest, int64_t len, float *restrict out,
-                int64_t ocs, float alpha, int add) {
+                int64_t ocs) {
     const int32_t a = (int32_t)aw;
     for (int c = 0; c < channels; c++) {
         const float *restrict t = tex + c * plane;
         float *restrict o = out + c * ocs;
         if (nearest) {
-            if (add) {
-                for (int64_t i = 0; i < len; i++) o[i] += alpha * t[k[i]];
-            } else {
-                for (int64_t i = 0; i < len; i++) o[i] = alpha * t[k[i]];
-            }
+            for (int64_t i = 0; i < len; i++) o[i] = t[k[i]];
             continue;
         }
-#define MIX(STORE)                                                                    \
-        for (int64_t i = 0; i < len; i++) {                                           \
-            int32_t j = k[i];                                                         \
-            float t00 = t[j], t01 = t[j + 1], t10 = t[j + a], t11 = t[j + a + 1];     \
-            float top = (1.0f - fx[i]) * t00 + fx[i] * t01;                                    \
-            float bot = (1.0f - fx[i]) * t10 + fx[i] * t11;                                    \
-            STORE;                                                                    \
+        for (int64_t i = 0; i < len; i++) {
+            int32_t j = k[i];
+            float top = (1.0f - fx[i]) * t[j] + fx[i] * t[j + 1];
+            float bot = (1.0f - fx[i]) * t[j + a] + fx[i] * t[j + a + 1];
+            o[i] = (1.0f - fy[i]) * top + fy[i] * bot;
         }
-        if (add) {
-            MIX(o[i] += alpha * ((1.0f - fy[i]) * top + fy[i] * bot))
-        } else if (alpha == 1.0f) {
-            MIX(o[i] = (1.0f - fy[i]) * top + fy[i] * bot)
-        } else {
-            MIX(o[i] = alpha * ((1.0f - fy[i]) * top + fy[i] * bot))
-        }
-#undef MIX
     }
 }
 
@@ -196,15 +181,15 @@ static void mix(const float *restrict tex, int64_t plane, int channels, int64_t 
  *
  * tex:    atlas (B, C, ah, aw), batch stride tbs (0: one atlas for the batch); table (levels, 4) floats
  *         (x0, y0, w, h) of each padded level (padding excluded).
- * dirs:   (B, n, 3), batch stride dbs (0: shared); rot: (B, 3, 3) row-major applied first, stride rbs, or NULL.
+ * dirs:   (B, n, 3), batch stride dbs (0: shared).
  * lod:    (B, n) level per pixel with strides (lbs, lps), or NULL for lod_scalar; bias added, NaN gives 0,
  *         then clamped to [0, levels - 1].
  * mode:   0 nearest, 1 bilinear (level 0), 2 linear-mipmap-nearest, 3 linear-mipmap-linear.
- * out:    (B, C, n) with strides (obs, ocs, 1); out = alpha * sample, or out += alpha * sample if add. */
+ * out:    (B, C, n) with strides (obs, ocs, 1). */
 static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah, int64_t aw, const float *table,
-                   int levels, const float *dirs, int64_t dbs, const float *rot, int64_t rbs, const float *lod,
-                   int64_t lbs, int64_t lps, double lod_scalar, double bias, int mode, float *out, int64_t obs,
-                   int64_t ocs, float alpha, int add, int64_t n, int64_t q0, int64_t q1) {
+                         int levels, const float *dirs, int64_t dbs, const float *lod, int64_t lbs, int64_t lps,
+                         double lod_scalar, double bias, int mode, float *out, int64_t obs, int64_t ocs, int64_t n,
+                         int64_t q0, int64_t q1) {
     float uq[CHUNK], ua[CHUNK], vq[CHUNK], va[CHUNK];
     int32_t k0[CHUNK], k1[CHUNK], l0[CHUNK], l1[CHUNK];
     float fx0[CHUNK], fy0[CHUNK], fx1[CHUNK], fy1[CHUNK], f[CHUNK], s0[CHUNK], s1[CHUNK];
@@ -214,12 +199,12 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
         const int64_t b = q / n, p0 = q % n;
         int64_t len = n - p0 < CHUNK ? n - p0 : CHUNK;
         if (len > q1 - q) len = q1 - q;
-        lonlat(dirs + b * dbs + 3 * p0, rot ? rot + b * rbs : 0, len, uq, ua, vq, va);
+        lonlat(dirs + b * dbs + 3 * p0, 0, len, uq, ua, vq, va);
         const float *t = tex + b * tbs;
         float *o = out + b * obs + p0;
         if (mode < 2) {
             coords(uq, ua, vq, va, table, 0, len, aw, mode == 0, k0, fx0, fy0);
-            mix(t, plane, channels, aw, k0, fx0, fy0, mode == 0, len, o, ocs, alpha, add);
+            mix(t, plane, channels, aw, k0, fx0, fy0, mode == 0, len, o, ocs);
             q += len;
             continue;
         }
@@ -236,19 +221,16 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
         }
         coords(uq, ua, vq, va, table, l0, len, aw, 0, k0, fx0, fy0);
         if (!any) {
-            mix(t, plane, channels, aw, k0, fx0, fy0, 0, len, o, ocs, alpha, add);
+            mix(t, plane, channels, aw, k0, fx0, fy0, 0, len, o, ocs);
             q += len;
             continue;
         }
         coords(uq, ua, vq, va, table, l1, len, aw, 0, k1, fx1, fy1);
         for (int c = 0; c < channels; c++) {
-            mix(t + c * plane, plane, 1, aw, k0, fx0, fy0, 0, len, s0, 0, 1.0f, 0);
-            mix(t + c * plane, plane, 1, aw, k1, fx1, fy1, 0, len, s1, 0, 1.0f, 0);
+            mix(t + c * plane, plane, 1, aw, k0, fx0, fy0, 0, len, s0, 0);
+            mix(t + c * plane, plane, 1, aw, k1, fx1, fy1, 0, len, s1, 0);
             float *oc = o + c * ocs;
-            for (int64_t i = 0; i < len; i++) {
-                float val = alpha * ((1.0f - f[i]) * s0[i] + f[i] * s1[i]);
-                oc[i] = add ? oc[i] + val : val;
-            }
+            for (int64_t i = 0; i < len; i++) oc[i] = (1.0f - f[i]) * s0[i] + f[i] * s1[i];
         }
         q += len;
     }
@@ -418,11 +400,11 @@ static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, c
 
 /* Exported entry points: the kernels above over [q0, q1) on nt threads. */
 void te_radial_f32(const float *tex, int64_t tbs, int channels, int64_t ah, int64_t aw, const float *table,
-                   int levels, const float *dirs, int64_t dbs, const float *rot, int64_t rbs, const float *lod,
-                   int64_t lbs, int64_t lps, double lod_scalar, double bias, int mode, float *out, int64_t obs,
-                   int64_t ocs, float alpha, int add, int64_t n, int64_t q0, int64_t q1, int nt) {
-#define CALL(a, b) radial_range(tex, tbs, channels, ah, aw, table, levels, dirs, dbs, rot, rbs, lod, lbs, lps, \
-                                lod_scalar, bias, mode, out, obs, ocs, alpha, add, n, a, b)
+                   int levels, const float *dirs, int64_t dbs, const float *lod, int64_t lbs, int64_t lps,
+                   double lod_scalar, double bias, int mode, float *out, int64_t obs, int64_t ocs, int64_t n,
+                   int64_t q0, int64_t q1, int nt) {
+#define CALL(a, b) radial_range(tex, tbs, channels, ah, aw, table, levels, dirs, dbs, lod, lbs, lps, lod_scalar, \
+                                bias, mode, out, obs, ocs, n, a, b)
     SPLIT(q0, q1, nt, CALL);
 #undef CALL
 }

@@ -49,8 +49,8 @@ _pool: tuple[int, int, ThreadPoolExecutor] | None = None  # (pid, workers, pool)
 
 _i64, _i32, _f64, _f32, _p = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_float, ctypes.c_void_p
 _SIGNATURES = {
-    "te_radial_f32": [_p, _i64, _i32, _i64, _i64, _p, _i32, _p, _i64, _p, _i64, _p, _i64, _i64, _f64, _f64, _i32,
-                      _p, _i64, _i64, _f32, _i32, _i64, _i64, _i64, _i32],
+    "te_radial_f32": [_p, _i64, _i32, _i64, _i64, _p, _i32, _p, _i64, _p, _i64, _i64, _f64, _f64, _i32, _p, _i64,
+                      _i64, _i64, _i64, _i64, _i32],
     "te_equirect_f32": [_p, _i64, _i64, _i32, _i32, _i32, _p, _i64, _p, _i64, _i32, _p, _i64, _i64, _f32, _i32,
                         _i64, _i64, _i64, _i32],
     "te_csr_f32": [_p, _i64, _i32, _i64, _p, _p, _p, _p, _i64, _p, _i64, _i64, _i64, _i64, _i32],
@@ -252,9 +252,9 @@ def radial(tex: Tensor, table: Tensor, dirs: Tensor, mode: str, lod: Tensor | fl
     scalar = 0.0 if isinstance(lod, Tensor) else float(lod)
 
     def run(q0: int, q1: int, nt: int) -> None:
-        lib.te_radial_f32(tex.data_ptr(), tbs, c, ah, aw, tab.data_ptr(), tab.shape[0], dirs.data_ptr(), dbs, None,
-                          0, lod_t.data_ptr() if lod_t is not None else None, lbs, lps, scalar, float(bias),
-                          _MODES[mode], out.data_ptr(), c * n, n, 1.0, 0, n, q0, q1, nt)
+        lib.te_radial_f32(tex.data_ptr(), tbs, c, ah, aw, tab.data_ptr(), tab.shape[0], dirs.data_ptr(), dbs,
+                          lod_t.data_ptr() if lod_t is not None else None, lbs, lps, scalar, float(bias),
+                          _MODES[mode], out.data_ptr(), c * n, n, n, q0, q1, nt)
 
     _parallel(run, b * n)
     return out
