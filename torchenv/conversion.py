@@ -80,7 +80,6 @@ def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) 
 def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
     if _native_taps_ok(cube, 2 * height * height, 2 * height * height * c):
-        cube = cube if cube[0].is_contiguous() else cube.contiguous()
         out = cube.new_empty(b, c, height, 2 * height)
         return _apply_taps(cube, _c2e_taps(height, s, c), out, c * 2 * height * height, 2 * height * height)
     grid_bytes = height * 2 * height * 2 * cube.element_size()
@@ -105,14 +104,12 @@ def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
 def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
     b, c = equi.shape[:2]
     if _native_taps_ok(equi, 6 * size * size, 6 * size * size * c):
-        equi = equi if equi[0].is_contiguous() else equi.contiguous()
         out = equi.new_empty(b, 6, c, size, size)
         return _apply_taps(equi, _e2c_taps(size, equi.shape[-2], c), out, 6 * c * size * size, size * size)
     grid = _e2c_grid(size, equi.shape[-2], equi.device, equi.dtype)  # (6, S, S, 2)
     padded = pad_equirect(equi)
     if capturing_graph():
         # One lookup with the faces stacked as rows: no Python loop over the (possibly dynamic) batch.
-        b, c = equi.shape[:2]
         rows = grid.reshape(1, 6 * size, size, 2).expand(b, -1, -1, -1)
         return grid_sample_parallel(padded, rows, "bilinear").view(b, c, 6, size, size).transpose(1, 2)
     # The six faces are a pseudo-batch sharing one texture view: the kernel runs them in parallel.
@@ -142,10 +139,6 @@ class _Taps:
     row: int
     channel_stride: int
 
-    @property
-    def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in (self.base, self.fx, self.fy, self.off, self.w))
-
 
 def _make_taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, first_id, id_map: Tensor, offset,
                row: int, channel_stride: int, members: Tensor | None = None, pos: Tensor | None = None) -> _Taps:
@@ -165,13 +158,8 @@ def _make_taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, f
     base = offset(first_id(xl.clamp(0, max(nx - 2, 0)), yl.clamp(0, max(ny - 2, 0))))
     pix = torch.nonzero(~fast).squeeze(1)
     gi, gw = _bilinear_taps(px[pix], py[pix], id_map)  # (M, 4)
-    n_src = offset.n
-    if members is not None:  # a corner tap is three texels at a third of its weight each
-        corner = gi >= n_src
-        tri = members[torch.where(corner, gi - n_src, 0)]  # (M, 4, 3)
-        gi = torch.where(corner.unsqueeze(-1), tri, gi.unsqueeze(-1).expand_as(tri)).reshape(len(pix), 12)
-        gw = torch.where(corner.unsqueeze(-1), gw.unsqueeze(-1) / 3,
-                         gw.unsqueeze(-1) * torch.tensor([1.0, 0.0, 0.0], dtype=gw.dtype)).reshape(len(pix), 12)
+    if members is not None:
+        gi, gw = _expand_corners(gi, gw, members, offset.n)
     i32 = torch.int32
     return _Taps(torch.where(fast, base, 0).to(i32).contiguous(),
                  torch.where(fast, fx, 0).float().contiguous(), torch.where(fast, fy, 0).float().contiguous(),
@@ -231,16 +219,21 @@ def _face_positions(size: int, channels: int) -> Tensor:
 def _e2c_taps(size: int, height: int, channels: int) -> _Taps:
     w = 2 * height
     lon, colat = dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3))
-    ids_map = pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
+    ids_map = _equirect_padded_ids(height)
     pos = _face_positions(size, channels).long()  # into (B, 6, C, S, S)
     return _make_taps(lon * (w / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, 0, w, height,
                       lambda x, y: y * w + x, ids_map, _PlainOffsets(height * w), w, height * w, pos=pos)
 
 
+def _equirect_padded_ids(height: int) -> Tensor:
+    """Source texel ids ``i W + j`` of the padded equirect map ``(H + 2, W + 2)`` (:func:`pad_equirect`)."""
+    w = 2 * height
+    return pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
+
+
 def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_stride: int) -> Tensor:
-    native.taps(src, taps.channel_stride, taps.row, taps.base, taps.fx, taps.fy, taps.pos, out, map_stride,
-                channel_stride)
-    native.gather(src, taps.channel_stride, taps.pix, taps.off, taps.w, out, map_stride, channel_stride)
+    native.taps(src, taps.channel_stride, taps.row, taps.base, taps.fx, taps.fy, taps.pos, taps.pix, taps.off,
+                taps.w, out, map_stride, channel_stride)
     return out
 
 
@@ -316,19 +309,20 @@ def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor, box: bool) ->
     ids_map, members = cube_padded_ids(s)
     flat_map = ids_map.reshape(6 * (s + 2), s + 2)
     ids, w = _bilinear_taps(fs * s + 1, ft * s + 1 + face * (s + 2), flat_map)
-    corner = ids >= 6 * s * s
-    if corner.any():
-        # A corner border texel is the mean of three texels: split its weight over them.
-        cid = torch.where(corner, ids - 6 * s * s, torch.zeros_like(ids))
-        tri = members[cid]  # (N, 4, 3)
-        tri = torch.where(corner.unsqueeze(-1), tri, ids.unsqueeze(-1).expand_as(tri))
-        w3 = torch.where(
-            corner.unsqueeze(-1),
-            w.unsqueeze(-1) / 3,
-            (w.unsqueeze(-1) * torch.tensor([1.0, 0, 0], dtype=w.dtype)),
-        )
-        return tri.reshape(tri.shape[0], -1), w3.reshape(w3.shape[0], -1)
-    return ids, w
+    return _expand_corners(ids, w, members, 6 * s * s)
+
+
+def _expand_corners(ids: Tensor, w: Tensor, members: Tensor, n_src: int) -> tuple[Tensor, Tensor]:
+    """Taps ``(N, K)`` with cube-corner ids (``>= n_src``) as ``(N, 3 K)``: a corner border texel is the mean of
+    the three texels ``members`` meeting there, so its weight is split over them. Unchanged without corners."""
+    corner = ids >= n_src
+    if not corner.any():
+        return ids, w
+    tri = members[torch.where(corner, ids - n_src, 0)]  # (N, K, 3)
+    tri = torch.where(corner.unsqueeze(-1), tri, ids.unsqueeze(-1).expand_as(tri))
+    first = torch.tensor([1.0, 0.0, 0.0], dtype=w.dtype)
+    w3 = torch.where(corner.unsqueeze(-1), w.unsqueeze(-1) / 3, w.unsqueeze(-1) * first)
+    return tri.reshape(ids.shape[0], -1), w3.reshape(ids.shape[0], -1)
 
 
 @constant_cache(maxsize=8)
@@ -374,7 +368,7 @@ def _area_e2c(s: int, height: int, device: torch.device, dtype: torch.dtype) -> 
     w_in = 2 * height
     n_in, n_out = height * w_in, 6 * s * s
     m = int(_counts(2.0 / s, 0.5 * math.pi / height))  # centre texels subtend 2/S rad
-    ids_map = pad_equirect(torch.arange(n_in, dtype=torch.float64).view(1, 1, height, w_in))[0, 0].long()
+    ids_map = _equirect_padded_ids(height)
     sub = (torch.arange(s * m, dtype=torch.float64) + 0.5) / (s * m)
     ss, tt = torch.meshgrid(sub, sub, indexing="xy")  # (S m, S m)
     a, b = 2 * ss - 1, 2 * tt - 1
@@ -436,12 +430,11 @@ def _area_native(build, n: int, m: int, offset) -> tuple[Tensor, ...] | None:
     rowptr, col, w = mat.crow_indices(), offset(mat.col_indices()), mat.values()
     if col.numel() >= 2**31:  # beyond int32 row pointers (tens of GiB of weights): left to torch
         return None
-    counts = rowptr.diff()
     order = torch.argsort(col[rowptr[:-1].clamp(max=max(col.numel() - 1, 0))], stable=True)
-    sel = torch.repeat_interleave(rowptr[:-1][order], counts[order]) + (
-        torch.arange(col.numel()) - torch.repeat_interleave(torch.cumsum(counts[order], 0) - counts[order],
-                                                            counts[order]))
-    new_ptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts[order], 0)])
+    counts = rowptr.diff()[order]
+    new_ptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+    # entry k of sorted row r is entry k - new_ptr[r] of row order[r]
+    sel = torch.repeat_interleave(rowptr[:-1][order] - new_ptr[:-1], counts) + torch.arange(col.numel())
     i32 = torch.int32
     return new_ptr.to(i32), col[sel].to(i32).contiguous(), w[sel].contiguous(), order.to(i32)
 
@@ -458,7 +451,6 @@ def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
     native_ok = _native_ok(cube, 2 * height * height * c)
     table = _area_native(_area_c2e, height, s, _CubeOffsets(s, c)) if native_ok else None
     if table is not None:
-        cube = cube if cube[0].is_contiguous() else cube.contiguous()
         out = cube.new_empty(b, c, height, 2 * height)
         n = 2 * height * height
         *csr, order = table
@@ -474,7 +466,6 @@ def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
     native_ok = _native_ok(equi, 6 * size * size * c)
     table = _area_native(_area_e2c, size, h, _PlainOffsets(h * w)) if native_ok else None
     if table is not None:
-        equi = equi if equi[0].is_contiguous() else equi.contiguous()
         out = equi.new_empty(b, 6, c, size, size)
         *csr, _ = table
         native.csr(equi, h * w, csr, _sorted_face_positions(size, h, c), out, 6 * c * size * size, size * size)

@@ -35,7 +35,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-__all__ = ["available", "disabled", "usable", "radial", "equirect", "taps", "gather", "csr"]
+__all__ = ["available", "disabled", "usable", "radial", "equirect", "taps", "csr"]
 
 _SOURCE = Path(__file__).with_name("native.c")
 _FLAGS = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=c11"]
@@ -294,40 +294,39 @@ def equirect(tex: Tensor, dirs: Tensor, nearest: bool, rot: Tensor | None = None
     return out
 
 
-def taps(tex: Tensor, channel_stride: int, row: int, base: Tensor, fx: Tensor, fy: Tensor, pos: Tensor | None,
-         out: Tensor, map_stride: int, out_channel_stride: int) -> None:
-    """``out[b, c, pos[p]]``: bilinear mixes of precomputed taps (``te_taps_f32`` in ``native.c``).
+def _source(tex: Tensor, out: Tensor) -> tuple[Tensor, int, int, int]:
+    """A conversion's source ``(B, C, H, W)`` or ``(B, 6, C, S, S)`` with each map contiguous, and its number
+    of maps (that of ``out``), of channels, and map stride (0 when one map serves the batch)."""
+    tex = _rows_contiguous(tex)
+    b = out.shape[0]
+    return tex, b, tex.shape[1] if tex.dim() == 4 else tex.shape[2], _batch_stride(tex, b)
 
-    ``out`` is written through ``map_stride`` and ``out_channel_stride`` (elements) from its first element.
+
+def taps(tex: Tensor, channel_stride: int, row: int, base: Tensor, fx: Tensor, fy: Tensor, pos: Tensor | None,
+         pix: Tensor, off: Tensor, w: Tensor, out: Tensor, map_stride: int, out_channel_stride: int) -> None:
+    """Bilinear mixes of precomputed taps into ``out`` (``te_taps_f32`` then ``te_gather_f32`` in ``native.c``).
+
+    ``out[b, c, pos[p]]`` mixes the texels ``base[p] + {0, 1, row, row + 1}`` with weights ``fx, fy``; then the
+    pixels ``pix`` whose taps are not neighbours get ``sum_k w[g, k] tex[b, c, off[g, k]]``. ``out`` is written
+    through ``map_stride`` and ``out_channel_stride`` (elements) from its first element.
     """
     lib = _load()
-    b, c = out.shape[0], tex.shape[1] if tex.dim() == 4 else tex.shape[2]
+    tex, b, c, tbs = _source(tex, out)
     n = base.shape[0]
-    tbs = _batch_stride(tex, b)
+    m, k = off.shape
 
     def run(q0: int, q1: int, nt: int) -> None:
         lib.te_taps_f32(tex.data_ptr(), tbs, c, channel_stride, row, base.data_ptr(), fx.data_ptr(),
                         fy.data_ptr(), pos.data_ptr() if pos is not None else None, out.data_ptr(), map_stride,
                         out_channel_stride, n, q0, q1, nt)
 
-    _parallel(run, b * n)
-
-
-def gather(tex: Tensor, channel_stride: int, pix: Tensor, off: Tensor, w: Tensor, out: Tensor, map_stride: int,
-           out_channel_stride: int) -> None:
-    """``out[b, c, pix[g]] = sum_k w[g, k] tex[b, c, off[g, k]]`` (``te_gather_f32`` in ``native.c``)."""
-    lib = _load()
-    b, c = out.shape[0], tex.shape[1] if tex.dim() == 4 else tex.shape[2]
-    m, k = off.shape
-    if m == 0:
-        return
-    tbs = _batch_stride(tex, b)
-
-    def run(q0: int, q1: int, nt: int) -> None:
+    def run_general(q0: int, q1: int, nt: int) -> None:
         lib.te_gather_f32(tex.data_ptr(), tbs, c, channel_stride, pix.data_ptr(), off.data_ptr(), w.data_ptr(), k,
                           out.data_ptr(), map_stride, out_channel_stride, m, q0, q1, nt)
 
-    _parallel(run, b * m)
+    _parallel(run, b * n)
+    if m:
+        _parallel(run_general, b * m)
 
 
 def csr(tex: Tensor, channel_stride: int, table: tuple[Tensor, Tensor, Tensor], pos: Tensor | None, out: Tensor,
@@ -336,9 +335,8 @@ def csr(tex: Tensor, channel_stride: int, table: tuple[Tensor, Tensor, Tensor], 
     ``table = (rowptr, col, w)`` (``te_csr_f32`` in ``native.c``)."""
     lib = _load()
     rowptr, col, w = table
-    b, c = out.shape[0], tex.shape[1] if tex.dim() == 4 else tex.shape[2]
+    tex, b, c, tbs = _source(tex, out)
     rows = rowptr.shape[0] - 1
-    tbs = _batch_stride(tex, b)
 
     def run(q0: int, q1: int, nt: int) -> None:
         lib.te_csr_f32(tex.data_ptr(), tbs, c, channel_stride, rowptr.data_ptr(), col.data_ptr(), w.data_ptr(),
