@@ -170,7 +170,9 @@ def disabled() -> Iterator[None]:
 
 def usable(*tensors: Tensor) -> bool:
     """The fast path applies: native kernels available, float32 CPU tensors, no autograd graph to record."""
-    if not tensors or torch.compiler.is_compiling() or torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+    from .sampling import capturing_graph  # sampling imports this module
+
+    if not tensors or capturing_graph():
         return False
     grad = torch.is_grad_enabled()
     for t in tensors:

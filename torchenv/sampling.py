@@ -333,11 +333,13 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
     return out.view(b, k, c, h // k, w).transpose(1, 2).reshape(b, c, h, w)
 
 
-def _check_lod(lod: Lod, b: int, h: int, w: int, device, dtype) -> float | Tensor:
+def _check_lod(lod: Lod, bias: float, b: int, h: int, w: int, device, dtype) -> float | Tensor:
     """``lod`` as a float or a ``(B or 1, h or 1, w or 1)`` tensor, before the bias and clamping."""
     if lod is None:
-        return 0.0
+        lod = 0.0
     if not isinstance(lod, Tensor):
+        if math.isnan(float(lod) + float(bias)):
+            raise ValueError("lod + bias is NaN")
         return float(lod)
     lod = check_float(lod, "lod").to(device=device, dtype=dtype)
     if lod.dim() == 0:
@@ -357,10 +359,7 @@ def _resolve_level(lod: float | Tensor, bias: float, levels: int, b: int, h: int
         # NaN levels (from NaN footprints) fall back to level 0 rather than poisoning the lookup.
         lod = torch.nan_to_num(lod + bias, nan=0.0, posinf=levels - 1.0, neginf=0.0)
         return lod.clamp(0, levels - 1).expand(b, h, w)
-    lvl = lod + float(bias)
-    if math.isnan(lvl):
-        raise ValueError("lod + bias is NaN")
-    return min(max(lvl, 0.0), levels - 1.0)
+    return min(max(lod + float(bias), 0.0), levels - 1.0)
 
 
 def _sample(atlas: _Atlas, grid_fn, mode: str, lod: Lod, bias: float, shape, out_dtype) -> Tensor:
@@ -449,14 +448,12 @@ def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, 
     """The lookup; ``atlas_fn()`` gives the padded atlas of ``levels``, kept between calls if ``cached``."""
     b, h, w = dirs.shape[:3]
     tex0 = levels[0]
-    lod = _check_lod(lod, b, h, w, tex0.device, tex0.dtype)
+    lod = _check_lod(lod, bias, b, h, w, tex0.device, tex0.dtype)
     if mode not in _MIP_MODES or len(levels) == 1:
         mode = "nearest" if mode == "nearest" else "bilinear"
     d = dirs.to(tex0.dtype)
     if native.usable(*levels, d, *([lod] if isinstance(lod, Tensor) else [])):
         # The fused CPU kernel (torchenv.native): level 0 straight from the map, pyramids from the atlas.
-        if not isinstance(lod, Tensor) and math.isnan(lod + float(bias)):
-            raise ValueError("lod + bias is NaN")
         if mode in ("nearest", "bilinear") and not cached and tex0[0, 0].numel() < 2**31:
             # No padded copy to make: the kernel reads the wrap and the far side of the poles where they are
             # (a kept atlas, as in the modules, is a little faster still).
@@ -511,7 +508,7 @@ def cube_sample(
 
 
 def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
-    lod = _check_lod(lod, *dirs.shape[:3], atlas.tex.device, atlas.tex.dtype)
+    lod = _check_lod(lod, bias, *dirs.shape[:3], atlas.tex.device, atlas.tex.dtype)
     atlas = atlas.broadcast(dirs.shape[0])
     d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
     face, s, t = cube_coords(d)
