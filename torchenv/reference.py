@@ -133,18 +133,21 @@ def radial_bilinear_reference(tex: Tensor, dirs: Tensor) -> Tensor:
     d = dirs.double() / dirs.double().norm(dim=-1, keepdim=True)
     u = torch.remainder(torch.atan2(d[:, 2], d[:, 0]) / (2 * math.pi), 1.0)
     v = torch.arccos(d[:, 1].clamp(-1, 1)) / math.pi
-    x, y = u * w - 0.5, v * h - 0.5
+    out = torch.zeros(c, d.shape[0], dtype=torch.float64)
+    for i, j, weight in _bilinear_corners(u * w - 0.5, v * h - 0.5):
+        over = (i < 0) | (i >= h)
+        i = torch.where(i < 0, -1 - i, torch.where(i >= h, 2 * h - 1 - i, i))
+        j = torch.remainder(torch.where(over, j + w // 2, j), w)
+        out += tex.double()[:, i, j] * weight
+    return out
+
+
+def _bilinear_corners(x: Tensor, y: Tensor) -> list[tuple[Tensor, Tensor, Tensor]]:
+    """The four taps ``(row, column, weight)`` of bilinear filtering at continuous texel coordinates ``x, y``
+    (texel k centred at k), rows and columns possibly outside the map."""
     j0, i0 = x.floor().long(), y.floor().long()
     fx, fy = x - j0, y - i0
-    out = torch.zeros(c, d.shape[0], dtype=torch.float64)
-    for di, wy in ((0, 1 - fy), (1, fy)):
-        for dj, wx in ((0, 1 - fx), (1, fx)):
-            i, j = i0 + di, j0 + dj
-            over = (i < 0) | (i >= h)
-            i = torch.where(i < 0, -1 - i, torch.where(i >= h, 2 * h - 1 - i, i))
-            j = torch.remainder(torch.where(over, j + w // 2, j), w)
-            out += tex.double()[:, i, j] * (wx * wy)
-    return out
+    return [(i0 + di, j0 + dj, wx * wy) for di, wy in ((0, 1 - fy), (1, fy)) for dj, wx in ((0, 1 - fx), (1, fx))]
 
 
 _GL = {  # face: (ma axis, ma sign, sc = (axis, sign), tc = (axis, sign))
@@ -192,54 +195,49 @@ def cube_bilinear_reference(cube: Tensor, dirs: Tensor) -> Tensor:
     _, c, n, _ = cube.shape
     d = dirs.double()
     face, s, t = _gl_face_st(d)
-    x, y = s * n - 0.5, t * n - 0.5
-    j0, i0 = x.floor().long(), y.floor().long()
-    fx, fy = x - j0, y - i0
     out = torch.zeros(c, d.shape[0], dtype=torch.float64)
-    for di, wy in ((0, 1 - fy), (1, fy)):
-        for dj, wx in ((0, 1 - fx), (1, fx)):
-            i, j = i0 + di, j0 + dj
-            val = torch.zeros(c, d.shape[0], dtype=torch.float64)
-            inside = (i >= 0) & (i < n) & (j >= 0) & (j < n)
-            val[:, inside] = cube[face[inside], :, i[inside], j[inside]].t()
-            out_i, out_j = (i < 0) | (i >= n), (j < 0) | (j >= n)
-            for k in torch.nonzero(~inside).flatten().tolist():
-                f = int(face[k])
-                if out_i[k] and out_j[k]:  # corner: the three texels at the cube corner
-                    ci, cj = int(i[k].clamp(0, n - 1)), int(j[k].clamp(0, n - 1))
-                    corner = _gl_dir(
-                        f,
-                        torch.tensor([float(cj > 0)], dtype=torch.float64),
-                        torch.tensor([float(ci > 0)], dtype=torch.float64),
-                    )[0]
-                    texels = [cube[f, :, ci, cj]]
-                    for ax in range(3):
-                        if ax == _GL[f][0]:
-                            continue
-                        # the neighbour across the edge orthogonal to this axis, just inside it
-                        p = corner.clone()
-                        p[ax] *= 1 + 1e-9
-                        p[_GL[f][0]] *= 1 - 1e-6
-                        g, gs, gt = _gl_face_st(p.view(1, 3))
-                        texels.append(
-                            cube[
-                                int(g),
-                                :,
-                                int((gt * n).floor().clamp(0, n - 1)),
-                                int((gs * n).floor().clamp(0, n - 1)),
-                            ]
-                        )
-                    val[:, k] = torch.stack(texels).mean(0)
-                else:
-                    p = _gl_dir(f, (j[k : k + 1] + 0.5) / n, (i[k : k + 1] + 0.5) / n)
-                    g, gs, gt = _gl_face_st(p)
-                    val[:, k] = cube[
-                        int(g),
-                        :,
-                        int((gt * n).floor().clamp(0, n - 1)),
-                        int((gs * n).floor().clamp(0, n - 1)),
-                    ]
-            out += val * (wx * wy)
+    for i, j, weight in _bilinear_corners(s * n - 0.5, t * n - 0.5):
+        val = torch.zeros(c, d.shape[0], dtype=torch.float64)
+        inside = (i >= 0) & (i < n) & (j >= 0) & (j < n)
+        val[:, inside] = cube[face[inside], :, i[inside], j[inside]].t()
+        out_i, out_j = (i < 0) | (i >= n), (j < 0) | (j >= n)
+        for k in torch.nonzero(~inside).flatten().tolist():
+            f = int(face[k])
+            if out_i[k] and out_j[k]:  # corner: the three texels at the cube corner
+                ci, cj = int(i[k].clamp(0, n - 1)), int(j[k].clamp(0, n - 1))
+                corner = _gl_dir(
+                    f,
+                    torch.tensor([float(cj > 0)], dtype=torch.float64),
+                    torch.tensor([float(ci > 0)], dtype=torch.float64),
+                )[0]
+                texels = [cube[f, :, ci, cj]]
+                for ax in range(3):
+                    if ax == _GL[f][0]:
+                        continue
+                    # the neighbour across the edge orthogonal to this axis, just inside it
+                    p = corner.clone()
+                    p[ax] *= 1 + 1e-9
+                    p[_GL[f][0]] *= 1 - 1e-6
+                    g, gs, gt = _gl_face_st(p.view(1, 3))
+                    texels.append(
+                        cube[
+                            int(g),
+                            :,
+                            int((gt * n).floor().clamp(0, n - 1)),
+                            int((gs * n).floor().clamp(0, n - 1)),
+                        ]
+                    )
+                val[:, k] = torch.stack(texels).mean(0)
+            else:
+                p = _gl_dir(f, (j[k : k + 1] + 0.5) / n, (i[k : k + 1] + 0.5) / n)
+                g, gs, gt = _gl_face_st(p)
+                val[:, k] = cube[
+                    int(g),
+                    :,
+                    int((gt * n).floor().clamp(0, n - 1)),
+                    int((gs * n).floor().clamp(0, n - 1)),
+                ]
+        out += val * weight
     return out
 
 
