@@ -60,16 +60,6 @@ def torch_path(fn):
         return fn()
 
 
-def median_time(fn, repeat: int = 7) -> float:
-    fn()
-    ts = []
-    for _ in range(repeat):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return sorted(ts)[len(ts) // 2]
-
-
 def cube_of(env, s, dtype=torch.float32):
     return env(cube_dirs(s, dtype=torch.float64)).permute(0, 3, 1, 2).unsqueeze(0).to(dtype)
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-import statistics
 import sys
 import tempfile
 import time
@@ -32,6 +31,8 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_mip import interleaved_times, median, paired_ratio  # noqa: E402
 
 from torchenv.augment import RandomEquirectRotation, rotate_equirect, rotation_from_angles  # noqa: E402
 from torchenv.geometry import equirect_dirs  # noqa: E402
@@ -160,24 +161,17 @@ def ratio(reps: int, batch: int = 16, height: int = 512) -> dict[str, tuple[floa
     x = torch.rand(batch, 3, height, 2 * height)
     ranges = {"yaw, pitch, roll": (180.0, 15.0, 10.0, False), "  same_on_batch": (180.0, 15.0, 10.0, True),
               "yaw only (default)": (180.0, 0.0, 0.0, False)}
-    cases = {}
+    fns = {}
     for name, (yaw, pitch, roll, same) in ranges.items():
         aug = RandomEquirectRotation(yaw=yaw, pitch=pitch, roll=roll, same_on_batch=same, p=1.0)
         aug(x)  # warm the caches of the sampling tables
         # The baseline samples the grid of a draw from the same ranges (its memory access is as coherent).
         grid = _bare_grid(aug.transform_matrix, height)
-        cases[name] = (aug, grid, [], [])
-    for _ in range(reps):
-        for aug, grid, t_aug, t_bare in cases.values():
-            t = time.perf_counter()
-            F.grid_sample(x, grid, align_corners=False)
-            t_bare.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            aug(x)
-            t_aug.append(time.perf_counter() - t)
-    return {name: (statistics.median(a), statistics.median(b),
-                   statistics.median(p / q for p, q in zip(a, b, strict=True)))
-            for name, (_, _, a, b) in cases.items()}
+        fns[f"{name} bare"] = lambda grid=grid: F.grid_sample(x, grid, align_corners=False)
+        fns[name] = lambda aug=aug: aug(x)
+    t = interleaved_times(fns, reps)
+    return {name: (median(t[name]), median(t[f"{name} bare"]), paired_ratio(t, name, f"{name} bare"))
+            for name in ranges}
 
 
 def main() -> None:
