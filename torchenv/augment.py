@@ -150,7 +150,6 @@ def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
     # One rotation for the whole batch (same_on_batch, a fixed EquirectRotation): one grid, broadcast.
     if b > 1 and not capturing_graph() and not rot.requires_grad and bool((rot == rot[:1]).all()):
         rot = rot[:1]
-    one_pass = rot.shape[0] == 1 or capturing_graph() or tex.device.type != "cpu"
     if native.usable(tex, rot):  # R^T d, uv and the filtering fused, one pass per stratum
         out = tex.new_empty(tex.shape)  # contiguous whatever the input's layout
         strata = _output_dirs_interleaved(h, math.isqrt(dirs.shape[0]))
@@ -159,6 +158,7 @@ def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
                             alpha=1.0 / len(strata), add=s > 0)
         return out
     padded = pad_equirect(tex)
+    one_pass = rot.shape[0] == 1 or capturing_graph() or tex.device.type != "cpu"
     acc = None
     for d in dirs.unbind(0):
         if one_pass:
