@@ -348,7 +348,7 @@ def test_module_reuses_its_atlas_until_the_texture_changes():
     assert torch.allclose(m(other, d), radial_sample(other, d))
     g = torch.rand(1, 3, 8, 16, requires_grad=True)  # textures that need gradients are never cached
     m(g, d).sum().backward()
-    assert g.grad is not None and m._cache.levels[0] is other
+    assert g.grad is not None and m._cache._state[0][0] is other
     c = CubeSample()
     cube = torch.rand(1, 6, 3, 4, 4)
     assert torch.equal(c(cube, d), c(cube, d)) and torch.allclose(c(cube, d), cube_sample(cube, d))

@@ -34,10 +34,12 @@ _LAZY = {
     "pixel_lod": "lod",
     "PixelLod": "lod",
     "sin_weighted_pyramid": "mip",
+    "fix_nonfinite": "finite",
+    "NonFiniteError": "finite",
     "DeferredShading": "shading",
     "shade": "shading",
 }
-_SUBMODULES = ("augment", "io", "export", "mesh", "raster", "shading", "mip", "lod", "reference", "demo")
+_SUBMODULES = ("finite", "augment", "io", "export", "mesh", "raster", "shading", "mip", "lod", "reference", "demo")
 
 __all__ = [
     "CubeToEquirect",

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import os
+
 import torch
 from torch import Tensor
 
@@ -20,9 +23,9 @@ def check_equirect(t: object, name: str = "equirect map") -> Tensor:
     t = check_float(t, name)
     if t.dim() != 4:
         raise ValueError(f"{name} must be (B, C, H, 2H), got shape {tuple(t.shape)}")
-    b, c, h, w = t.shape
-    if h < 1 or w != 2 * h or c < 1 or b < 1:
-        raise ValueError(f"{name} must be (B, C, H, 2H) with H >= 1, got shape {tuple(t.shape)}")
+    _, c, h, w = t.shape
+    if h < 1 or w != 2 * h or c < 1:  # B = 0 is a valid, empty batch
+        raise ValueError(f"{name} must be (B, C, H, 2H) with H >= 1, C >= 1, got shape {tuple(t.shape)}")
     return t
 
 
@@ -43,7 +46,7 @@ def check_dirs(d: object, batch: int, device: torch.device, name: str = "dirs") 
     if d.shape[0] != batch and 1 not in (d.shape[0], batch):
         raise ValueError(f"{name} batch {d.shape[0]} does not match the texture batch {batch} (nor is either 1)")
     check_device(d, device, name)
-    return d.expand(max(batch, d.shape[0]), -1, -1, -1)
+    return d.expand(d.shape[0] if batch == 1 else batch, -1, -1, -1)  # 1 broadcasts, to 0 as well
 
 
 def check_device(t: Tensor, device: torch.device, name: str) -> None:
@@ -55,6 +58,49 @@ def check_size(n: object, name: str) -> int:
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"{name} must be an int >= 1, got {n!r}")
     return n
+
+
+def available_memory(device: torch.device | str | None = None) -> int:
+    """Bytes that can still be allocated on ``device``: free GPU memory, or the OS's available RAM plus swap."""
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    if dev.type == "cuda":
+        return int(torch.cuda.mem_get_info(dev)[0])
+    try:
+        with open("/proc/meminfo") as f:
+            info = {k: int(v.split()[0]) * 1024 for k, v in (line.split(":", 1) for line in f)}
+        return info["MemAvailable"] + info.get("SwapFree", 0)
+    except (OSError, KeyError, ValueError):
+        try:
+            return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError, AttributeError):  # no way to know: do not refuse
+            return 1 << 62
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**30 else f"{n / 2**20:.1f} MiB"
+
+
+def check_memory(nbytes: int, what: str, device: torch.device | str | None = None) -> None:
+    """Refuse up front (``ValueError`` with the estimate) work whose memory cannot be allocated.
+
+    A huge size would otherwise end deep inside torch ("can't allocate memory") after seconds of work, or be
+    killed by the OS. Sizes are Python ints here; symbolic sizes (tracing) are not checked.
+    """
+    if not isinstance(nbytes, int):
+        return
+    limit = available_memory(device)
+    if nbytes > limit:
+        raise ValueError(f"{what} needs about {_gib(nbytes)} of memory, more than the {_gib(limit)} available "
+                         f"on {torch.device(device) if device is not None else 'cpu'}: use a smaller size")
+
+
+def check_number(value: object, name: str, lo: float = -math.inf, hi: float = math.inf) -> float:
+    """A finite real number in ``[lo, hi]`` (bools and strings refused), as a float."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) \
+            or not lo <= value <= hi:
+        where = "" if (lo, hi) == (-math.inf, math.inf) else f" in [{lo}, {hi}]"
+        raise ValueError(f"{name} must be a finite number{where}, got {value!r}")
+    return float(value)
 
 
 def check_choice(value: str, choices: tuple[str, ...], name: str) -> str:

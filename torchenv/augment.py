@@ -43,7 +43,7 @@ from kornia.constants import Resample
 from torch import Tensor, nn
 
 from . import native
-from ._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
+from ._checks import check_choice, check_equirect, check_float, check_memory, check_size, compute_dtype
 from .geometry import dir_to_lonlat, equirect_dirs, uv_to_dir
 from .mip import pole_aware_pyramid
 from .sampling import (
@@ -54,7 +54,7 @@ from .sampling import (
     pad_equirect,
     radial_sample,
 )
-from .shading import LODS, shade
+from .shading import LODS, _check_material, shade
 
 __all__ = [
     "ROTATION_MODES",
@@ -244,6 +244,8 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     if rotation.device != equi.device:
         raise ValueError(f"rotation is on {rotation.device} but equi is on {equi.device}: "
                          "move them to one device")
+    if b == 0:  # an empty batch: a valid, empty result
+        return equi.new_zeros(equi.shape)
     dtype = compute_dtype(equi)
     tex, rot = equi.to(dtype), rotation.to(dtype).reshape(-1, 3, 3)
     dirs = _output_dirs(equi.shape[-2], k, tex.device, dtype)
@@ -349,6 +351,8 @@ def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[in
     check_choice(mode, ("bilinear", "nearest"), "mode")
     h, w = (check_size(s, "size") for s in size)
     b = equi.shape[0]
+    # Views, directions and grids: about 12 values per pixel and channel plane.
+    check_memory(b * h * w * (equi.shape[1] + 12) * 8, f"perspective views of {h} x {w} (batch {b})", equi.device)
     rotation, fov = check_float(rotation, "rotation"), check_float(fov, "fov")
     if rotation.shape != (b, 3, 3) or fov.shape != (b,):
         raise ValueError(f"rotation must be ({b}, 3, 3) and fov ({b},), got {tuple(rotation.shape)} and "
@@ -658,7 +662,8 @@ class RandomEnvironmentLighting(nn.Module):
         if not maps:
             raise ValueError("envs is empty: give a bank (N, C, H, 2H) or a list of (C, H, 2H) maps")
         self.lod = check_choice(lod, LODS, "lod")
-        self.shading = {"bias": float(bias), "fresnel": bool(fresnel), "f0": float(f0)}
+        bias, f0, _ = _check_material(bias, f0, None)
+        self.shading = {"bias": bias, "fresnel": bool(fresnel), "f0": f0}
         self.levels: list[int] = []
         for i, env in enumerate(maps):
             env = check_equirect(env if env.dim() == 4 else env.unsqueeze(0), f"envs[{i}]")
@@ -705,7 +710,8 @@ class RandomEnvironmentLighting(nn.Module):
         # Turn the view and the normals by R^T instead of the map by R: env'(r) = env(R^T r).
         normals = torch.einsum("bij,bjhw->bihw", rot_t, normals.to(yaw.dtype))
         rays = (rot_t @ yaw.new_tensor([0.0, 0.0, -1.0])).view(b, 1, 1, 3).expand(b, h, w, 3)
-        envs, out = self.envs(), None
+        envs = self.envs()
+        out = normals.new_zeros(b, envs[0][0].shape[1], h, w, dtype=compute_dtype(normals)) if b == 0 else None
         for k in idx.unique().tolist():
             sel = (idx == k).nonzero().squeeze(1)
             val = shade(normals[sel], mask[sel], rays[sel], envs[k], lod=self.lod, background=False,

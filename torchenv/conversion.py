@@ -28,7 +28,7 @@ import torch
 from torch import Tensor, nn
 
 from . import native
-from ._checks import check_choice, check_cube, check_equirect, check_size, compute_dtype
+from ._checks import check_choice, check_cube, check_equirect, check_memory, check_size, compute_dtype
 from .geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from .sampling import (
     capturing_graph,
@@ -477,6 +477,20 @@ def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
 # --------------------------------------------------------------------------------------------- public
 
 
+def _check_work(x: Tensor, n_out: int, n_in: int, mode: str, what: str) -> None:
+    """Refuse sizes whose output and working memory cannot be allocated, before any work.
+
+    ``n_out`` / ``n_in``: texels of one output / input channel. Bilinear needs the output, a padded copy of
+    the input and grids (chunked beyond a cache budget); area also builds its weights in float64 (about 96
+    bytes per output and per input texel, the order of what the builder holds at its peak).
+    """
+    planes = x.shape[0] * x.shape[-3 if x.dim() == 4 else 2]
+    work = planes * (n_out + n_in) * x.element_size()
+    work += min(n_out * 16, 1 << 30) if mode == "bilinear" else (n_out + n_in) * 96
+    check_memory(work, what, x.device)
+
+
+
 def cube_to_equirect(cube: Tensor, height: int, mode: str = "bilinear") -> Tensor:
     r"""Convert a cube map to an equirect map.
 
@@ -498,7 +512,11 @@ def cube_to_equirect(cube: Tensor, height: int, mode: str = "bilinear") -> Tenso
     check_cube(cube, "cube")
     check_size(height, "height")
     check_choice(mode, CONVERSION_MODES, "mode")
+    if cube.shape[0] == 0:  # an empty batch: a valid, empty result
+        return cube.new_zeros(0, cube.shape[2], height, 2 * height)
     x = cube.to(compute_dtype(cube))
+    _check_work(x, 2 * height * height, 6 * cube.shape[-1] ** 2, mode,
+                f"cube_to_equirect of {tuple(cube.shape)} to height {height} ({mode})")
     out = _cube_to_equirect_area(x, height) if mode == "area" else _cube_to_equirect_bilinear(x, height)
     return out.to(cube.dtype)
 
@@ -521,7 +539,11 @@ def equirect_to_cube(equi: Tensor, face_size: int, mode: str = "bilinear") -> Te
     check_equirect(equi, "equi")
     check_size(face_size, "face_size")
     check_choice(mode, CONVERSION_MODES, "mode")
+    if equi.shape[0] == 0:  # an empty batch: a valid, empty result
+        return equi.new_zeros(0, 6, equi.shape[1], face_size, face_size)
     x = equi.to(compute_dtype(equi))
+    _check_work(x, 6 * face_size * face_size, 2 * equi.shape[-2] ** 2, mode,
+                f"equirect_to_cube of {tuple(equi.shape)} to face size {face_size} ({mode})")
     out = _equirect_to_cube_area(x, face_size) if mode == "area" else _equirect_to_cube_bilinear(x, face_size)
     return out.to(equi.dtype)
 

@@ -94,14 +94,23 @@ def tonemap(x: Tensor, exposure: float = 1.0) -> Tensor:
 
 
 def load_environment(path: str | None, env_size: int = DEFAULT_ENV_SIZE, layout: str | None = None,
-                     progress: Callable[[str], None] | None = None) -> ShadingEnvironment:
+                     progress: Callable[[str], None] | None = None, *,
+                     fix_nonfinite: bool = False) -> ShadingEnvironment:
     """The demo's environment: the embedded one (``path`` None or ``'@default'``) or a file ``torchenv.io`` reads.
 
     The embedded cube map (face ``env_size``) is converted to a radial map of height ``env_size`` now; a file's
     missing kind is converted when a mode needs it. Only 3 colour channels are used (1 or 2 channels: the
-    first, as grey; 4: RGB without alpha).
+    first, as grey; 4: RGB without alpha). A file is checked for NaN/inf once, as it is read
+    (:func:`torchenv.io.read_env`): one inf texel would otherwise spread through the pyramids into whole frames.
+    The embedded map is finite by construction.
+
+    Args:
+        fix_nonfinite: replace a file's NaN/inf texels by the mean of their finite neighbours (a
+            :class:`~torchenv.io.FixedNonFiniteWarning` says how many) instead of refusing it.
 
     Raises:
+        NonFiniteError: a file with NaN/inf texels (the message names it and the counts), unless
+            ``fix_nonfinite``.
         ValueError: a file in a layout that cannot be told (the message lists the accepted aspects).
     """
     from .conversion import cube_to_equirect
@@ -118,7 +127,7 @@ def load_environment(path: str | None, env_size: int = DEFAULT_ENV_SIZE, layout:
     from . import io
 
     step("read environment")
-    kind, env = io.read_env(path, layout=layout)
+    kind, env = io.read_env(path, layout=layout, fix_nonfinite=fix_nonfinite)
     ch = -3
     c = env.shape[ch]
     env = env.narrow(ch, 0, 3) if c >= 3 else env.narrow(ch, 0, 1).expand(*env.shape[:ch], 3, *env.shape[ch + 1:])
@@ -187,11 +196,15 @@ def run_demo(
     layout: str | None = None,
     overwrite: bool = False,
     quiet: bool = False,
+    fix_nonfinite: bool = False,
 ) -> dict:
     """Render the demo (module docstring) into ``out``; returns the summary written to ``summary.json``.
 
+    ``fix_nonfinite`` is that of :func:`load_environment`.
+
     Raises:
         FileExistsError: an output exists and ``overwrite`` is False (checked before any work).
+        NonFiniteError: ``env`` has NaN/inf texels and ``fix_nonfinite`` is False (before any rendering).
         ValueError, OSError: a mesh or environment that does not load.
     """
     from tqdm import tqdm
@@ -233,7 +246,7 @@ def run_demo(
         stages.append(what)
         step(what)
 
-    shading_env = load_environment(env, env_size, layout, env_stage)
+    shading_env = load_environment(env, env_size, layout, env_stage, fix_nonfinite=fix_nonfinite)
     t = tick(keys.get(stages[-1], stages[-1]), t)
     bar.update(2 - len(stages))  # the bar counts two environment stages; a file has one
     step("pyramids")
@@ -298,7 +311,8 @@ def run_demo(
         "stats": stats, "seconds": times,
         "shade_view0": (f"torchenv shade --normals {files['normal']} --mask {files['mask']} --out OUT.exr "
                         f"--eye {eye[0]:.6f} {eye[1]:.6f} {eye[2]:.6f} --fov {ORBIT['fov_y_deg']}"
-                        + ("" if env is None else f" --env {env}") + f" --env-size {env_size}"),
+                        + ("" if env is None else f" --env {env}") + f" --env-size {env_size}"
+                        + (" --fix-nan" if fix_nonfinite and env is not None else "")),
     }
     tmp = files["summary"].with_name(f".summary.json.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(summary, indent=2))
@@ -397,6 +411,7 @@ def shade_files(
     fov: float = ORBIT["fov_y_deg"],
     overwrite: bool = False,
     exposure: float = 1.0,
+    fix_nonfinite: bool = False,
     **options,
 ) -> Tensor:
     """Shade a saved G-buffer (``torchenv shade``) and write the image; returns it ``(1, 3, h, w)``.
@@ -405,8 +420,13 @@ def shade_files(
     the demo's view 0, so the demo's ``gbuffer/`` files reproduce its frame. ``.exr``/``.tif``/``.hdr`` outputs
     are linear; ``.png``/``.jpg`` are tone-mapped (:func:`tonemap`) and sRGB-encoded.
 
+    The environment is checked for NaN/inf once (``fix_nonfinite`` as in :func:`load_environment`). The normals
+    and the mask need no check: the shading gives a zero or non-finite normal ``R = V`` and takes a non-finite
+    mask value as 0, so neither can make a non-finite pixel.
+
     Raises:
         ValueError: normals and mask of different sizes (the message names both), bad options.
+        NonFiniteError: an environment file with NaN/inf texels, unless ``fix_nonfinite``.
     """
     from . import io
     from .raster import Camera
@@ -423,7 +443,7 @@ def shade_files(
     if eye is None:
         eye = demo_camera(1).eye[0].tolist()
     cam = Camera.look_at(eye, target, up, fov, aspect=w / h)
-    shading_env = load_environment(env, env_size, layout)
+    shading_env = load_environment(env, env_size, layout, fix_nonfinite=fix_nonfinite)
     with torch.no_grad():
         img = DeferredShading(shading_env, **options)(n[None], mk[None], cam.rays(h, w))
     ext = Path(out).suffix.lower()
@@ -440,7 +460,7 @@ def shade_files(
 
 def cmd_demo(args: argparse.Namespace) -> int:
     summary = run_demo(args.out, args.size, args.views, args.env, args.mesh, args.env_size, args.layout,
-                       args.overwrite, args.quiet)
+                       args.overwrite, args.quiet, fix_nonfinite=args.fix_nan)
     if not args.quiet:
         s = summary["stats"]
         print(f"wrote {args.out}/contact_sheet.png and {len(MODES) * args.views} frames (EXR + PNG) in "
@@ -451,20 +471,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_shade(args: argparse.Namespace) -> int:
     shade_files(args.normals, args.mask, args.out, args.env, args.env_size, args.layout, args.eye,
-                args.target, args.up, args.fov, args.overwrite, args.exposure, source=args.source, lod=args.lod,
-                bias=args.bias, lookup=args.lookup, fresnel=args.fresnel)
+                args.target, args.up, args.fov, args.overwrite, args.exposure, args.fix_nan, source=args.source,
+                lod=args.lod, bias=args.bias, lookup=args.lookup, fresnel=args.fresnel)
     if not args.quiet:
         print(f"wrote {args.out}")
     return 0
 
 
 def _common(p: argparse.ArgumentParser) -> None:
+    from .cli import add_fix_nan  # cli registers these commands, so import it only now
     p.add_argument("--env", help="environment file (equirect or cube layout; default: the embedded one)")
     p.add_argument("--env-size", type=int, default=DEFAULT_ENV_SIZE,
                    help=f"face size of the embedded cube map (default {DEFAULT_ENV_SIZE}; radial map S x 2S)")
     p.add_argument("--layout", help="cube layout of --env when its aspect cannot tell "
                    "(equirect, hcross, vcross, strip-h, strip-v, 3x2, faces)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    add_fix_nan(p)
     p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
 

@@ -6,6 +6,9 @@ translation). The samplers and converters become one or two ``GridSample`` nodes
 index tables and sampling grids stored as constants. The exported graphs treat the poles, the seam with either
 sign of zero, and zero or non-finite directions as eager torch does (see
 :func:`torchenv.geometry.dir_to_lonlat`); ``mode="area"`` conversions export as a gather and a scatter-add.
+:class:`~torchenv.mip.PoleAwareMipPyramid` exports with one graph output per level, its row filters as real
+matmuls with DFT tables (ONNX graphs have no complex tensors), so the graph's tables and work per row grow as
+``W^2``: about 14 MB of constants at 512 x 1024.
 
 Example:
     >>> import torch

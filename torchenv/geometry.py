@@ -18,10 +18,11 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import compute_dtype
+from ._checks import check_memory, compute_dtype
 
 __all__ = [
     "FACE_NAMES",
+    "unit_planes",
     "sanitize_dirs",
     "components",
     "dir_to_lonlat",
@@ -41,23 +42,42 @@ FACE_NAMES = ("px", "nx", "py", "ny", "pz", "nz")
 TWO_PI = 2.0 * math.pi
 
 
+def unit_planes(d: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor]:
+    """Unit directions as three contiguous planes ``x, y, z`` of shape ``(...)``, and the validity mask.
+
+    The one normalisation of the package. Valid means finite and non-zero, at any scale: each vector is
+    divided by its largest component before its length is taken, so subnormal (``1e-40``) and huge
+    (``1e38``) vectors give the unit vector of their direction instead of under- or overflowing. Invalid
+    vectors become +Y. Bad components are replaced before any arithmetic, so gradients are finite everywhere
+    (zero for invalid vectors). Planes rather than a ``(..., 3)`` tensor: reductions over a trailing axis of 3
+    are several times slower on CPU than plane arithmetic.
+    """
+    x, y, z = components(d.to(compute_dtype(d)))
+    m = torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs())
+    valid = (m > 0) & (m < math.inf)  # NaN fails both (maximum propagates it), zero vectors the first
+    one = torch.ones_like(m)
+    # Divide (1 / m overflows for subnormal m). The unit vector does not depend on m: no gradient through it.
+    m = torch.where(valid, m, one).detach()
+    x = torch.where(valid, x, torch.zeros_like(x)) / m
+    y = torch.where(valid, y, one) / m
+    z = torch.where(valid, z, torch.zeros_like(z)) / m
+    n = torch.sqrt(torch.addcmul(torch.addcmul(x * x, y, y), z, z))  # in [1, sqrt(3)] after the scaling
+    return (x / n, y / n, z / n), valid
+
+
 def sanitize_dirs(d: Tensor) -> tuple[Tensor, Tensor]:
-    """Replace zero-length and non-finite directions by +Y.
+    """Unit directions ``(..., 3)``; zero-length and non-finite directions replaced by +Y.
+
+    Any finite non-zero vector counts, at any scale (see :func:`unit_planes`).
 
     Args:
         d: ``(..., 3)`` floating directions.
 
     Returns:
-        ``(d_safe, valid)``: ``d_safe`` has the dtype used for geometry (float32 for half types) and
-        ``valid`` is the ``(...)`` boolean mask of directions that were kept.
+        ``(d_safe, valid)``: unit ``d_safe`` in the dtype used for geometry (float32 for half types) and
+        the ``(...)`` boolean mask of directions that were kept.
     """
-    d = d.to(compute_dtype(d))
-    # Per-component planes: reductions over a last axis of 3 are very slow on CPU.
-    x, y, z = components(d)
-    valid = torch.isfinite(x + y + z) & ((x != 0) | (y != 0) | (z != 0))  # inf - inf is NaN: caught too
-    x = torch.where(valid, x, torch.zeros_like(x))
-    y = torch.where(valid, y, torch.ones_like(y))
-    z = torch.where(valid, z, torch.zeros_like(z))
+    (x, y, z), valid = unit_planes(d)
     return torch.stack([x, y, z], -1), valid
 
 
@@ -72,8 +92,8 @@ def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor
     ``lon = atan2(-z, -x) + pi`` (which is ``atan2(z, x)`` wrapped to ``[0, 2pi]`` with no branch: on the seam
     ``z = +-0, x < 0`` both signed zeros give ``pi``; ``2pi`` can occur for ``z = -0, x > 0`` and means 0),
     ``colat = atan2(sqrt(x^2 + z^2), y)``, which equals ``acos(y / |d|)`` without its infinite slope at the poles.
-    At the poles longitude is 0. Invalid directions give ``(0, 0)``, the +Y pole: zero or non-finite ones, and
-    those whose squared length under- or overflows (``|d|`` beyond about 1e-19 .. 1e19 in float32). Gradients are finite
+    At the poles longitude is 0. Invalid directions give ``(0, 0)``, the +Y pole: zero or non-finite ones.
+    Any finite non-zero vector is valid, at any scale (subnormal or near the largest float). Gradients are finite
     everywhere: zero at the poles (for longitude) and for zero or non-finite directions.
 
     ``from_minus_x=True`` returns ``lon - pi`` (in ``[-pi, pi]``) without rounding it through the addition, for
@@ -81,25 +101,33 @@ def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor
     """
     d = d.to(compute_dtype(d))
     x, y, z = components(d)
-    r2 = torch.addcmul(x * x, z, z)
-    n2 = torch.addcmul(r2, y, y)
-    valid = (n2 > 0) & (n2 < math.inf)  # NaN and inf fail both tests, zero vectors the first
+    # Validity at any scale: the largest component is finite and non-zero (NaN propagates through maximum).
+    m = torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs())
+    valid = (m > 0) & (m < math.inf)
     onnx = torch.onnx.is_in_onnx_export()
     safe = onnx or (torch.is_grad_enabled() and d.requires_grad)
+    # Scale by the largest component: tiny and huge vectors neither under- nor overflow below. Divided (1 / m
+    # overflows for subnormal m); m is detached, as the angles do not depend on it.
+    one = torch.ones_like(m)
+    m = torch.where(valid, m, one).detach()
+    x, y, z = x / m, y / m, z / m
     if safe:
         # Double-where: feed atan2/sqrt harmless values on the axis and for bad input, so no NaN/inf reaches
         # the backward pass (and exported graphs see no NaN).
         x = torch.where(valid, x, torch.zeros_like(x))
         z = torch.where(valid, z, torch.zeros_like(z))
-        y = torch.where(valid, y, torch.ones_like(y))
-        r2 = torch.addcmul(x * x, z, z)
-        off = r2 > 0
-        x = torch.where(off, x, torch.ones_like(x))
-        z = torch.where(off, z, torch.zeros_like(z))
-        r = torch.where(off, torch.sqrt(torch.where(off, r2, torch.ones_like(r2))), torch.zeros_like(r2))
-        y = torch.where(off | (y != 0), y, torch.ones_like(y))
+        y = torch.where(valid, y, one)
+        # Off the y axis, (x, z) scaled by their larger magnitude h as well: atan2's backward takes
+        # 1 / (x^2 + z^2), which overflows near the poles (z = 1e-20 next to y = 1) unless that sum is >= 1.
+        h = torch.maximum(x.abs(), z.abs()).detach()
+        off = h > 0
+        h = torch.where(off, h, one)
+        x = torch.where(off, x / h, one)
+        z = torch.where(off, z / h, torch.zeros_like(z))
+        r = torch.where(off, h * torch.sqrt(torch.addcmul(x * x, z, z)), torch.zeros_like(h))
+        y = torch.where(off | (y != 0), y, one)
     else:
-        r = r2.sqrt()
+        r = torch.hypot(x, z)  # no underflow of x^2 + z^2 for a tiny (x, z) beside y
     nx, nz = -x, -z
     if onnx:
         # ONNX exports atan2(y, x) as Atan(y / x) plus quadrant fixes chosen by comparisons, which cannot see
@@ -116,7 +144,7 @@ def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor
     if not safe:
         # The same values as the safe branch: longitude 0 on the axis (atan2 of signed zeros could give pi),
         # and the +Y pole for bad input (atan2(0, -0) is pi: a -0 zero vector must not pick -Y).
-        lon = torch.where(valid & (r2 > 0), lon, -math.pi if from_minus_x else 0.0)
+        lon = torch.where(valid & (r > 0), lon, -math.pi if from_minus_x else 0.0)
         colat = torch.where(valid, colat, 0.0)
     return lon, colat
 
@@ -152,6 +180,7 @@ def equirect_uv(
     height: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
 ) -> Tensor:
     """Texel-centre coordinates ``(height, 2*height, 2)`` of an equirect map."""
+    check_memory(2 * height * height * 2 * 16, f"equirect coordinates of height {height}", device)
     w = 2 * height
     u = (torch.arange(w, device=device, dtype=torch.float64) + 0.5) / w
     v = (torch.arange(height, device=device, dtype=torch.float64) + 0.5) / height
@@ -247,6 +276,7 @@ def cube_dirs(
     face_size: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
 ) -> Tensor:
     """Unit directions ``(6, S, S, 3)`` through the texel centres of a cube map."""
+    check_memory(6 * face_size * face_size * 3 * 8 * 4, f"cube directions of face size {face_size}", device)
     c = (torch.arange(face_size, device=device, dtype=torch.float64) + 0.5) / face_size
     st = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1).expand(6, face_size, face_size, 2)
     face = torch.arange(6, device=device).view(6, 1, 1).expand(6, face_size, face_size)

@@ -14,17 +14,38 @@ normalised to ``[0, 1]``. ``srgb`` is ``False`` by default everywhere, so readin
 gives the same values; pass ``srgb=True`` to decode or encode the sRGB transfer curve (alpha, the last of
 2 or 4 channels, stays linear). Alpha is stored as given, never premultiplied or divided out.
 
-Writes are atomic: the image goes to a hidden temporary file beside the target and is renamed over it
-only once complete, and an existing file is refused unless ``overwrite=True``.
+Non-finite texels: the map readers (:func:`read_equirect`, :func:`read_cube`, :func:`read_env`) check the map
+once, as :mod:`torchenv.finite` sets out: by default a NaN or inf texel raises
+:class:`~torchenv.finite.NonFiniteError` naming the file and the counts; ``fix_nonfinite=True`` replaces each by
+the mean of its finite neighbours (:func:`torchenv.finite.fix_nonfinite`; longitude wraps in an equirect map,
+each cube face on its own) and reports how many with a :class:`FixedNonFiniteWarning`. :func:`read_image` is a
+plain image reader and does not check (a G-buffer may hold NaN on purpose).
+
+Writes are atomic: the image goes to a hidden temporary file beside the target,
+``.NAME.tmp-PID-HOST-RANDOM.EXT``, and is moved into place only once complete. Without ``overwrite`` the move
+is a hard link that fails if the target exists (then the temporary file is removed), so of several concurrent
+writers of one new path exactly one succeeds and the others get :class:`FileExistsError`; on a filesystem
+without hard links the name is claimed with an exclusive create first (readers may then see an empty file for
+a moment). With ``overwrite=True`` the temporary file is renamed over the target. A multi-file write (cube
+faces) writes every file to a temporary one first; without ``overwrite`` it publishes them in a fixed order
+and, if one target turns out to exist, removes the ones it already published (those still its own), so the set
+is all or nothing as far as the filesystem allows; with ``overwrite=True`` each file is replaced atomically,
+the set is not. Every write first removes stale temporary files of its targets left by a killed writer: those
+of a process of this host that no longer runs, and those whose writer cannot be checked (another host, an
+older naming) once older than an hour. A running writer's temporary file is never removed.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import os
 import re
 import secrets
+import socket
+import time
+import warnings
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -32,6 +53,7 @@ import OpenImageIO as oiio
 import torch
 from torch import Tensor
 
+from torchenv.finite import NonFiniteError, count_nonfinite, describe, fix_nonfinite
 from torchenv.geometry import FACE_NAMES
 
 __all__ = [
@@ -45,6 +67,10 @@ __all__ = [
     "read_cube",
     "write_cube",
     "read_env",
+    "peek_env",
+    "env_files",
+    "cube_files",
+    "FixedNonFiniteWarning",
 ]
 
 PathLike = str | os.PathLike
@@ -105,6 +131,15 @@ def _alpha_as_stored() -> oiio.ImageSpec:
     return spec
 
 
+def _open(name: str) -> oiio.ImageInput:
+    if not os.path.exists(name):
+        raise FileNotFoundError(errno.ENOENT, "no such image file", name)
+    inp = oiio.ImageInput.open(name, _alpha_as_stored())
+    if inp is None:
+        raise OSError(f"cannot open image {name!r}: {oiio.geterror()}")
+    return inp
+
+
 def read_image(path: PathLike, *, srgb: bool = False) -> Tensor:
     """Read the first subimage of any file OpenImageIO reads.
 
@@ -113,18 +148,15 @@ def read_image(path: PathLike, *, srgb: bool = False) -> Tensor:
         srgb: decode the sRGB curve to linear (use for 8/16-bit display images).
 
     Returns:
-        ``(C, H, W)`` float32; integer formats are normalised to ``[0, 1]``.
+        ``(C, H, W)`` float32; integer formats are normalised to ``[0, 1]``. NaN and inf values are returned as
+        stored (a plain image, e.g. a G-buffer, may hold them on purpose); the map readers check them.
 
     Raises:
         FileNotFoundError: no such file.
         OSError: OpenImageIO could not open or fully read it (unknown format, truncated or corrupt data).
     """
     name = os.fspath(path)
-    if not os.path.exists(name):
-        raise FileNotFoundError(errno.ENOENT, "no such image file", name)
-    inp = oiio.ImageInput.open(name, _alpha_as_stored())
-    if inp is None:
-        raise OSError(f"cannot open image {name!r}: {oiio.geterror()}")
+    inp = _open(name)
     try:
         spec = inp.spec()
         if spec.deep:
@@ -200,22 +232,115 @@ def _oiio_write(tmp: str, arr: np.ndarray, dtype: str, name: str) -> None:
         raise OSError(f"cannot write {name!r}: {err or out.geterror() or oiio.geterror() or 'write failed'}")
 
 
+# A temporary file whose writer cannot be checked (another host, an older naming) is stale after this long.
+_STALE_AGE_S = 3600.0
+# os.link errors that mean "this filesystem has no hard links", not "the target exists".
+_NO_HARD_LINKS = {errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.ENOSYS}
+# The part between ".NAME.tmp-" and the extension: "PID-HOST-RANDOM", or an older "RANDOM".
+_TMP_TAIL = re.compile(r"(?:(?P<pid>\d+)-(?P<host>[0-9a-f]{8})-)?[0-9a-f]+")
+
+
+def _host_id() -> str:
+    # Fixed width and hex, so the temporary name parses; a pid means something only on its own host.
+    return hashlib.sha1(socket.gethostname().encode()).hexdigest()[:8]
+
+
+def _temp_path(path: str) -> str:
+    head, tail = os.path.split(path)
+    stem, ext = os.path.splitext(tail)
+    # Hidden, naming its writer, random, and ending in the real extension so that OIIO picks the right writer.
+    return os.path.join(head, f".{stem}.tmp-{os.getpid()}-{_host_id()}-{secrets.token_hex(4)}{ext}")
+
+
+def _writer_gone(pid: int) -> bool:
+    if os.name == "nt":  # os.kill(pid, 0) would terminate the process there: no liveness check
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # EPERM: it runs, as another user
+        return False
+    return False
+
+
+def _remove_stale_temps(path: str) -> None:
+    """Remove temporary files of ``path`` left by killed writers (never one whose writer still runs)."""
+    head, tail = os.path.split(path)
+    stem, ext = os.path.splitext(tail)
+    prefix = f".{stem}.tmp-"
+    host = _host_id()
+    try:
+        entries = list(os.scandir(head or "."))
+    except OSError:
+        return  # the write itself reports a missing or unreadable directory
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(prefix) and name.endswith(ext)):
+            continue
+        m = _TMP_TAIL.fullmatch(name[len(prefix) : len(name) - len(ext)])
+        if m is None:
+            continue
+        with contextlib.suppress(OSError):  # cleaning up must never fail the write
+            if m["pid"] is not None and m["host"] == host:
+                stale = _writer_gone(int(m["pid"]))
+            else:
+                stale = time.time() - entry.stat(follow_symlinks=False).st_mtime > _STALE_AGE_S
+            if stale:
+                os.remove(entry.path)
+
+
+def _exists_error(path: str) -> FileExistsError:
+    return FileExistsError(errno.EEXIST, "refusing to overwrite (pass overwrite=True)", path)
+
+
+def _publish_new(tmp: str, path: str) -> None:
+    """Move the finished ``tmp`` to ``path`` unless ``path`` exists, atomically (FileExistsError if it does)."""
+    try:
+        os.link(tmp, path)  # fails if path exists, however many writers race for it
+    except FileExistsError:
+        raise _exists_error(path) from None
+    except OSError as e:
+        if e.errno not in _NO_HARD_LINKS:
+            raise
+        try:  # no hard links here: claim the name with an exclusive create, then rename over the claim
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except FileExistsError:
+            raise _exists_error(path) from None
+        os.replace(tmp, path)
+        return
+    os.remove(tmp)
+
+
 def _write_all(items: Sequence[tuple[str, np.ndarray, str]], overwrite: bool) -> None:
-    """Write ``(path, pixels, dtype)`` items: all to temporary files first, then rename each into place."""
-    if not overwrite:
+    """Write ``(path, pixels, dtype)`` items: all to temporary files first, then move each into place."""
+    for path, _, _ in items:
+        _remove_stale_temps(path)
+    if not overwrite:  # fail fast; _publish_new is what makes it safe against a concurrent writer
         for path, _, _ in items:
             if os.path.lexists(path):
-                raise FileExistsError(errno.EEXIST, "refusing to overwrite (pass overwrite=True)", path)
+                raise _exists_error(path)
     tmps: list[str] = []
+    published: list[tuple[str, int, int]] = []  # (path, st_dev, st_ino) of the files this call created
     try:
         for path, arr, dtype in items:
-            head, tail = os.path.split(path)
-            stem, ext = os.path.splitext(tail)
-            # Hidden, random, and ending in the real extension so that OIIO picks the right writer.
-            tmps.append(os.path.join(head, f".{stem}.tmp-{secrets.token_hex(4)}{ext}"))
+            tmps.append(_temp_path(path))
             _oiio_write(tmps[-1], arr, dtype, path)
         for tmp, (path, _, _) in zip(tmps, items, strict=True):
-            os.replace(tmp, path)
+            if overwrite:
+                os.replace(tmp, path)
+                continue
+            st = os.stat(tmp)
+            _publish_new(tmp, path)
+            published.append((path, st.st_dev, st.st_ino))
+    except BaseException:
+        # All or nothing: take back the files already published, if they are still the ones written here.
+        for path, dev, ino in published:
+            with contextlib.suppress(OSError):
+                st = os.stat(path, follow_symlinks=False)
+                if (st.st_dev, st.st_ino) == (dev, ino):
+                    os.remove(path)
+        raise
     finally:
         for tmp in tmps:  # leftovers exist only after a failure
             if os.path.lexists(tmp):
@@ -245,13 +370,70 @@ def write_image(
     _write_all([(name, arr, dtype)], overwrite)
 
 
-def read_equirect(path: PathLike, *, srgb: bool = False) -> Tensor:
-    """Read an equirect map ``(1, C, H, 2H)``; raise ValueError if the image is not 2:1."""
-    img = read_image(path, srgb=srgb)
+class FixedNonFiniteWarning(UserWarning):
+    """A map reader with ``fix_nonfinite=True`` replaced NaN/inf values: ``path``, ``nan``, ``inf`` say how many."""
+
+    def __init__(self, message: str, path: str = "", nan: int = 0, inf: int = 0) -> None:
+        super().__init__(message)
+        self.path, self.nan, self.inf = path, nan, inf
+
+    @property
+    def count(self) -> int:
+        """Values replaced (``nan + inf``; a texel counts once per non-finite channel)."""
+        return self.nan + self.inf
+
+
+def _finite_map(x: Tensor, name: str, fix: bool) -> Tensor:
+    """Check a map ``(1, C, H, 2H)`` or ``(1, 6, C, S, S)`` read from ``name``; fix it or raise (module docstring)."""
+    bad = ~torch.isfinite(x)
+    if not bool(bad.any()):
+        return x
+    nan, inf = count_nonfinite(x)
+    cube = x.dim() == 5
+    if not fix:
+        texels = int(bad.any(-3).sum())
+        where = ""
+        if cube:
+            faces = [f for f, b in zip(FACE_NAMES, bad[0], strict=True) if bool(b.any())]
+            where = f", face{'s' if len(faces) > 1 else ''} {' '.join(faces)}"
+        raise NonFiniteError(
+            f"{name!r} has {describe(nan, inf)} (in {texels} texel{'s' if texels > 1 else ''}{where}); pass "
+            "fix_nonfinite=True (command line: --fix-nan) to replace each by the mean of its finite neighbours"
+        )
+    # Longitude wraps in an equirect map; a cube face is fixed on its own (its borders clamped).
+    fixed, _ = fix_nonfinite(x, wrap=not cube)
+    n = nan + inf
+    warnings.warn(
+        FixedNonFiniteWarning(
+            f"fixed {n} non-finite value{'s' if n > 1 else ''} in {name!r} ({describe(nan, inf)}), each "
+            "replaced by the mean of its finite neighbours",
+            name,
+            nan,
+            inf,
+        ),
+        stacklevel=3,
+    )
+    return fixed
+
+
+def read_equirect(path: PathLike, *, srgb: bool = False, fix_nonfinite: bool = False) -> Tensor:
+    """Read an equirect map ``(1, C, H, 2H)``.
+
+    Args:
+        path: a 2:1 image.
+        srgb: decode the sRGB curve to linear.
+        fix_nonfinite: replace NaN/inf values by the mean of their finite neighbours (longitude wraps) and warn
+            with a :class:`FixedNonFiniteWarning` saying how many; by default they raise.
+
+    Raises:
+        ValueError: the image is not 2:1. NonFiniteError: NaN/inf values and ``fix_nonfinite`` is False.
+    """
+    name = os.fspath(path)
+    img = read_image(name, srgb=srgb)
     _, h, w = img.shape
     if w != 2 * h:
-        raise ValueError(f"{os.fspath(path)!r} is {w}x{h}; an equirect map must be 2:1 (width = 2 * height)")
-    return img[None]
+        raise ValueError(f"{name!r} is {w}x{h}; an equirect map must be 2:1 (width = 2 * height)")
+    return _finite_map(img[None], name, fix_nonfinite)
 
 
 def write_equirect(path: PathLike, equi: Tensor, **kwargs) -> None:
@@ -305,7 +487,21 @@ def _pack(faces: Tensor, layout: str) -> Tensor:
     return img
 
 
-def read_cube(path: PathLike, *, layout: str | None = None, srgb: bool = False) -> Tensor:
+def _faces_template(name: str, layout: str | None) -> str | None:
+    """The ``{face}`` template when ``name`` with ``layout`` (checked) means face files, else None."""
+    if layout is not None:
+        _check_layout(layout)
+    template = _face_template(name)
+    if layout == "faces" or (layout is None and template is not None):
+        if template is None:
+            raise ValueError(f"layout 'faces' needs a path with '{{face}}' or like env_px.exr, got {name!r}")
+        return template
+    return None
+
+
+def read_cube(
+    path: PathLike, *, layout: str | None = None, srgb: bool = False, fix_nonfinite: bool = False
+) -> Tensor:
     """Read a cube map ``(1, 6, C, S, S)``.
 
     Args:
@@ -313,17 +509,17 @@ def read_cube(path: PathLike, *, layout: str | None = None, srgb: bool = False) 
             (replaced by px, nx, py, ny, pz, nz) or naming one face file such as ``env_px.exr``.
         layout: one of :data:`CUBE_LAYOUTS`; by default ``'faces'`` for such paths, else from the aspect.
         srgb: decode the sRGB curve to linear.
+        fix_nonfinite: replace NaN/inf values by the mean of their finite neighbours (each face on its own) and
+            warn with a :class:`FixedNonFiniteWarning` saying how many; by default they raise.
 
     Raises:
         ValueError: unknown layout, or a size that fits no layout (or not the one named).
+        NonFiniteError: NaN/inf values (the message names the file, the counts and the faces) and
+            ``fix_nonfinite`` is False.
     """
     name = os.fspath(path)
-    if layout is not None:
-        _check_layout(layout)
-    template = _face_template(name)
-    if layout == "faces" or (layout is None and template is not None):
-        if template is None:
-            raise ValueError(f"layout 'faces' needs a path with '{{face}}' or like env_px.exr, got {name!r}")
+    template = _faces_template(name, layout)
+    if template is not None:
         faces = []
         for face in FACE_NAMES:
             face_path = template.replace("{face}", face)
@@ -333,10 +529,23 @@ def read_cube(path: PathLike, *, layout: str | None = None, srgb: bool = False) 
                     f"cube face {face_path!r} has shape {tuple(img.shape)}; faces must be square and equal"
                 )
             faces.append(img)
-        return torch.stack(faces)[None]
+        return _finite_map(torch.stack(faces)[None], template, fix_nonfinite)
     img = read_image(name, srgb=srgb)
     layout = layout or _detect_layout(img.shape[-1], img.shape[-2], name)
-    return _unpack(img, layout, name)[None]
+    return _finite_map(_unpack(img, layout, name)[None], name, fix_nonfinite)
+
+
+def cube_files(path: PathLike, layout: str = "hcross") -> list[str]:
+    """The files :func:`write_cube` writes for ``path`` and ``layout``: six face files for ``'faces'``."""
+    name = os.fspath(path)
+    _check_layout(layout)
+    if layout != "faces":
+        return [name]
+    template = _face_template(name)
+    if template is None:
+        stem, ext = os.path.splitext(name)
+        template = f"{stem}_{{face}}{ext}"
+    return [template.replace("{face}", face) for face in FACE_NAMES]
 
 
 def write_cube(
@@ -350,12 +559,13 @@ def write_cube(
 ) -> None:
     """Write a cube map ``(1, 6, C, S, S)`` or ``(6, C, S, S)`` in one of :data:`CUBE_LAYOUTS`.
 
-    For ``'faces'`` six files are written: ``path`` with ``{face}`` replaced, or ``env_px.exr``... for
-    ``path = env.exr`` (or ``env_px.exr``). None is written if any exists and ``overwrite`` is False, or if
-    any fails to encode or write. Other arguments are those of :func:`write_image`.
+    For ``'faces'`` six files are written (:func:`cube_files`): ``path`` with ``{face}`` replaced, or
+    ``env_px.exr``... for ``path = env.exr`` (or ``env_px.exr``). None is written if any exists and
+    ``overwrite`` is False (also against a concurrent writer: see the module docstring), or if any fails to
+    encode or write. Other arguments are those of :func:`write_image`.
     """
     name = os.fspath(path)
-    _check_layout(layout)
+    files = cube_files(name, layout)
     shape = tuple(_check_float(cube, "cube map", "(1, 6, C, S, S)").shape)
     batched_ok = len(shape) == 4 or (len(shape) == 5 and shape[0] == 1)
     if not batched_ok or shape[-4] != 6 or shape[-1] != shape[-2]:
@@ -365,36 +575,93 @@ def write_cube(
         arr, dt = _encode(name, _pack(cube, layout), srgb, dtype)
         _write_all([(name, arr, dt)], overwrite)
         return
-    template = _face_template(name)
-    if template is None:
-        stem, ext = os.path.splitext(name)
-        template = f"{stem}_{{face}}{ext}"
-    items = []
-    for face, img in zip(FACE_NAMES, cube, strict=True):
-        face_path = template.replace("{face}", face)
-        items.append((face_path, *_encode(face_path, img, srgb, dtype)))
-    _write_all(items, overwrite)
+    _write_all([(f, *_encode(f, img, srgb, dtype)) for f, img in zip(files, cube, strict=True)], overwrite)
 
 
-def read_env(path: PathLike, *, layout: str | None = None, srgb: bool = False) -> tuple[str, Tensor]:
-    """Read an environment map of either kind.
+def read_env(
+    path: PathLike, *, layout: str | None = None, srgb: bool = False, fix_nonfinite: bool = False
+) -> tuple[str, Tensor]:
+    """Read an environment map of either kind, checked for NaN/inf once.
 
     Args:
         path: an equirect image, a cube layout image, or face files as for :func:`read_cube`.
         layout: ``'equirect'`` or one of :data:`CUBE_LAYOUTS`; by default faces for ``{face}`` and ``*_px.*``
             paths, else 2:1 is equirect and the cube aspects are cube layouts.
         srgb: decode the sRGB curve to linear.
+        fix_nonfinite: replace NaN/inf values by the mean of their finite neighbours (longitude wraps in an
+            equirect map; each cube face on its own) and warn with a :class:`FixedNonFiniteWarning` saying how
+            many; by default they raise.
 
     Returns:
         ``('equirect', (1, C, H, 2H))`` or ``('cube', (1, 6, C, S, S))``.
+
+    Raises:
+        NonFiniteError: NaN/inf values (the message names the file and the counts) and ``fix_nonfinite`` is
+            False. ValueError: a size that fits no kind. OSError: an unreadable file.
+
+    Example:
+        >>> import warnings, tempfile, os
+        >>> d = tempfile.mkdtemp()
+        >>> env = torch.ones(1, 3, 4, 8)
+        >>> env[0, 0, 1, 2] = float("inf")
+        >>> write_equirect(os.path.join(d, "sky.exr"), env)
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     kind, fixed = read_env(os.path.join(d, "sky.exr"), fix_nonfinite=True)
+        >>> kind, fixed[0, 0, 1, 2].item(), caught[0].message.count
+        ('equirect', 1.0, 1)
     """
     name = os.fspath(path)
     if layout == "equirect":
-        return "equirect", read_equirect(name, srgb=srgb)
+        return "equirect", read_equirect(name, srgb=srgb, fix_nonfinite=fix_nonfinite)
     if layout is not None or _face_template(name) is not None:
-        return "cube", read_cube(name, layout=layout, srgb=srgb)
+        return "cube", read_cube(name, layout=layout, srgb=srgb, fix_nonfinite=fix_nonfinite)
     img = read_image(name, srgb=srgb)
     _, h, w = img.shape
     if w == 2 * h:
-        return "equirect", img[None]
-    return "cube", _unpack(img, _detect_layout(w, h, name), name)[None]
+        return "equirect", _finite_map(img[None], name, fix_nonfinite)
+    return "cube", _finite_map(_unpack(img, _detect_layout(w, h, name), name)[None], name, fix_nonfinite)
+
+
+def env_files(path: PathLike, *, layout: str | None = None) -> list[str]:
+    """The files :func:`read_env` reads for ``path`` and ``layout``: six face files for face layouts."""
+    name = os.fspath(path)
+    template = None if layout == "equirect" else _faces_template(name, layout)
+    return [name] if template is None else [template.replace("{face}", face) for face in FACE_NAMES]
+
+
+def _header_size(name: str) -> tuple[int, int]:
+    inp = _open(name)
+    try:
+        spec = inp.spec()
+        return spec.width, spec.height
+    finally:
+        inp.close()
+
+
+def peek_env(path: PathLike, *, layout: str | None = None) -> tuple[str, int]:
+    """What :func:`read_env` would read, from the file header only (no pixels, no finiteness check).
+
+    Returns:
+        ``('equirect', H)`` or ``('cube', S)``: the kind and the height or face size.
+
+    Raises:
+        The size and layout errors of :func:`read_env`, FileNotFoundError and OSError.
+    """
+    name = os.fspath(path)
+    if layout == "equirect":
+        w, h = _header_size(name)
+        if w != 2 * h:
+            raise ValueError(f"{name!r} is {w}x{h}; an equirect map must be 2:1 (width = 2 * height)")
+        return "equirect", h
+    template = _faces_template(name, layout)
+    if template is not None:
+        return "cube", _header_size(template.replace("{face}", FACE_NAMES[0]))[0]
+    w, h = _header_size(name)
+    if layout is None and w == 2 * h:
+        return "equirect", h
+    layout = layout or _detect_layout(w, h, name)
+    cols, rows = _GRIDS[layout][:2]
+    if w * rows != h * cols or w % cols:
+        raise ValueError(f"{name!r} is {w}x{h}; layout {layout!r} needs {cols}S x {rows}S pixels")
+    return "cube", w // cols

@@ -23,8 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_float, check_size, compute_dtype
-from .geometry import dir_to_uv
+from ._checks import check_choice, check_float, check_number, check_size
+from .geometry import dir_to_uv, unit_planes
 
 __all__ = ["LOD_MODES", "pixel_lod", "PixelLod", "ObjectMipLevel"]
 
@@ -37,22 +37,6 @@ def _safe_sqrt(x: Tensor) -> Tensor:
     """``sqrt(max(x, 0))`` with a zero (not infinite) gradient at 0."""
     pos = x > 0
     return torch.where(pos, torch.sqrt(torch.where(pos, x, 1.0)), 0.0)
-
-
-def _unit_planes(d: Tensor) -> tuple[tuple[Tensor, Tensor, Tensor], Tensor]:
-    """Unit directions as three ``(B, h, w)`` planes, and validity; zero or non-finite directions -> +Y.
-
-    Component planes rather than ``(..., 3)`` tensors: reductions over a trailing axis of 3 are several times
-    slower on CPU than plane arithmetic. Invalid components are replaced before any arithmetic (their gradient
-    is zero, not NaN), and the vectors are scaled by their largest component so that huge ones do not overflow.
-    """
-    x, y, z = d.to(compute_dtype(d)).movedim(-1, 0).contiguous().unbind(0)
-    valid = torch.isfinite(x + y + z) & ((x != 0) | (y != 0) | (z != 0))  # NaN and inf make the sum non-finite
-    x, y, z = torch.where(valid, x, 0.0), torch.where(valid, y, 1.0), torch.where(valid, z, 0.0)
-    m = torch.maximum(torch.maximum(x.abs(), y.abs()), z.abs())
-    x, y, z = x / m, y / m, z / m
-    n = torch.sqrt(x * x + y * y + z * z)  # in [1, sqrt(3)] after the scaling
-    return (x / n, y / n, z / n), valid
 
 
 def _arc(a: tuple[Tensor, ...], b: tuple[Tensor, ...]) -> Tensor:
@@ -130,7 +114,8 @@ def pixel_lod(dirs: Tensor, tex_height: int, bias: float = 0.0, mode: str = "arc
     if dirs.dim() != 4 or dirs.shape[-1] != 3:
         raise ValueError(f"dirs must be (B, h, w, 3), got shape {tuple(dirs.shape)}")
     tex_height = check_size(tex_height, "tex_height")
-    n, valid = _unit_planes(dirs)
+    bias = check_number(bias, "bias")
+    n, valid = unit_planes(dirs)
     ok_x = valid[:, :, 1:] & valid[:, :, :-1]
     ok_y = valid[:, 1:] & valid[:, :-1]
     if mode == "arc":
@@ -158,7 +143,7 @@ class PixelLod(nn.Module):
     def __init__(self, tex_height: int, bias: float = 0.0, mode: str = "arc") -> None:
         super().__init__()
         self.tex_height = check_size(tex_height, "tex_height")
-        self.bias = float(bias)
+        self.bias = check_number(bias, "bias")
         self.mode = check_choice(mode, LOD_MODES, "mode")
 
     def forward(self, dirs: Tensor) -> Tensor:
@@ -199,7 +184,7 @@ class ObjectMipLevel(nn.Module):
     def __init__(self, tex_height: int, bias: float = 0.0, max_jump: float = math.pi / 3) -> None:
         super().__init__()
         self.tex_height = check_size(tex_height, "tex_height")
-        self.bias = float(bias)
+        self.bias = check_number(bias, "bias")
         if not 0 < max_jump <= math.pi:
             raise ValueError(f"max_jump must lie in (0, pi], got {max_jump!r}")
         self.max_jump = float(max_jump)
@@ -212,7 +197,7 @@ class ObjectMipLevel(nn.Module):
         if not isinstance(mask, Tensor) or tuple(mask.shape) != (b, 1, h, w):
             got = tuple(mask.shape) if isinstance(mask, Tensor) else type(mask).__name__
             raise ValueError(f"mask must be a (B, 1, h, w) = ({b}, 1, {h}, {w}) tensor, got {got}")
-        n, valid = _unit_planes(dirs.permute(0, 2, 3, 1))
+        n, valid = unit_planes(dirs.permute(0, 2, 3, 1))
         inside = valid & ((mask[:, 0] > 0.5) if mask.dtype != torch.bool else mask[:, 0])
         means, counts = [], []
         for dim in (2, 1):

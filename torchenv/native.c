@@ -52,7 +52,7 @@ static inline float atan01(float t) {
 }
 
 /* u = atan2(z, x) / 2pi in [0, 1], v = acos(y / |d|) / pi, of n directions (x, y, z interleaved), rotated by
- * the row-major 3x3 m first when m is not NULL. Invalid directions (|d|^2 zero, infinite or NaN) give (0, 0),
+ * the row-major 3x3 m first when m is not NULL. Invalid directions (zero, infinite or NaN; any finite non-zero scale is valid) give (0, 0),
  * the +Y pole; directions on the y axis give u = 0.
  *
  * Each coordinate comes as an exact quadrant part and a small rest, u = uq + ua, v = vq + va: uq in {0, 1/4, 1/2,
@@ -61,14 +61,18 @@ static inline float atan01(float t) {
  * by exactly uq = 1/2 with the same ua: the seam cannot be seen, to the last bit. */
 static inline void lonlat1(float x, float y, float z, float *uq, float *ua, float *vq, float *va) {
     const float turn = (float)(0.5 / PI), half_turn = (float)(1.0 / PI);
-    float r2 = x * x + z * z;
-    float n2 = r2 + y * y;
-    int ok = (n2 > 0.0f) & (n2 < INFINITY);
-    int on = ok & (r2 > 0.0f);
+    float ax = fabsf(x), ay = fabsf(y), az = fabsf(z);
+    /* valid at any scale: all finite (NaN fails <), not all zero */
+    int ok = (ax < INFINITY) & (ay < INFINITY) & (az < INFINITY) & ((ax + ay + az) > 0.0f);
+    /* scaled by the largest component (divided: 1 / s overflows for subnormal s), so that |(x, z)| below
+     * neither under- nor overflows; the angles do not depend on the scale */
+    float s = fmaxf(fmaxf(ax, ay), az);
+    s = ok ? s : 1.0f;
+    x /= s, y /= s, z /= s, ax /= s, ay /= s, az /= s;
     /* longitude: octant angle a, then theta = a or pi/2 - a, pi - theta for x < 0, 2 pi - . for z < 0
      * (-0 < 0 is false: both zeros of the seam give pi) */
-    float ax = fabsf(x), az = fabsf(z);
     float hi = ax > az ? ax : az, lo = ax > az ? az : ax;
+    int on = ok & (hi > 0.0f);
     float t = lo / (hi > 0.0f ? hi : 1.0f);
     float a = t == 1.0f ? 0.125f : atan01(t) * turn;  /* the diagonals exactly */
     float q = az > ax ? 0.25f : 0.0f, sg = az > ax ? -1.0f : 1.0f;
@@ -79,7 +83,7 @@ static inline void lonlat1(float x, float y, float z, float *uq, float *ua, floa
     *uq = on ? q : 0.0f;
     *ua = on ? sg * a : 0.0f;
     /* colatitude: atan2(r, y) the same way (r >= 0) */
-    float r = sqrtf(r2), ay = fabsf(y);
+    float r = hi * sqrtf(1.0f + t * t); /* |(x, z)|, with no underflow of x^2 for tiny x */
     float hi2 = r > ay ? r : ay, lo2 = r > ay ? ay : r;
     float t2 = lo2 / (hi2 > 0.0f ? hi2 : 1.0f);
     float b = t2 == 1.0f ? 0.25f : atan01(t2) * half_turn;
@@ -100,6 +104,14 @@ static void lonlat(const float *restrict d, const float *restrict m, int64_t n, 
     const float m0 = m[0], m1 = m[1], m2 = m[2], m3 = m[3], m4 = m[4], m5 = m[5], m6 = m[6], m7 = m[7], m8 = m[8];
     for (int64_t i = 0; i < n; i++) {
         float dx = d[3 * i], dy = d[3 * i + 1], dz = d[3 * i + 2];
+        /* scale by the largest component before rotating: tiny vectors keep their bits, huge ones do not
+         * overflow in the products (angles do not depend on the scale) */
+        float s = fmaxf(fmaxf(fabsf(dx), fabsf(dy)), fabsf(dz));
+        if (s > 0.0f && s < INFINITY) {
+            dx /= s;
+            dy /= s;
+            dz /= s;
+        }
         lonlat1(m0 * dx + m1 * dy + m2 * dz, m3 * dx + m4 * dy + m5 * dz, m6 * dx + m7 * dy + m8 * dz, uq + i,
                 ua + i, vq + i, va + i);
     }

@@ -8,8 +8,13 @@ float64, ONNX export and graph capture, and the tests pin the kernels to it.
 
 The kernels are compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into
 ``$TORCHENV_CACHE`` (default ``~/.cache/torchenv``), a second or so once per machine; the work is split over
-``torch.get_num_threads()`` threads (``ctypes`` releases the GIL). Without a compiler, or with
-``TORCHENV_NATIVE=0``, everything runs on the torch paths, only slower.
+``torch.get_num_threads()`` threads (``ctypes`` releases the GIL). Each cached library has its size and sha256
+beside it (``native-*.so.sha256``) and is checked before it is loaded: a truncated or damaged one (a full disk,
+a killed copy), or one without that record, is built again instead of crashing the process. The whole build,
+every flag set tried, is bounded by ``$TORCHENV_BUILD_TIMEOUT`` seconds (default 60, :data:`BUILD_TIMEOUT`); a
+compiler still running then is killed with its children. Without a compiler, or when the build fails or runs
+out of time, a warning says so and everything runs on the torch paths, only slower. ``TORCHENV_NATIVE=0`` is
+the user's own choice of those paths and is silent.
 
 Threads come from the OpenMP runtime torch uses, so the kernels share torch's fork rules: forked
 ``DataLoader`` workers run one thread (and no parallel region at all); a forked child that raises its thread
@@ -24,9 +29,11 @@ import hashlib
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import tempfile
 import threading
+import time
 import warnings
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -40,6 +47,8 @@ __all__ = ["available", "disabled", "usable", "radial", "equirect", "taps", "csr
 _SOURCE = Path(__file__).with_name("native.c")
 _FLAGS = ["-O3", "-fno-math-errno", "-fno-trapping-math", "-fPIC", "-shared", "-std=c11"]
 _MIN_PARALLEL = 32768  # pixels below which one thread is faster than handing work out
+BUILD_TIMEOUT = 60.0
+"""Seconds the whole build may take (all flag sets together) unless ``$TORCHENV_BUILD_TIMEOUT`` says otherwise."""
 
 _lock = threading.Lock()
 _lib: ctypes.CDLL | None = None
@@ -59,7 +68,51 @@ _SIGNATURES = {
 }
 
 
-def _cpu_tag(cc: str) -> str:
+def _run(cmd: list[str], deadline: float, stdin: str = "") -> subprocess.CompletedProcess[str] | None:
+    """Run ``cmd`` until ``deadline`` (``time.monotonic()``); ``None`` if it had to be killed then.
+
+    It runs in its own session so that a hung compiler is killed with its children (``cc1``, ``as``, ``ld``),
+    which killing the driver alone would leave running.
+    """
+    left = deadline - time.monotonic()
+    if left <= 0:
+        return None
+    p = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         errors="replace", start_new_session=True)  # a localised message is no reason to fail
+    try:
+        out, err = p.communicate(stdin, timeout=left)
+    except BaseException as e:  # the deadline, or Ctrl-C (which the new session no longer passes on)
+        with contextlib.suppress(OSError):
+            if hasattr(os, "killpg"):
+                os.killpg(p.pid, signal.SIGKILL)
+            else:
+                p.kill()
+        p.wait()
+        for f in (p.stdin, p.stdout, p.stderr):  # a child that left the group may still hold them: do not wait
+            with contextlib.suppress(OSError):
+                f.close()
+        if isinstance(e, subprocess.TimeoutExpired):
+            return None
+        raise
+    return subprocess.CompletedProcess(cmd, p.returncode, out, err)
+
+
+def _build_timeout() -> float:
+    value = os.environ.get("TORCHENV_BUILD_TIMEOUT")
+    if not value:
+        return BUILD_TIMEOUT
+    try:
+        t = float(value)
+    except ValueError:
+        t = -1.0
+    if not t > 0:  # also NaN
+        warnings.warn(f"torchenv: TORCHENV_BUILD_TIMEOUT must be a positive number of seconds, got {value!r}; "
+                      f"using {BUILD_TIMEOUT:g}", stacklevel=4)
+        return BUILD_TIMEOUT
+    return t
+
+
+def _cpu_tag(cc: str, deadline: float) -> str:
     # -march=native code must not be loaded on another CPU sharing the cache directory: key it on the CPU's
     # feature flags, or where those cannot be read, on the ISA macros the compiler enables for this CPU.
     try:
@@ -68,9 +121,9 @@ def _cpu_tag(cc: str) -> str:
     except OSError:
         flags = ""
     if not flags:
-        with contextlib.suppress(OSError, subprocess.SubprocessError):
-            flags = subprocess.run([cc, "-march=native", "-E", "-dM", "-"], input="", capture_output=True,
-                                   text=True, timeout=60).stdout
+        with contextlib.suppress(OSError):
+            r = _run([cc, "-march=native", "-E", "-dM", "-"], deadline)
+            flags = r.stdout if r is not None else ""
     return f"{platform.machine()}|{flags}"
 
 
@@ -81,8 +134,51 @@ def _compiler() -> str | None:
     return None
 
 
-def _compile(cc: str, lib: Path) -> bool:
-    """Compile ``native.c`` into ``lib`` (atomically: written beside it, synced, then renamed)."""
+def _record(lib: Path) -> Path:
+    """The file beside a cached library that holds its size and sha256."""
+    return lib.with_name(lib.name + ".sha256")
+
+
+def _digest(path: Path) -> str:
+    data = path.read_bytes()
+    return f"{len(data)} {hashlib.sha256(data).hexdigest()}"
+
+
+def _intact(lib: Path) -> bool:
+    """Whether ``lib`` is the complete file its build recorded: loading a truncated library is a SIGBUS, not an
+    error that could be caught, so it is checked first (a missing or unreadable record counts as damage)."""
+    try:
+        want = _record(lib).read_text().strip()
+        size = lib.stat().st_size
+    except OSError:
+        return False
+    if want.split(" ")[0] != str(size):  # the cheap test first
+        return False
+    try:
+        return _digest(lib) == want
+    except OSError:
+        return False
+
+
+def _write_atomic(path: Path, data: str) -> None:
+    # not mkstemp: its 0600 would hide the record from the other users of a shared cache (the umask applies)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def _compile(cc: str, lib: Path, deadline: float, budget: float) -> bool:
+    """Compile ``native.c`` into ``lib`` by ``deadline`` (``budget`` seconds after the build began), with its
+    record (each written beside its place, synced, then renamed: a concurrent first use never reads half a file).
+    """
     lib.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
     os.close(fd)
@@ -93,16 +189,22 @@ def _compile(cc: str, lib: Path) -> bool:
         err = ""
         for extra in (["-march=native", "-mprefer-vector-width=512", "-fopenmp"], ["-march=native", "-fopenmp"],
                       ["-fopenmp"], ["-march=native"], []):
-            try:
-                r = subprocess.run([cc, *_FLAGS, *extra, "-o", tmp, str(_SOURCE), "-lm"], capture_output=True,
-                                   text=True, timeout=300)
-            except subprocess.TimeoutExpired:
-                err = f"{cc} timed out"
-                continue
+            r = _run([cc, *_FLAGS, *extra, "-o", tmp, str(_SOURCE), "-lm"], deadline)
+            if r is None:
+                warnings.warn(f"torchenv: compiling {_SOURCE.name} with {cc} did not finish in the "
+                              f"{budget:g} s allowed ($TORCHENV_BUILD_TIMEOUT); the CPU fast paths fall back to "
+                              "torch (slower)", stacklevel=4)
+                return False
             if r.returncode == 0:
-                with open(tmp, "rb") as f:
-                    os.fsync(f.fileno())
-                os.replace(tmp, lib)  # concurrent first uses (DataLoader workers) never load half a file
+                try:
+                    with open(tmp, "rb") as f:
+                        os.fsync(f.fileno())
+                    # the record first: a library seen without its own record is only built again
+                    _write_atomic(_record(lib), _digest(Path(tmp)))
+                    os.replace(tmp, lib)
+                except OSError as e:  # a full disk, a read-only cache
+                    err = repr(e)
+                    break
                 return True
             err = r.stderr[-2000:]
         warnings.warn(f"torchenv: compiling {_SOURCE.name} failed, the CPU fast paths fall back to torch "
@@ -114,21 +216,22 @@ def _compile(cc: str, lib: Path) -> bool:
 
 
 def _build() -> ctypes.CDLL | None:
+    budget = _build_timeout()
+    deadline = time.monotonic() + budget
     cc = _compiler()
     if cc is None:
         warnings.warn("torchenv: no C compiler found; the CPU fast paths fall back to torch (slower)", stacklevel=3)
         return None
     src = _SOURCE.read_bytes()
-    key = hashlib.sha256(src + cc.encode() + _cpu_tag(cc).encode() + " ".join(_FLAGS).encode()).hexdigest()[:16]
+    key = hashlib.sha256(src + cc.encode() + _cpu_tag(cc, deadline).encode() + " ".join(_FLAGS).encode())
     cache = os.environ.get("TORCHENV_CACHE") or Path.home() / ".cache" / "torchenv"
-    lib = Path(cache) / f"native-{key}.so"
-    if not lib.exists() and not _compile(cc, lib):
+    lib = Path(cache) / f"native-{key.hexdigest()[:16]}.so"
+    if not _intact(lib) and not _compile(cc, lib, deadline, budget):  # missing, truncated, damaged or unrecorded
         return None
     try:
         dll = ctypes.CDLL(str(lib))
-    except OSError:  # a damaged cached library: build it again, once
-        lib.unlink(missing_ok=True)
-        if not _compile(cc, lib):
+    except OSError:  # intact but not loadable (removed meanwhile, or not for this loader): build it again, once
+        if not _compile(cc, lib, deadline, budget):
             return None
         dll = ctypes.CDLL(str(lib))
     for name, args in _SIGNATURES.items():

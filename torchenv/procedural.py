@@ -13,7 +13,7 @@ import math
 import torch
 from torch import Tensor
 
-from ._checks import check_float, check_size
+from ._checks import check_float, check_memory, check_size
 from .geometry import components, cube_to_dir, sanitize_dirs
 
 __all__ = ["SUN_DIRECTION", "sky", "default_cube_map"]
@@ -96,6 +96,9 @@ def default_cube_map(
     check_size(face_size, "face_size")
     check_size(supersample, "supersample")
     s, k = face_size, supersample
+    # The map, plus one face of supersampled directions and sky() temporaries (about 12 planes) at a time.
+    elem = torch.empty(0, dtype=dtype).element_size()
+    check_memory((18 * s * s + 12 * 3 * (s * k) ** 2) * elem, f"default_cube_map({s}, supersample={k})", device)
     c = (torch.arange(s * k, device=device, dtype=dtype) + 0.5) / (s * k)
     st = torch.stack(torch.meshgrid(c, c, indexing="xy"), -1)
     out = torch.empty(1, 6, 3, s, s, device=device, dtype=dtype)

@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ._checks import check_memory
+
 __all__ = ["Camera", "GBuffer", "orbit_cameras", "rasterize"]
 
 _NO_HIT = torch.iinfo(torch.int64).max
@@ -213,6 +215,8 @@ def rasterize(
     if height < 1 or width < 1 or chunk < 1:
         raise ValueError(f"image size and chunk must be positive, got {height} x {width}, {chunk}")
     dev, B, F = vertices.device, camera.batch_size, faces.shape[0]
+    # G-buffer planes (depth, normals, positions, ids, ...; about 16 values of 8 bytes per pixel) per view.
+    check_memory(B * height * width * 16 * 8, f"rasterizing {B} views of {height} x {width}", dev)
     dt = torch.float64 if vertices.dtype == torch.float64 else torch.float32
     near, far = camera.near, camera.far
     with torch.no_grad():

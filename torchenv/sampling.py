@@ -31,7 +31,15 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from . import native
-from ._checks import check_choice, check_cube, check_dirs, check_equirect, check_float, compute_dtype
+from ._checks import (
+    check_choice,
+    check_cube,
+    check_dirs,
+    check_equirect,
+    check_float,
+    check_number,
+    compute_dtype,
+)
 from .geometry import TWO_PI, cube_coords, cube_to_dir, dir_to_lonlat, sanitize_dirs
 
 __all__ = [
@@ -76,12 +84,15 @@ def constant_cache(maxsize: int) -> Callable[[_F], _F]:
 
         @functools.wraps(fn)
         def wrapper(*args):
-            if not torch.compiler.is_exporting():
-                return cached(*args)
-            # Step out of the tracer: its fake-tensor and proxy dispatch modes and its torch-function mode.
-            from torch.utils._python_dispatch import _disable_current_modes
+            if torch.compiler.is_exporting():
+                # Step out of the tracer: its fake-tensor and proxy dispatch modes and its torch-function mode.
+                from torch.utils._python_dispatch import _disable_current_modes
 
-            with _disable_current_modes(), torch._C.DisableTorchFunction():
+                with _disable_current_modes(), torch._C.DisableTorchFunction(), torch.inference_mode(False):
+                    return cached(*args)
+            if capturing_graph():  # jit tracing, torch.compile: build afresh, store nothing made there
+                return fn(*args)
+            with torch.inference_mode(False):  # plain tensors even when first filled under inference_mode
                 return cached(*args)
 
         wrapper.cache_clear = cached.cache_clear
@@ -335,9 +346,14 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
 
 def _check_lod(lod: Lod, bias: float, b: int, h: int, w: int, device, dtype) -> float | Tensor:
     """``lod`` as a float or a ``(B or 1, h or 1, w or 1)`` tensor, before the bias and clamping."""
+    if isinstance(bias, bool) or not isinstance(bias, int | float) or math.isnan(bias):
+        raise ValueError(f"bias must be a number (not NaN), got {bias!r}")
     if lod is None:
         lod = 0.0
     if not isinstance(lod, Tensor):
+        if isinstance(lod, bool) or not isinstance(lod, int | float):
+            raise TypeError(f"lod must be None, a number or a tensor (B,) / (B, h, w), got {type(lod).__name__} "
+                            f"{lod!r}")
         if math.isnan(float(lod) + float(bias)):
             raise ValueError("lod + bias is NaN")
         return float(lod)
@@ -400,6 +416,9 @@ def _as_levels(tex: Textures, check, name: str) -> list[Tensor]:
             raise ValueError(
                 f"{name} level {k} has batch/device {t.shape[0]}/{t.device}, level 0 {b}/{levels[0].device}"
             )
+        if t.shape[-3] != levels[0].shape[-3]:  # C of (B, C, H, 2H) and of (B, 6, C, S, S)
+            raise ValueError(f"{name} level {k} has {t.shape[-3]} channels, level 0 has {levels[0].shape[-3]}: "
+                             f"every level of a pyramid must have the same channels")
         if t.shape[-1] > levels[k - 1].shape[-1]:
             raise ValueError(f"{name} levels must go from finest to coarsest; level {k} is larger")
     dtype = compute_dtype(levels[0])
@@ -449,6 +468,8 @@ def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, 
     b, h, w = dirs.shape[:3]
     tex0 = levels[0]
     lod = _check_lod(lod, bias, b, h, w, tex0.device, tex0.dtype)
+    if b * h * w == 0:  # an empty batch or image: a valid, empty result
+        return tex0.new_zeros(b, tex0.shape[1], h, w, dtype=out_dtype)
     if mode not in _MIP_MODES or len(levels) == 1:
         mode = "nearest" if mode == "nearest" else "bilinear"
     d = dirs.to(tex0.dtype)
@@ -503,13 +524,22 @@ def cube_sample(
     check_choice(mode, MODES, "mode")
     levels = _as_levels(cube, check_cube, "cube")
     dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
+    if dirs.numel() == 0:  # an empty batch or image: no atlas to build
+        return _cube_empty(levels[0], dirs, lod, bias, levels_dtype(cube))
     atlas = _cube_mip_atlas(levels if mode in _MIP_MODES else levels[:1])
     return _cube(atlas, dirs, mode, lod, bias, levels_dtype(cube))
 
 
+def _cube_empty(cube: Tensor, dirs: Tensor, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
+    b, h, w = dirs.shape[:3]
+    _check_lod(lod, bias, b, h, w, cube.device, cube.dtype)
+    return cube.new_zeros(b, cube.shape[2], h, w, dtype=out_dtype)
+
+
 def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
     lod = _check_lod(lod, bias, *dirs.shape[:3], atlas.tex.device, atlas.tex.dtype)
-    atlas = atlas.broadcast(dirs.shape[0])
+    b = dirs.shape[0]
+    atlas = atlas.broadcast(b)
     d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
     face, s, t = cube_coords(d)
     return _sample(
@@ -526,22 +556,36 @@ def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dty
 class _AtlasCache:
     """The padded atlas of the last textures seen, reused while they are the same tensors, unmodified.
 
-    Only for textures that need no gradient (a cached atlas would carry a stale graph).
+    Only for textures that need no gradient (a cached atlas would carry a stale graph), and never while a
+    graph is captured (a traced atlas must not outlive the trace). Thread-safe without a lock: the state is
+    one tuple, read once and replaced whole, so a thread only ever returns an atlas built from its own
+    textures.
     """
 
     def __init__(self) -> None:
-        self.key: tuple = ()
-        self.levels: list[Tensor] = []  # held so that identity checks cannot be fooled by a reused id
-        self.atlas: _Atlas | None = None
+        # (levels, key, atlas); levels are held so that identity checks cannot be fooled by a reused id.
+        self._state: tuple[list[Tensor], tuple, _Atlas] | None = None
+
+    @property
+    def atlas(self) -> _Atlas | None:
+        """The atlas held now (None before the first cached call)."""
+        state = self._state
+        return None if state is None else state[2]
 
     def get(self, levels: list[Tensor], build) -> _Atlas:
-        if torch.is_grad_enabled() and any(t.requires_grad for t in levels):
-            return build(levels)
+        if capturing_graph() or torch.is_inference_mode_enabled() or any(t.is_inference() for t in levels) \
+                or (torch.is_grad_enabled() and any(t.requires_grad for t in levels)):
+            return build(levels)  # (inference tensors have no version counter to key on)
         key = tuple((t._version, t.shape, t.dtype, t.device) for t in levels)
-        same = len(levels) == len(self.levels) and all(a is b for a, b in zip(levels, self.levels, strict=True))
-        if not (same and key == self.key and self.atlas is not None):
-            self.atlas, self.levels, self.key = build(levels), list(levels), key
-        return self.atlas
+        state = self._state
+        if state is not None:
+            held, held_key, atlas = state
+            if len(held) == len(levels) and all(a is b for a, b in zip(levels, held, strict=True)) \
+                    and held_key == key:
+                return atlas
+        atlas = build(levels)
+        self._state = (list(levels), key, atlas)
+        return atlas
 
 
 class RadialSample(nn.Module):
@@ -559,7 +603,7 @@ class RadialSample(nn.Module):
     def __init__(self, mode: str = "bilinear", bias: float = 0.0) -> None:
         super().__init__()
         self.mode = check_choice(mode, MODES, "mode")
-        self.bias = float(bias)
+        self.bias = check_number(bias, "bias")
         self._cache = _AtlasCache()
 
     def forward(self, tex: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
@@ -579,12 +623,14 @@ class CubeSample(nn.Module):
     def __init__(self, mode: str = "bilinear", bias: float = 0.0) -> None:
         super().__init__()
         self.mode = check_choice(mode, MODES, "mode")
-        self.bias = float(bias)
+        self.bias = check_number(bias, "bias")
         self._cache = _AtlasCache()
 
     def forward(self, cube: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
         levels = _as_levels(cube, check_cube, "cube")
         levels = levels if self.mode in _MIP_MODES else levels[:1]
         dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
+        if dirs.numel() == 0:
+            return _cube_empty(levels[0], dirs, lod, self.bias, levels_dtype(cube))
         atlas = self._cache.get(levels, _cube_mip_atlas)
         return _cube(atlas, dirs, self.mode, lod, self.bias, levels_dtype(cube))

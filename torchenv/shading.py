@@ -43,8 +43,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from ._checks import check_choice, check_cube, check_equirect, check_float, compute_dtype
-from .geometry import components, uv_to_dir
+from ._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
+from .geometry import components, unit_planes, uv_to_dir
 from .lod import MIN_LOD, ObjectMipLevel, pixel_lod
 from .sampling import cube_sample, radial_sample
 
@@ -79,14 +79,35 @@ Pyramid = Tensor | list[Tensor] | tuple[Tensor, ...]
 def _unit(x: Tensor) -> tuple[Tensor, Tensor]:
     """Unit vectors ``(..., 3)`` and the ``(...)`` mask of valid ones; zero or non-finite vectors give 0.
 
-    Double-``where`` so that neither the value nor the gradient sees a NaN for bad input.
+    :func:`torchenv.geometry.unit_planes` (any scale, finite gradients), with 0 rather than +Y for bad input.
     """
-    finite = torch.isfinite(x).all(-1, keepdim=True)
-    x = torch.where(finite, x, torch.zeros_like(x))
-    n2 = (x * x).sum(-1, keepdim=True)
-    ok = finite & (n2 > torch.finfo(x.dtype).tiny)
-    inv = torch.rsqrt(torch.where(ok, n2, torch.ones_like(n2)))
-    return torch.where(ok, x * inv, torch.zeros_like(x)), ok.squeeze(-1)
+    (px, py, pz), ok = unit_planes(x)
+    u = torch.stack([px, py, pz], -1)
+    return torch.where(ok.unsqueeze(-1), u, torch.zeros_like(u)), ok
+
+
+def _check_material(bias: object, f0: object, base_color: object) -> tuple[float, float, tuple[float, ...] | None]:
+    """Finite shading parameters, checked once where they come in (NaN ones would give NaN images)."""
+    bias = check_number(bias, "bias")
+    f0 = check_number(f0, "f0", 0.0, 1.0)
+    if base_color is not None:
+        values = base_color.detach().cpu().reshape(-1).tolist() if isinstance(base_color, Tensor) else base_color
+        try:
+            base_color = tuple(check_number(c, f"base_color[{i}]") for i, c in enumerate(values))
+        except TypeError:
+            raise TypeError(f"base_color must be a sequence of numbers, got {base_color!r}") from None
+    return bias, f0, base_color
+
+
+def _as_rays(rays: object, normal: Tensor) -> Tensor:
+    """``rays`` as a tensor: a ``(B, h, w, 3)`` tensor as given, or the rays of a :class:`~torchenv.raster.Camera`."""
+    if isinstance(rays, Tensor):
+        return rays
+    from .raster import Camera
+
+    if not isinstance(rays, Camera):
+        raise TypeError(f"rays must be a (B, h, w, 3) tensor or a torchenv.raster.Camera, got {type(rays).__name__}")
+    return rays.rays(normal.shape[-2], normal.shape[-1]).to(normal.device)
 
 
 def reflect(v: Tensor, n: Tensor) -> Tensor:
@@ -388,6 +409,7 @@ def shade(
     check_choice(lookup, LOOKUPS, "lookup")
     if lookup == "orange-book" and source != "radial":
         raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
+    bias, f0, base_color = _check_material(bias, f0, base_color)
     levels = _as_levels(env, source)
     n, m, v = _gbuffer(normal, mask, rays)
     b = n.shape[0]
@@ -403,7 +425,7 @@ def shade(
     surface = _lookup(levels, source, dirs, mode, level)
     if fresnel:
         c = levels[0].shape[-3]
-        base = torch.full((c,), 0.5) if base_color is None else torch.as_tensor(base_color)
+        base = torch.full((c,), 0.5) if base_color is None else torch.tensor(base_color)
         if base.shape != (c,):
             raise ValueError(f"base_color must have one value per channel ({c}), got shape {tuple(base.shape)}")
         f = schlick_fresnel((v * n).sum(-1).abs(), f0).unsqueeze(1)
@@ -517,8 +539,8 @@ class DeferredShading(nn.Module):
         self.lookup = check_choice(lookup, LOOKUPS, "lookup")
         if lookup == "orange-book" and source != "radial":
             raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
-        self.bias, self.fresnel, self.f0 = float(bias), bool(fresnel), float(f0)
-        self.base_color = None if base_color is None else tuple(float(c) for c in base_color)
+        self.bias, self.f0, self.base_color = _check_material(bias, f0, base_color)
+        self.fresnel = bool(fresnel)
         self.background = bool(background)
         self.set_environment(env)
 
@@ -534,8 +556,7 @@ class DeferredShading(nn.Module):
         return self
 
     def forward(self, normal: Tensor, mask: Tensor, rays) -> Tensor:
-        if not isinstance(rays, Tensor):  # a Camera
-            rays = rays.rays(normal.shape[-2], normal.shape[-1]).to(normal.device)
+        rays = _as_rays(rays, normal)
         return shade(normal, mask, rays, self.pyramid, self.source, self.lod, self.bias, self.lookup,
                      self.fresnel, self.f0, self.base_color, self.background)
 
@@ -555,10 +576,10 @@ class ShadePyramid(nn.Module):
                  fresnel: bool = False, f0: float = 0.04, base_color: Sequence[float] | None = None,
                  background: bool = True) -> None:
         super().__init__()
+        bias, f0, base_color = _check_material(bias, f0, base_color)
         self.opts = dict(source=check_choice(source, SOURCES, "source"), lod=check_choice(lod, LODS, "lod"),
-                         bias=float(bias), lookup=check_choice(lookup, LOOKUPS, "lookup"), fresnel=bool(fresnel),
-                         f0=float(f0), base_color=None if base_color is None else tuple(base_color),
-                         background=bool(background))
+                         bias=bias, lookup=check_choice(lookup, LOOKUPS, "lookup"), fresnel=bool(fresnel),
+                         f0=f0, base_color=base_color, background=bool(background))
 
     def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, levels: list[Tensor]) -> Tensor:
         return shade(normal, mask, rays, levels, **self.opts)
