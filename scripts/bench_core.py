@@ -4,7 +4,7 @@
     python scripts/bench_core.py --quick    # smaller sizes, for a smoke test
 
 Writes ``docs/bench_core.json`` and the speed-versus-accuracy chart ``docs/bench_core.png``.
-Accuracy is PSNR (peak 1) against exact references (``torchenv.reference``): closed-form environments in
+Accuracy is PSNR (peak 1) against exact references (``torchenv.testing.reference``): closed-form environments in
 float64, point truth at texel centres for point samplers, dense solid-angle supersampling for area truth; overall,
 in the seam band and in the pole bands (|latitude| > 60 degrees). Times are medians of repeated runs.
 """
@@ -31,9 +31,17 @@ sys.path.insert(0, str(ROOT))
 from bench_mip import interleaved_times, median, one_thread, paired_ratio  # noqa: E402
 
 from torchenv import native  # noqa: E402
-from torchenv.conversion import CubeToEquirect, EquirectToCube, _c2e_grid  # noqa: E402
-from torchenv.geometry import cube_dirs, dir_to_lonlat, equirect_dirs, sanitize_dirs  # noqa: E402
-from torchenv.reference import (  # noqa: E402
+from torchenv.core.conversion import CubeToEquirect, EquirectToCube, _c2e_grid  # noqa: E402
+from torchenv.core.geometry import cube_dirs, dir_to_lonlat, equirect_dirs, sanitize_dirs  # noqa: E402
+from torchenv.core.sampling import (  # noqa: E402
+    RadialSample,
+    cube_atlas,
+    cube_sample,
+    equirect_grid,
+    pad_equirect,
+    radial_sample,
+)
+from torchenv.testing.reference import (  # noqa: E402
     caps_env,
     cube_area_truth,
     cube_bilinear_reference,
@@ -43,14 +51,6 @@ from torchenv.reference import (  # noqa: E402
     psnr,
     radial_bilinear_reference,
     smooth_env,
-)
-from torchenv.sampling import (  # noqa: E402
-    RadialSample,
-    cube_atlas,
-    cube_sample,
-    equirect_grid,
-    pad_equirect,
-    radial_sample,
 )
 
 
@@ -261,7 +261,7 @@ def py360_c2e(env, s, h):
 _MEM_CHILD = r"""
 import resource, sys, torch
 sys.path.insert(0, sys.argv[1])
-from torchenv.conversion import CubeToEquirect
+from torchenv.core.conversion import CubeToEquirect
 s, h = int(sys.argv[2]), int(sys.argv[3])
 torch.manual_seed(0)
 cube = torch.rand(1, 6, 3, s, s)

@@ -6,9 +6,9 @@
 Writes ``docs/bench_mip.json`` and the speed-versus-accuracy chart ``docs/bench_mip.png``.
 
 * Accuracy: PSNR (peak 1) of each pyramid level >= 1 against the float64 brute-force reference
-  (:func:`torchenv.mip.brute_force_level`: the isotropic kernel summed over every texel with solid-angle
+  (:func:`torchenv.core.mip.brute_force_level`: the isotropic kernel summed over every texel with solid-angle
   weights), in the polar band (|latitude| > 60) and the equatorial band (|latitude| < 30), on a 128x256 map of
-  the sharp-edged and the smooth closed-form environments of :mod:`torchenv.reference`. Methods: ours, the
+  the sharp-edged and the smooth closed-form environments of :mod:`torchenv.testing.reference`. Methods: ours, the
   naive 2x2 chain, the sin-weighted chain, and ``maketx --envlatl`` (OpenImageIO) when it is on PATH.
 * Isotropy: a disc of radius 1.25 degrees at latitudes 0, 45, 75, 85 filtered to level 4 of a 576x1152 map
   (5-degree texels, so every latitude sits on a texel edge; 8 longitudes across one texel average out the
@@ -42,12 +42,12 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import torchenv.mip as mip  # noqa: E402
-from torchenv.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
-from torchenv.lod import pixel_lod  # noqa: E402
-from torchenv.mip import brute_force_level, naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
-from torchenv.reference import caps_env, disc_maps, pinhole_dirs, psnr, second_moment, smooth_env  # noqa: E402
-from torchenv.sampling import RadialSample, _equirect_atlas, radial_sample  # noqa: E402
+import torchenv.core.mip as mip  # noqa: E402
+from torchenv.core.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
+from torchenv.core.lod import pixel_lod  # noqa: E402
+from torchenv.core.mip import brute_force_level, naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
+from torchenv.core.sampling import RadialSample, _equirect_atlas, radial_sample  # noqa: E402
+from torchenv.testing.reference import caps_env, disc_maps, pinhole_dirs, psnr, second_moment, smooth_env  # noqa: E402
 
 METHODS = {"ours": pole_aware_pyramid, "naive": naive_pyramid, "sin-weighted": sin_weighted_pyramid}
 

@@ -1,4 +1,4 @@
-"""Time :func:`torchenv.raster.rasterize` at 1024 x 1024 (one view) on the built-in and the scanned horse.
+"""Time :func:`torchenv.render.raster.rasterize` at 1024 x 1024 (one view) on the built-in and the scanned horse.
 
 Usage (from the repository root, or with the package installed):
 ``PYTHONPATH=. python scripts/bench_raster.py [--size 1024] [--views 1] [--radius 3] [--repeat 5]``.
@@ -15,8 +15,8 @@ from pathlib import Path
 
 import torch
 
-from torchenv.mesh import Mesh, default_horse, load_mesh, normalize_mesh, vertex_normals
-from torchenv.raster import orbit_cameras, rasterize
+from torchenv.render.mesh import Mesh, default_horse, load_mesh, normalize_mesh, vertex_normals
+from torchenv.render.raster import orbit_cameras, rasterize
 
 SCAN = Path(__file__).resolve().parents[2] / "shared" / "data" / "mesh" / "horse.ply"
 

@@ -14,9 +14,9 @@ import torch  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchenv.conversion import cube_to_equirect  # noqa: E402
+from torchenv.core.conversion import cube_to_equirect  # noqa: E402
+from torchenv.core.procedural import default_cube_map  # noqa: E402
 from torchenv.io import linear_to_srgb  # noqa: E402
-from torchenv.procedural import default_cube_map  # noqa: E402
 
 
 def tone(x: torch.Tensor) -> torch.Tensor:

@@ -1,4 +1,4 @@
-"""Build the project's own low-poly horse and write ``models/horse.ply`` (and ``torchenv/data/horse.ply``).
+"""Build the project's own low-poly horse and write ``models/horse.ply`` (and ``torchenv/render/data/horse.ply``).
 
 The horse is a smooth union of round cones and ellipsoids (a signed distance field), cut flat at ``y = 0`` and
 polygonised with naive surface nets on a regular grid (pure numpy, no scikit-image). The grid spacing sets
@@ -221,7 +221,7 @@ def main() -> None:
     if not ok:
         raise SystemExit("horse is not a closed, outward-oriented manifold")
     data = mesh.export(file_type="ply", encoding="binary")
-    for out in (ROOT / "models" / "horse.ply", ROOT / "torchenv" / "data" / "horse.ply"):
+    for out in (ROOT / "models" / "horse.ply", ROOT / "torchenv" / "render" / "data" / "horse.ply"):
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_bytes(data)
         print(f"wrote {out.relative_to(ROOT)}")

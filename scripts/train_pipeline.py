@@ -35,9 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_mip import interleaved_times, median, paired_ratio  # noqa: E402
 
 from torchenv.augment import RandomEquirectRotation, rotate_equirect, rotation_from_angles  # noqa: E402
-from torchenv.geometry import equirect_dirs  # noqa: E402
+from torchenv.core.geometry import equirect_dirs  # noqa: E402
+from torchenv.core.procedural import sky  # noqa: E402
 from torchenv.io import read_equirect, write_equirect  # noqa: E402
-from torchenv.procedural import sky  # noqa: E402
 
 SUFFIXES = (".exr", ".hdr", ".png", ".jpg", ".jpeg", ".tif", ".tiff")
 

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import importlib
 
-from .conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
-from .geometry import (
+from torchenv.core.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
+from torchenv.core.geometry import (
     cube_dirs,
     cube_texel_solid_angle,
     cube_to_dir,
@@ -19,27 +19,49 @@ from .geometry import (
     equirect_texel_solid_angle,
     uv_to_dir,
 )
-from .procedural import default_cube_map, sky
-from .sampling import CubeSample, RadialSample, cube_sample, radial_sample
+from torchenv.core.procedural import default_cube_map, sky
+from torchenv.core.sampling import CubeSample, RadialSample, cube_sample, radial_sample
 
 __version__ = "0.1.0"
 
+# Public names loaded on first use -> their module.
 _LAZY = {
-    "PoleAwareMipPyramid": "mip",
-    "pole_aware_pyramid": "mip",
-    "naive_pyramid": "mip",
-    "cube_mip_chain": "mip",
-    "CubeMipChain": "mip",
-    "ObjectMipLevel": "lod",
-    "pixel_lod": "lod",
-    "PixelLod": "lod",
-    "sin_weighted_pyramid": "mip",
-    "fix_nonfinite": "finite",
-    "NonFiniteError": "finite",
-    "DeferredShading": "shading",
-    "shade": "shading",
+    "PoleAwareMipPyramid": "torchenv.core.mip",
+    "pole_aware_pyramid": "torchenv.core.mip",
+    "naive_pyramid": "torchenv.core.mip",
+    "cube_mip_chain": "torchenv.core.mip",
+    "CubeMipChain": "torchenv.core.mip",
+    "sin_weighted_pyramid": "torchenv.core.mip",
+    "ObjectMipLevel": "torchenv.core.lod",
+    "pixel_lod": "torchenv.core.lod",
+    "PixelLod": "torchenv.core.lod",
+    "fix_nonfinite": "torchenv.core.finite",
+    "NonFiniteError": "torchenv.core.finite",
+    "DeferredShading": "torchenv.render.shading",
+    "shade": "torchenv.render.shading",
 }
-_SUBMODULES = ("finite", "augment", "io", "export", "mesh", "raster", "shading", "mip", "lod", "reference", "demo")
+# Modules by their short names (``torchenv.mip``, ``torchenv.native``, ...), as before the subpackages.
+_SUBMODULES = {
+    "geometry": "torchenv.core.geometry",
+    "sampling": "torchenv.core.sampling",
+    "conversion": "torchenv.core.conversion",
+    "mip": "torchenv.core.mip",
+    "lod": "torchenv.core.lod",
+    "finite": "torchenv.core.finite",
+    "procedural": "torchenv.core.procedural",
+    "mesh": "torchenv.render.mesh",
+    "raster": "torchenv.render.raster",
+    "shading": "torchenv.render.shading",
+    "native": "torchenv._kernels.native",
+    "reference": "torchenv.testing.reference",
+    "augment": "torchenv.augment",
+    "io": "torchenv.io",
+    "export": "torchenv.export",
+    "demo": "torchenv.demo",
+    "core": "torchenv.core",
+    "render": "torchenv.render",
+    "testing": "torchenv.testing",
+}
 
 __all__ = [
     "CubeToEquirect",
@@ -66,7 +88,7 @@ __all__ = [
 
 def __getattr__(name: str):
     if name in _LAZY:
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
+        return getattr(importlib.import_module(_LAZY[name]), name)
     if name in _SUBMODULES:
-        return importlib.import_module(f".{name}", __name__)
+        return importlib.import_module(_SUBMODULES[name])
     raise AttributeError(f"module 'torchenv' has no attribute {name!r}")

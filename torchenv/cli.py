@@ -15,7 +15,7 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-DEFAULT_ENV = "@default"  # the embedded procedural environment (torchenv.procedural)
+DEFAULT_ENV = "@default"  # the embedded procedural environment (torchenv.core.procedural)
 DEFAULT_FACE = 256  # face size of the embedded environment for convert, unless --face-size
 _IMAGE_EXTS = {".exr", ".hdr", ".tif", ".tiff", ".png", ".jpg", ".jpeg"}
 
@@ -29,8 +29,8 @@ def _load_env(path: str, layout: str | None, face_size: int = DEFAULT_FACE, fix_
 
     The embedded map is finite by construction, so it needs no check.
     """
-    from . import io
-    from .procedural import default_cube_map
+    from torchenv import io
+    from torchenv.core.procedural import default_cube_map
 
     if path == DEFAULT_ENV:
         return "cube", default_cube_map(face_size)
@@ -58,7 +58,7 @@ def _out_layout(dst: Path, args: argparse.Namespace) -> str:
 
 
 def _plan_one(src: str, dst: Path, args: argparse.Namespace) -> _Job:
-    from . import io
+    from torchenv import io
 
     if src == DEFAULT_ENV:
         kind, size, reads = "cube", args.face_size or DEFAULT_FACE, []
@@ -144,8 +144,8 @@ def _check_plan(jobs: list[_Job]) -> None:
 
 
 def _convert_one(job: _Job, args: argparse.Namespace) -> str:
-    from . import io
-    from .conversion import cube_to_equirect, equirect_to_cube
+    from torchenv import io
+    from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
 
     kind, env = _load_env(job.src, args.layout, args.face_size or DEFAULT_FACE, args.fix_nan)
     to = args.to or _other_kind(kind)
@@ -181,7 +181,7 @@ def _inputs(src: str) -> list[str]:
 def cmd_convert(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .io import CUBE_LAYOUTS
+    from torchenv.io import CUBE_LAYOUTS
 
     if args.layout is not None and args.layout not in (*CUBE_LAYOUTS, "equirect"):
         raise UsageError(f"unknown --layout {args.layout!r}; use one of equirect, {', '.join(CUBE_LAYOUTS)}")
@@ -236,7 +236,7 @@ def _one_line(e: BaseException) -> str:
 @contextlib.contextmanager
 def _report_fixes(command: str) -> Iterator[None]:
     """Print each ``--fix-nan`` report of the map readers as one line; other warnings show as usual."""
-    from .io import FixedNonFiniteWarning
+    from torchenv.io import FixedNonFiniteWarning
 
     with warnings.catch_warnings():
         warnings.simplefilter("always", FixedNonFiniteWarning)  # every file's report, not only the first
@@ -305,7 +305,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=cmd_convert)
 
     try:
-        from .demo import add_demo_commands
+        from torchenv.demo import add_demo_commands
     except ImportError:  # the demo is optional for the converter
         pass
     else:

@@ -5,14 +5,14 @@ translation). The samplers and converters become one or two ``GridSample`` nodes
 ``padding_mode="border"`` with ``align_corners=0``; the dynamo exporter emits opset 18 at the least), their
 index tables and sampling grids stored as constants. The exported graphs treat the poles, the seam with either
 sign of zero, and zero or non-finite directions as eager torch does (see
-:func:`torchenv.geometry.dir_to_lonlat`); ``mode="area"`` conversions export as a gather and a scatter-add.
-:class:`~torchenv.mip.PoleAwareMipPyramid` exports with one graph output per level, its row filters as real
+:func:`torchenv.core.geometry.dir_to_lonlat`); ``mode="area"`` conversions export as a gather and a scatter-add.
+:class:`~torchenv.core.mip.PoleAwareMipPyramid` exports with one graph output per level, its row filters as real
 matmuls with DFT tables (ONNX graphs have no complex tensors), so the graph's tables and work per row grow as
 ``W^2``: about 14 MB of constants at 512 x 1024.
 
 Example:
     >>> import torch
-    >>> from torchenv.sampling import RadialSample
+    >>> from torchenv.core.sampling import RadialSample
     >>> tex, dirs = torch.rand(1, 3, 8, 16), torch.randn(1, 4, 4, 3)
     >>> path = export_onnx(RadialSample(), (tex, dirs), "radial.onnx")  # doctest: +SKIP
     >>> run_onnx(path, tex, dirs)[0].shape  # doctest: +SKIP
@@ -57,8 +57,8 @@ def export_onnx(
     constants are stored inside the file (ONNX's protobuf limit of 2 GiB applies).
 
     Args:
-        module: the layer, e.g. :class:`~torchenv.sampling.RadialSample` or
-            :class:`~torchenv.conversion.CubeToEquirect`.
+        module: the layer, e.g. :class:`~torchenv.core.sampling.RadialSample` or
+            :class:`~torchenv.core.conversion.CubeToEquirect`.
         example_args: positional inputs of ``forward``. Tensors become graph inputs; other values (and the
             sizes not declared dynamic) are fixed in the graph. A pyramid (a list of tensors) becomes one
             input per level.

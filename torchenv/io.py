@@ -1,7 +1,7 @@
 """Reading and writing environment maps with OpenImageIO.
 
 Images are ``(C, H, W)`` float32 tensors, equirect maps ``(1, C, H, 2H)`` and cube maps ``(1, 6, C, S, S)``
-in the conventions of :mod:`torchenv.geometry` (GL face order, each face used exactly as the file stores
+in the conventions of :mod:`torchenv.core.geometry` (GL face order, each face used exactly as the file stores
 it, row 0 at the top). Values are linear and never clamped, except where the file format cannot hold them:
 
 * ``.exr``: any channel count, ``dtype`` ``'float'`` (default, exact) or ``'half'`` (beyond 65504 is inf).
@@ -15,9 +15,9 @@ gives the same values; pass ``srgb=True`` to decode or encode the sRGB transfer 
 2 or 4 channels, stays linear). Alpha is stored as given, never premultiplied or divided out.
 
 Non-finite texels: the map readers (:func:`read_equirect`, :func:`read_cube`, :func:`read_env`) check the map
-once, as :mod:`torchenv.finite` sets out: by default a NaN or inf texel raises
-:class:`~torchenv.finite.NonFiniteError` naming the file and the counts; ``fix_nonfinite=True`` replaces each by
-the mean of its finite neighbours (:func:`torchenv.finite.fix_nonfinite`; longitude wraps in an equirect map,
+once, as :mod:`torchenv.core.finite` sets out: by default a NaN or inf texel raises
+:class:`~torchenv.core.finite.NonFiniteError` naming the file and the counts; ``fix_nonfinite=True`` replaces each by
+the mean of its finite neighbours (:func:`torchenv.core.finite.fix_nonfinite`; longitude wraps in an equirect map,
 each cube face on its own) and reports how many with a :class:`FixedNonFiniteWarning`. :func:`read_image` is a
 plain image reader and does not check (a G-buffer may hold NaN on purpose).
 
@@ -53,8 +53,8 @@ import OpenImageIO as oiio
 import torch
 from torch import Tensor
 
-from torchenv.finite import NonFiniteError, count_nonfinite, describe, fix_nonfinite
-from torchenv.geometry import FACE_NAMES
+from torchenv.core.finite import NonFiniteError, count_nonfinite, describe, fix_nonfinite
+from torchenv.core.geometry import FACE_NAMES
 
 __all__ = [
     "CUBE_LAYOUTS",

@@ -1,0 +1,202 @@
+"""ONNX export: the layers run in onnxruntime as in eager torch (max abs difference <= 1e-4).
+
+Directions include the poles, the seam with both signs of zero, ``x = +-0`` and ``y = -0``, zero, NaN and inf
+vectors; every export has a dynamic batch (and dynamic direction-image sizes for the samplers) and is run on
+other sizes than the example's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torch.export import Dim
+
+from torchenv.core.conversion import CubeToEquirect, EquirectToCube
+from torchenv.core.sampling import CubeSample, RadialSample, _cube_atlas_border, _cube_border_ids
+from torchenv.export import MIN_OPSET, export_onnx, run_onnx
+
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnxscript")
+
+TOL = 1e-4
+BATCH, ROWS, COLS = Dim("B"), Dim("h"), Dim("w")
+NAN, INF = float("nan"), float("inf")
+NORTH = (0.0, 1.0, 0.0)
+
+# (4, 6, 3): where the exported atan2 and signed zeros could go wrong.
+RADIAL_EDGES = torch.tensor(
+    [
+        # poles, scaled, with signed zeros
+        [(0, 2, 0), (0, -2, 0), (0, 1e-3, 0), (-0.0, -0.5, -0.0), (0.0, 3, -0.0), (-0.0, -3, 0.0)],
+        # the seam: z = +-0 with x < 0 (and the opposite meridian)
+        [(-1, 0, 0.0), (-1, 0, -0.0), (-2, 0.7, 0.0), (-2, -0.7, -0.0), (1, 0, 0.0), (1, 0, -0.0)],
+        # x = +-0 with z != 0, and y = -0
+        [(0, 0, 1), (-0.0, 0, 1), (0.0, 0.5, -1), (-0.0, -0.5, -1), (1, -0.0, 1), (-1, -0.0, -1)],
+        # degenerate: zero, NaN and inf vectors
+        [(0, 0, 0), (-0.0, -0.0, -0.0), (NAN, 0, 0), (1, NAN, 1), (NAN, NAN, NAN), (INF, 0, 0)],
+    ]
+)
+# (3, 6, 3): cube face edges and corners (ties between axes), face centres, degenerate vectors.
+CUBE_EDGES = torch.tensor(
+    [
+        [(1, 1, 0), (1, 1, 1), (-1, -1, -1), (1, -1, 0), (0, 1, 1), (-1, 0, -1)],
+        [(1, 1, -1), (-2, 2, 2), (0.5, -0.5, 0.5), (0, -1, 1), (-1, 1, -0.0), (1, 0, 0)],
+        [(0, 0, -1), (0, 0, 0), (NAN, 0, 0), (0, INF, 0), (-0.0, -0.0, -0.0), (0, -1, 0)],
+    ]
+)
+DEGENERATE = RADIAL_EDGES[3]  # the rows of RADIAL_EDGES that must give the north-pole lookup
+
+
+def _dirs(edges: Tensor, batch: int, rows: int) -> Tensor:
+    """Directions ``(batch, len(edges) + rows, 6, 3)``: the edge cases, then random ones."""
+    return torch.cat([edges.expand(batch, -1, -1, -1), torch.randn(batch, rows, edges.shape[1], 3)], 1)
+
+
+def _check(path, module: nn.Module, *inputs) -> np.ndarray:
+    """Assert that the ONNX model and eager torch agree on ``inputs``, finitely; return the ONNX output."""
+    flat = [t for x in inputs for t in (x if isinstance(x, list) else [x])]
+    got = run_onnx(path, *flat)[0]
+    with torch.no_grad():
+        want = module(*inputs).numpy()
+    assert got.shape == want.shape
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, want, rtol=0, atol=TOL)
+    return got
+
+
+def _cube(batch: int, size: int = 4, channels: int = 3) -> Tensor:
+    return torch.rand(batch, 6, channels, size, size)
+
+
+# --------------------------------------------------------------------------------------------- samplers
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "nearest"])
+def test_radial_sample(tmp_path, mode: str) -> None:
+    module = RadialSample(mode)
+    dyn = ({0: BATCH}, {0: BATCH, 1: ROWS, 2: COLS})
+    path = export_onnx(module, (torch.rand(2, 3, 8, 16), _dirs(RADIAL_EDGES, 2, 1)), tmp_path / "r.onnx", dyn)
+    # The example's sizes, then other batches and direction images (the edge cases in each).
+    for batch, rows, cols in ((2, 1, 6), (3, 3, 5), (1, 0, 6)):
+        tex = torch.rand(batch, 3, 8, 16)
+        got = _check(path, module, tex, _dirs(RADIAL_EDGES, batch, rows)[..., :cols, :])
+        north = module(tex, torch.tensor(NORTH).expand(batch, 1, 1, 3)).numpy()[:, :, 0, 0]
+        # Zero and non-finite directions look up the north pole; the seam has one value for both zeros.
+        for j in range(cols):
+            np.testing.assert_allclose(got[:, :, 3, j], north, rtol=0, atol=TOL)
+        np.testing.assert_allclose(got[:, :, 1, 0], got[:, :, 1, 1], rtol=0, atol=TOL)
+        np.testing.assert_allclose(got[:, :, 0, 0], got[:, :, 0, 4], rtol=0, atol=TOL)  # both +Y
+
+
+def test_radial_signed_zeros_in_reference_runtime(tmp_path) -> None:
+    """onnxruntime's Where drops the sign of a selected -0; the ONNX reference runtime keeps it.
+
+    The exported atan2 (Atan(y / x) and comparisons) is wrong for x = -0, y = -0 and at the south pole, which
+    only the guards in ``dir_to_lonlat`` fix; this checks them where signed zeros reach the atan2 intact.
+    """
+    reference = pytest.importorskip("onnx.reference")
+    module = RadialSample("bilinear")
+    tex, dirs = torch.rand(1, 2, 8, 16), RADIAL_EDGES.unsqueeze(0)
+    # The reference GridSample knows only the opset-20 mode names.
+    path = export_onnx(module, (tex, dirs), tmp_path / "radial20.onnx", opset=20)
+    with np.errstate(divide="ignore"):  # the exported atan2 divides by zero on the axis, as intended
+        got = reference.ReferenceEvaluator(str(path)).run(None, {"tex": tex.numpy(), "dirs": dirs.numpy()})[0]
+    np.testing.assert_allclose(got, module(tex, dirs).numpy(), rtol=0, atol=TOL)
+    _check(path, module, tex, dirs)  # and opset 20 in onnxruntime
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "nearest"])
+def test_cube_sample(tmp_path, mode: str) -> None:
+    module = CubeSample(mode)
+    # Export first with cold caches: the index tables must be built as real tensors, not the tracer's fakes.
+    _cube_border_ids.cache_clear()
+    _cube_atlas_border.cache_clear()
+    dyn = ({0: BATCH}, {0: BATCH, 1: ROWS, 2: COLS})
+    path = export_onnx(module, (_cube(2), _dirs(CUBE_EDGES, 2, 1)), tmp_path / "cube.onnx", dyn)
+    for batch, rows, first in ((2, 1, 0), (3, 4, 1), (1, 0, 1)):
+        cube = _cube(batch)
+        got = _check(path, module, cube, _dirs(CUBE_EDGES, batch, rows)[..., first:, :])
+        north = module(cube, torch.tensor(NORTH).expand(batch, 1, 1, 3)).numpy()[:, :, 0, 0]
+        for j in range(1, 5):  # (0, 0, 0), NaN, inf and -0 vectors: the centre of +Y
+            np.testing.assert_allclose(got[:, :, 2, j - first], north, rtol=0, atol=TOL)
+
+
+# --------------------------------------------------------------------------------------------- conversions
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "area"])
+def test_cube_to_equirect(tmp_path, mode: str) -> None:
+    module = CubeToEquirect(8, mode)
+    path = export_onnx(module, (_cube(2, 6),), tmp_path / "c2e.onnx", ({0: BATCH},))
+    for batch in (1, 2, 3):
+        _check(path, module, _cube(batch, 6))
+
+
+@pytest.mark.parametrize("mode", ["bilinear", "area"])
+def test_equirect_to_cube(tmp_path, mode: str) -> None:
+    module = EquirectToCube(4, mode)
+    path = export_onnx(module, (torch.rand(2, 3, 8, 16),), tmp_path / "e2c.onnx", ({0: BATCH},))
+    for batch in (1, 2, 3):
+        _check(path, module, torch.rand(batch, 3, 8, 16))
+
+
+# --------------------------------------------------------------------------------------------- mipmaps
+
+
+def _pyramid(level0: Tensor) -> list[Tensor]:
+    """Three levels, each the 2x2 mean of the previous (the faces of a cube are pooled as images)."""
+    flat = level0.flatten(0, -4)
+    levels = [flat, F.avg_pool2d(flat, 2), F.avg_pool2d(flat, 4)]
+    return [t.view(*level0.shape[:-2], *t.shape[-2:]) for t in levels]
+
+
+@pytest.mark.parametrize("kind", ["radial", "cube"])
+def test_trilinear_through_the_atlas(tmp_path, kind: str) -> None:
+    """``linear-mipmap-linear`` with a per-pixel lod: the packed atlases of a 3-level pyramid."""
+
+    def level0(b: int) -> Tensor:
+        return torch.rand(b, 3, 16, 32) if kind == "radial" else _cube(b, 8)
+
+    module = (RadialSample if kind == "radial" else CubeSample)("linear-mipmap-linear")
+    edges = RADIAL_EDGES if kind == "radial" else CUBE_EDGES
+    dirs = _dirs(edges, 2, 1)
+    lod = torch.rand(dirs.shape[:3]) * 3 - 0.5  # clamped below 0 and above the last level too
+    dyn = {0: BATCH, 1: ROWS, 2: COLS}
+    args = (_pyramid(level0(2)), dirs, lod)
+    path = export_onnx(module, args, tmp_path / "mip.onnx", ([{0: BATCH}] * 3, dyn, dyn))
+    _check(path, module, *args)
+    dirs = _dirs(edges, 3, 2)[..., :5, :]
+    lod = torch.rand(dirs.shape[:3]) * 4 - 1
+    lod[0, 0, :4] = torch.tensor([NAN, 0.0, 1.0, 2.0])  # NaN falls back to level 0; integer levels
+    _check(path, module, _pyramid(level0(3)), dirs, lod)
+
+
+# --------------------------------------------------------------------------------------------- helpers
+
+
+class _Double(nn.Module):
+    def forward(self, x: Tensor) -> Tensor:
+        return x * 2
+
+
+def test_export_onnx_file_handling(tmp_path) -> None:
+    path = tmp_path / "sub" / "double.onnx"
+    module = _Double().train()
+    x = torch.rand(2, 3)
+    assert export_onnx(module, (x,), path) == path
+    assert module.training  # restored after the export in eval mode
+    np.testing.assert_allclose(run_onnx(path, x)[0], 2 * x.numpy())
+    before = path.read_bytes()
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        export_onnx(module, (x,), path)
+    assert path.read_bytes() == before
+    export_onnx(module, (torch.rand(4, 3),), path, overwrite=True)
+    assert run_onnx(path, torch.rand(4, 3))[0].shape == (4, 3)  # the new, static (4, 3) model
+    assert sorted(p.name for p in path.parent.iterdir()) == ["double.onnx"]  # no temporary file left
+    with pytest.raises(ValueError, match="opset"):
+        export_onnx(module, (x,), tmp_path / "old.onnx", opset=MIN_OPSET - 1)
+    with pytest.raises(ValueError, match="takes 1 inputs"):
+        run_onnx(path, x, x)

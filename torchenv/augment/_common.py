@@ -1,0 +1,29 @@
+"""Shared pieces of the augmentations: rotation modes, the viewer's axes, refusals, resample flags."""
+
+
+from __future__ import annotations
+
+from typing import Any
+
+from kornia.constants import Resample
+
+from torchenv.core._checks import check_choice
+
+ROTATION_MODES = ("bilinear", "nearest", "area")
+# OpenCV camera axes (right, down, forward) of the panorama's viewer (-Z, -Y, -X), as the columns of a matrix.
+_VIEWER_AXES = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0))
+
+
+def _refuse(kind: str) -> NotImplementedError:
+    return NotImplementedError(
+        f"{kind} cannot follow a panorama rotation: its recorded transform is a 3-D rotation of directions "
+        "(B, 3, 3), not a pixel homography, and a box or point on an equirect map does not stay a box or a "
+        "point under it. Rotate directions with the recorded transform_matrix instead, or pass only "
+        "'input' and 'mask' data keys."
+    )
+
+
+
+def _resample_mode(value: Any, allowed: tuple[str, ...]) -> str:
+    mode = value.name.lower() if isinstance(value, Resample) else value
+    return check_choice(mode, allowed, "resample")

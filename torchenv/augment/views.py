@@ -1,0 +1,227 @@
+"""Perspective views of equirect maps: the deterministic core and the kornia augmentation."""
+
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import kornia.augmentation as K
+import torch
+import torch.nn.functional as F
+from kornia.augmentation import random_generator as rg
+from kornia.constants import Resample
+from torch import Tensor
+
+from torchenv.core._checks import check_choice, check_equirect, check_float, check_memory, check_size, compute_dtype
+from torchenv.core.geometry import equirect_dirs
+from torchenv.core.sampling import (
+    radial_sample,
+)
+
+from ._common import _VIEWER_AXES, _resample_mode
+from .rotation import rotation_from_angles
+
+# --------------------------------------------------------------------------------------------- views
+
+
+def _intrinsics(fov: Tensor, size: tuple[int, int]) -> Tensor:
+    # OpenCV pinhole of a horizontal field of view (degrees): square pixels, centred principal point.
+    h, w = size
+    f = (w / 2) / torch.tan(torch.deg2rad(fov) / 2)
+    zero, one = torch.zeros_like(f), torch.ones_like(f)
+    rows = (f, zero, zero + (w - 1) / 2, zero, f, zero + (h - 1) / 2, zero, zero, one)
+    return torch.stack(rows, -1).view(*f.shape, 3, 3)
+
+
+def _camera_to_world(rotation: Tensor) -> Tensor:
+    # The viewer's OpenCV axes, turned by R^T: the viewer of the rotated panorama (module docstring).
+    axes = rotation.new_tensor(_VIEWER_AXES).t()  # columns right, down, forward
+    return rotation.transpose(-1, -2) @ axes
+
+
+def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[int, int],
+                     mode: str = "bilinear") -> tuple[Tensor, Tensor, Tensor]:
+    r"""Pinhole views ``(B, C, h, w)`` of equirect maps, and their cameras.
+
+    The camera is the panorama's viewer (centre pixel, module docstring) turned like
+    :func:`rotate_equirect` turns it: the view is the centre of ``rotate_equirect(equi, rotation)``. Cameras
+    follow OpenCV: ``x`` right, ``y`` down, looking along ``+z``; a world direction ``d`` lands on pixel
+    ``(x, y)`` (pixel centres at integers, ``(0, 0)`` top-left, as in kornia) with ``(x, y, 1) ~ K R_wc d``.
+
+    Args:
+        equi: ``(B, C, H, 2H)`` maps.
+        rotation: ``(B, 3, 3)`` rotations (see :func:`rotation_from_angles`).
+        fov: ``(B,)`` horizontal fields of view in degrees, in ``(0, 180)``.
+        size: ``(h, w)`` of the views.
+        mode: ``"bilinear"`` or ``"nearest"`` (:func:`torchenv.core.sampling.radial_sample`).
+
+    Returns:
+        ``(views, K, R_wc)``: views ``(B, C, h, w)``; intrinsics ``K`` ``(B, 3, 3)`` in pixels (square pixels,
+        ``f = (w / 2) / tan(fov / 2)``, principal point ``((w - 1) / 2, (h - 1) / 2)``); world-to-camera
+        rotations ``R_wc`` ``(B, 3, 3)`` (their rows are the camera's right, down and forward in the world).
+
+    Example:
+        >>> R = rotation_from_angles(torch.tensor([45.0]), torch.tensor([10.0]), torch.tensor([0.0]))
+        >>> views, K, R_wc = perspective_view(torch.rand(1, 3, 32, 64), R, torch.tensor([90.0]), (24, 32))
+        >>> views.shape, K[0, 0, 0].item()
+        (torch.Size([1, 3, 24, 32]), 16.0)
+    """
+    check_equirect(equi, "equi")
+    check_choice(mode, ("bilinear", "nearest"), "mode")
+    h, w = (check_size(s, "size") for s in size)
+    b = equi.shape[0]
+    # Views, directions and grids: about 12 values per pixel and channel plane.
+    check_memory(b * h * w * (equi.shape[1] + 12) * 8, f"perspective views of {h} x {w} (batch {b})", equi.device)
+    rotation, fov = check_float(rotation, "rotation"), check_float(fov, "fov")
+    if rotation.shape != (b, 3, 3) or fov.shape != (b,):
+        raise ValueError(f"rotation must be ({b}, 3, 3) and fov ({b},), got {tuple(rotation.shape)} and "
+                         f"{tuple(fov.shape)}")
+    dtype = compute_dtype(equi)
+    rotation, fov = rotation.to(equi.device, dtype), fov.to(equi.device, dtype)
+    if bool(((fov <= 0) | (fov >= 180)).any()):
+        raise ValueError(f"fov must be in (0, 180) degrees, got {fov.tolist()}")
+    intr = _intrinsics(fov, (h, w))
+    c2w = _camera_to_world(rotation)
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=equi.device),
+                            torch.arange(w, dtype=dtype, device=equi.device), indexing="ij")
+    pix = torch.stack([xs, ys, torch.ones_like(xs)], -1).view(1, -1, 3)  # homogeneous pixel centres
+    rays = pix @ (c2w @ torch.linalg.inv(intr)).transpose(1, 2)  # (B, h w, 3) world directions
+    views = radial_sample(equi, rays.view(b, h, w, 3), mode)
+    return views, intr, c2w.transpose(1, 2)
+
+
+
+class RandomPerspectiveView(K.GeometricAugmentationBase2D):
+    r"""Random perspective crops ``(B, C, h, w)`` of equirect panoramas, with their cameras for labels.
+
+    Each sample draws a view direction (``yaw``, ``pitch``), a ``roll`` and a horizontal ``fov`` (degrees) and
+    is rendered by :func:`perspective_view`: the camera is the panorama's viewer turned by
+    ``R = R_Y(yaw) R_Z(pitch) R_X(roll)`` (positive yaw looks right, i.e. toward larger ``u``, positive
+    pitch up; yaw 0, pitch 0 looks at the panorama's centre pixel). With ``uniform_sphere`` (the default) the
+    pitch is drawn so that view directions are uniform on the sphere band between the pitch limits
+    (``sin(pitch)`` uniform); otherwise the pitch is uniform in degrees.
+
+    Cameras (OpenCV: ``x`` right, ``y`` down, looking along ``+z``): ``_params["intrinsics"]`` ``K``
+    ``(B, 3, 3)`` in pixels and ``_params["rotation"]`` ``R_wc`` ``(B, 3, 3)`` world-to-camera, so a world
+    direction ``d`` projects to the pixel ``(x, y, 1) ~ K R_wc d``; :meth:`camera` returns them. With
+    ``return_camera=True`` the call returns ``(views, K, R_wc)`` (not composable in
+    ``AugmentationSequential``, which expects a tensor). ``transform_matrix`` records the projections
+    ``P = K R_wc`` (world direction to homogeneous pixel) and ``inverse()`` projects views back onto a
+    panorama of the input's size (zeros outside the views). Boxes and keypoints raise
+    ``NotImplementedError``. Every sample is cropped (a crop changes the shape, so it cannot be skipped).
+
+    Args:
+        size: ``(h, w)`` of the views.
+        fov: a number or a ``(min, max)`` range of horizontal fields of view, degrees in ``(0, 180)``.
+        yaw: a number ``x`` for ``(-x, x)`` or a range, degrees (default: all directions).
+        pitch: as ``yaw``, within ``[-90, 90]``.
+        roll: as ``yaw``.
+        uniform_sphere: draw the pitch uniformly in ``sin(pitch)``.
+        resample: ``"bilinear"`` or ``"nearest"``.
+        same_on_batch: one draw for the whole batch.
+        return_camera: return ``(views, K, R_wc)`` instead of the views.
+
+    Example:
+        >>> _ = torch.manual_seed(0)
+        >>> aug = RandomPerspectiveView((48, 64), fov=(60.0, 90.0))
+        >>> views = aug(torch.rand(4, 3, 64, 128))
+        >>> views.shape, aug.camera()[0].shape
+        (torch.Size([4, 3, 48, 64]), torch.Size([4, 3, 3]))
+    """
+
+    def __init__(
+        self,
+        size: tuple[int, int],
+        fov: float | tuple[float, float] = (60.0, 90.0),
+        yaw: float | tuple[float, float] = 180.0,
+        pitch: float | tuple[float, float] = 90.0,
+        roll: float | tuple[float, float] = 0.0,
+        uniform_sphere: bool = True,
+        resample: str | Resample = "bilinear",
+        same_on_batch: bool = False,
+        return_camera: bool = False,
+    ) -> None:
+        super().__init__(p=1.0, same_on_batch=same_on_batch, keepdim=False)
+        if not (isinstance(size, Sequence) and len(size) == 2):
+            raise ValueError(f"size must be (h, w), got {size!r}")
+        self.size = (check_size(size[0], "size[0]"), check_size(size[1], "size[1]"))
+        fov_range = (float(fov), float(fov)) if isinstance(fov, int | float) else tuple(map(float, fov))
+        if len(fov_range) != 2 or not 0 < fov_range[0] <= fov_range[1] < 180:
+            raise ValueError(f"fov must be a number or a (min, max) range in (0, 180) degrees, got {fov!r}")
+        lo, hi = (-float(pitch), float(pitch)) if isinstance(pitch, int | float) else tuple(map(float, pitch))
+        if not -90 <= lo <= hi <= 90:
+            raise ValueError(f"pitch must be a number or a (min, max) range in [-90, 90] degrees, "
+                             f"got {pitch!r}")
+        pitch_sampler = ((math.sin(math.radians(lo)), math.sin(math.radians(hi))), "pitch_sin", None, None) \
+            if uniform_sphere else ((lo, hi), "pitch", None, None)
+        self._param_generator = rg.PlainUniformGenerator(
+            (yaw, "yaw", 0.0, (-360.0, 360.0)), pitch_sampler, (roll, "roll", 0.0, (-360.0, 360.0)),
+            (fov_range, "fov", None, None),
+        )
+        self.flags = {"resample": _resample_mode(resample, ("bilinear", "nearest"))}
+        self.return_camera = bool(return_camera)
+
+    def generate_parameters(self, batch_shape: tuple[int, ...]) -> dict[str, Tensor]:
+        params = super().generate_parameters(batch_shape)
+        if "pitch_sin" in params:
+            params["pitch"] = torch.rad2deg(torch.asin(params.pop("pitch_sin").clamp(-1, 1)))
+        rot = rotation_from_angles(params["yaw"], params["pitch"], params["roll"])
+        params["rotation"] = _camera_to_world(rot).transpose(1, 2)
+        params["intrinsics"] = _intrinsics(params["fov"], self.size)
+        return params
+
+    def camera(self, params: dict[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
+        """``(K, R_wc)`` ``(B, 3, 3)`` of the last call (or of ``params``), computed from the angles."""
+        params = self._params if params is None else params
+        if not params:
+            raise RuntimeError("no views drawn yet: call the augmentation first, or pass params")
+        rot = rotation_from_angles(params["yaw"], params["pitch"], params["roll"])
+        return _intrinsics(params["fov"], self.size), _camera_to_world(rot).transpose(1, 2)
+
+    def compute_transformation(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any]
+                               ) -> Tensor:
+        intr, r_wc = self.camera(params)
+        return (intr @ r_wc).to(device=input.device, dtype=input.dtype)
+
+    def apply_transform(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any],
+                        transform: Tensor | None = None) -> Tensor:
+        mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
+        rot = rotation_from_angles(params["yaw"], params["pitch"], params["roll"]).to(input.device)
+        return perspective_view(input, rot, params["fov"].to(input.device), self.size, mode)[0]
+
+    def inverse_transform(self, input: Tensor, flags: dict[str, Any], transform: Tensor | None = None,
+                          size: tuple[int, int] | None = None) -> Tensor:
+        if not isinstance(transform, Tensor) or size is None:
+            raise TypeError("inverse needs the inverse projections (B, 3, 3) and the panorama size")
+        b, c, h, w = input.shape
+        dtype = compute_dtype(input)
+        proj = torch.linalg.inv(transform.to(device=input.device, dtype=dtype))  # back to P = K R_wc
+        dirs = equirect_dirs(size[0], input.device, dtype).view(1, -1, 3)
+        pix = dirs @ proj.transpose(1, 2)  # (B, H W, 3) homogeneous pixels
+        front = pix[..., 2] > 0
+        z = torch.where(front, pix[..., 2], torch.ones_like(pix[..., 2]))
+        grid = torch.stack([(2 * pix[..., 0] / z + 1) / w - 1, (2 * pix[..., 1] / z + 1) / h - 1], -1)
+        grid = torch.where(front.unsqueeze(-1), grid, torch.full_like(grid, -2.0))  # behind: outside the view
+        mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
+        out = F.grid_sample(input.to(dtype), grid.view(b, size[0], size[1], 2), mode=mode,
+                            padding_mode="zeros", align_corners=False)
+        return out.to(input.dtype)
+
+    def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Any:
+        views = super().forward(input, params=params, **kwargs)
+        if not self.return_camera:
+            return views
+        return (views, *self.camera())
+
+    def transform_boxes(self, *args: Any, **kwargs: Any) -> Any:
+        raise NotImplementedError("Boxes cannot follow a perspective view of a panorama: its recorded "
+                                  "transform projects directions, it is not a pixel homography")
+
+    def transform_keypoints(self, *args: Any, **kwargs: Any) -> Any:
+        raise NotImplementedError("Keypoints cannot follow a perspective view of a panorama: its recorded "
+                                  "transform projects directions, it is not a pixel homography")
+
+    inverse_boxes = transform_boxes
+    inverse_keypoints = transform_keypoints

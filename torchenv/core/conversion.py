@@ -1,0 +1,576 @@
+"""Conversion between cube maps ``(B, 6, C, S, S)`` and equirect maps ``(B, C, H, 2H)``.
+
+Two modes:
+
+* ``"bilinear"``: point sampling at the output texel centres through the seamless padded textures of
+  :mod:`torchenv.core.sampling`. The sampling grid depends only on the sizes, so it is computed once per
+  (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample`` (on the
+  CPU in float32 without gradients, one gather of cached bilinear taps in :mod:`torchenv._kernels.native`).
+* ``"area"``: each output texel is the solid-angle-weighted mean of the source texels over the texel's
+  footprint on the sphere, each source texel weighted by the solid angle it shares with the footprint. The
+  footprint is cut into equal-solid-angle strata finer than half a source texel, each stratum credited to the
+  source texel it falls in; the weights form one sparse matrix per size pair (cached), so a conversion is one
+  sparse-dense product. Where an output texel is smaller than a source texel in both directions (the output is
+  finer there) the strata take bilinear taps instead, so magnified regions are not blocky. Use it wherever the
+  output is coarser than the source anywhere: equirect rows near the poles are heavily oversampled, and a
+  cube-face corner texel covers less solid angle than a centre one. Building the weights costs seconds for
+  megapixel maps (once per size pair and device); the product itself costs 2-3x bilinear sampling (it reads
+  every source texel; on the CPU in float32 it is a native sparse-row kernel).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from torchenv._kernels import native
+from torchenv._runtime import capturing_graph, constant_cache
+from torchenv.core._checks import check_choice, check_cube, check_equirect, check_memory, check_size, compute_dtype
+from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
+from torchenv.core.sampling import (
+    cube_atlas,
+    cube_grid,
+    cube_padded_ids,
+    equirect_grid,
+    grid_sample_parallel,
+    pad_equirect,
+)
+
+__all__ = ["cube_to_equirect", "equirect_to_cube", "CubeToEquirect", "EquirectToCube", "CONVERSION_MODES"]
+
+CONVERSION_MODES = ("bilinear", "area")
+# Above this, grids are made per chunk of output rows instead of cached, and the cube atlas per channel,
+# so that huge conversions stay within input + output + about 1 GiB.
+_CACHE_BYTES = 256 << 20
+_CHUNK_TEXELS = 1 << 20
+
+
+# --------------------------------------------------------------------------------------------- bilinear
+
+
+def _c2e_grid_rows(height: int, size: int, r0: int, r1: int, device, dtype) -> Tensor:
+    w = 2 * height
+    u = (torch.arange(w, device=device, dtype=torch.float64) + 0.5) / w
+    v = (torch.arange(r0, r1, device=device, dtype=torch.float64) + 0.5) / height
+    d = uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1))
+    face, s, t = cube_coords(d)
+    return cube_grid(face, s, t, 0, 0, size, size + 2, 6 * (size + 2)).to(dtype).unsqueeze(0)
+
+
+@constant_cache(maxsize=16)
+def _c2e_grid(height: int, size: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    grid = torch.empty(1, height, 2 * height, 2, device=device, dtype=dtype)
+    step = max(1, _CHUNK_TEXELS // (2 * height))  # float64 geometry in chunks: transient memory stays small
+    for r0 in range(0, height, step):
+        grid[:, r0 : r0 + step] = _c2e_grid_rows(height, size, r0, min(height, r0 + step), device, dtype)
+    return grid
+
+
+@constant_cache(maxsize=16)
+def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    lon, colat = dir_to_lonlat(cube_dirs(size, device, torch.float64))
+    return equirect_grid(lon, colat, 0, 0, 2 * height, height, 2 * height + 2, height + 2).to(dtype)
+
+
+def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
+    b, _, c, s, _ = cube.shape
+    if _native_taps_ok(cube, 2 * height * height, 2 * height * height * c):
+        out = cube.new_empty(b, c, height, 2 * height)
+        return _apply_taps(cube, _c2e_taps(height, s, c), out, c * 2 * height * height, 2 * height * height)
+    grid_bytes = height * 2 * height * 2 * cube.element_size()
+    if grid_bytes <= _CACHE_BYTES:
+        grid = _c2e_grid(height, s, cube.device, cube.dtype).expand(b, -1, -1, -1)
+        return grid_sample_parallel(cube_atlas(cube), grid, "bilinear")
+    # Huge output: rows in chunks with their own grids, and the atlas one channel at a time if it is large.
+    out = cube.new_empty(b, c, height, 2 * height)
+    step = max(1, _CHUNK_TEXELS // (2 * height))
+    per_channel = 6 * (s + 2) ** 2 * c * b * cube.element_size() > 2 * _CACHE_BYTES
+    groups = [slice(k, k + 1) for k in range(c)] if per_channel else [slice(0, c)]
+    for g in groups:
+        atlas = cube_atlas(cube[:, :, g])
+        for r0 in range(0, height, step):
+            r1 = min(height, r0 + step)
+            grid = _c2e_grid_rows(height, s, r0, r1, cube.device, cube.dtype).expand(b, -1, -1, -1)
+            out[:, g, r0:r1] = grid_sample_parallel(atlas, grid, "bilinear")
+        del atlas
+    return out
+
+
+def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
+    b, c = equi.shape[:2]
+    if _native_taps_ok(equi, 6 * size * size, 6 * size * size * c):
+        out = equi.new_empty(b, 6, c, size, size)
+        return _apply_taps(equi, _e2c_taps(size, equi.shape[-2], c), out, 6 * c * size * size, size * size)
+    grid = _e2c_grid(size, equi.shape[-2], equi.device, equi.dtype)  # (6, S, S, 2)
+    padded = pad_equirect(equi)
+    if capturing_graph():
+        # One lookup with the faces stacked as rows: no Python loop over the (possibly dynamic) batch.
+        rows = grid.reshape(1, 6 * size, size, 2).expand(b, -1, -1, -1)
+        return grid_sample_parallel(padded, rows, "bilinear").view(b, c, 6, size, size).transpose(1, 2)
+    # The six faces are a pseudo-batch sharing one texture view: the kernel runs them in parallel.
+    faces = [grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)]
+    return torch.stack(faces)
+
+
+# ------------------------------------------------------------------------------- bilinear, native taps
+
+
+@dataclass
+class _Taps:
+    """Bilinear taps of every output texel, for the native gather (``native.taps`` / ``native.gather``).
+
+    ``base, fx, fy``: the top-left texel offset and the weights where the four taps are neighbours in the
+    source layout (``base + {0, 1, row, row + 1}``); ``pix, off, w``: explicit taps for the other texels (the
+    footprint crosses a cube-face edge or corner, the seam or a pole); ``pos``: output offsets, or None.
+    """
+
+    base: Tensor
+    fx: Tensor
+    fy: Tensor
+    pix: Tensor
+    off: Tensor
+    w: Tensor
+    pos: Tensor | None
+    row: int
+    channel_stride: int
+
+
+def _make_taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, first_id, id_map: Tensor, offset,
+               row: int, channel_stride: int, members: Tensor | None = None, pos: Tensor | None = None) -> _Taps:
+    """Taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]).
+
+    The real texels of the pixel's map are columns ``1..nx`` and rows ``y_base + 1..ny`` of the padding;
+    where all four taps are real the top-left one is ``first_id(x0, y0)`` (0-based in that map), the others
+    its neighbours. The rest (a few percent: taps in the padding) take their ids from ``id_map`` (source ids of
+    the padded texels; ids ``>= offset.n`` are cube corners, the mean of the three ``members``, as
+    :func:`~torchenv.core.sampling.cube_atlas` stores them). ``offset(ids)`` gives memory offsets.
+    """
+    x, y = px - 0.5, py - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    xl, yl = x0.long() - 1, (y0 - y_base).long() - 1  # top-left tap in the map's own texels
+    fast = (xl >= 0) & (xl <= nx - 2) & (yl >= 0) & (yl <= ny - 2)
+    base = offset(first_id(xl.clamp(0, max(nx - 2, 0)), yl.clamp(0, max(ny - 2, 0))))
+    pix = torch.nonzero(~fast).squeeze(1)
+    gi, gw = _bilinear_taps(px[pix], py[pix], id_map)  # (M, 4)
+    if members is not None:
+        gi, gw = _expand_corners(gi, gw, members, offset.n)
+    i32 = torch.int32
+    return _Taps(torch.where(fast, base, 0).to(i32).contiguous(),
+                 torch.where(fast, fx, 0).float().contiguous(), torch.where(fast, fy, 0).float().contiguous(),
+                 (pos[pix] if pos is not None else pix).to(i32).contiguous(), offset(gi).to(i32).contiguous(),
+                 gw.float().contiguous(), pos.to(i32).contiguous() if pos is not None else None, row, channel_stride)
+
+
+@dataclass(frozen=True)
+class _CubeOffsets:
+    """Memory offsets, channel 0 of map 0, of cube texel ids ``f S^2 + i S + j`` in ``(B, 6, C, S, S)``.
+
+    Frozen (hashable by value): a key of the cached tables.
+    """
+
+    size: int
+    channels: int
+
+    @property
+    def n(self) -> int:
+        return 6 * self.size * self.size
+
+    def __call__(self, ids: Tensor) -> Tensor:
+        s2 = self.size * self.size
+        return (ids // s2) * (self.channels * s2) + ids % s2
+
+
+@dataclass(frozen=True)
+class _PlainOffsets:
+    """Ids are offsets (an equirect ``(B, C, H, W)``: id ``i W + j``)."""
+
+    n: int
+
+    def __call__(self, ids: Tensor) -> Tensor:
+        return ids
+
+
+@constant_cache(maxsize=8)
+def _c2e_taps(height: int, size: int, channels: int) -> _Taps:
+    w = 2 * height
+    u = (torch.arange(w, dtype=torch.float64) + 0.5) / w
+    v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
+    face, fs, ft = cube_coords(uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1)).reshape(-1, 3))
+    ids_map, members = cube_padded_ids(size)
+    return _make_taps(fs * size + 1, ft * size + 1 + face * (size + 2), face * (size + 2), size, size,
+                      lambda x, y: face * size * size + y * size + x, ids_map.reshape(6 * (size + 2), size + 2),
+                      _CubeOffsets(size, channels), size, size * size, members)
+
+
+@constant_cache(maxsize=16)
+def _face_positions(size: int, channels: int) -> Tensor:
+    """Offsets in a ``(6, C, S, S)`` cube map of its texels ``f S^2 + i S + j``, channel 0 (int32)."""
+    p = torch.arange(6 * size * size)
+    return ((p // (size * size)) * (channels * size * size) + p % (size * size)).to(torch.int32)
+
+
+@constant_cache(maxsize=8)
+def _e2c_taps(size: int, height: int, channels: int) -> _Taps:
+    w = 2 * height
+    lon, colat = dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3))
+    ids_map = _equirect_padded_ids(height)
+    pos = _face_positions(size, channels).long()  # into (B, 6, C, S, S)
+    return _make_taps(lon * (w / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, 0, w, height,
+                      lambda x, y: y * w + x, ids_map, _PlainOffsets(height * w), w, height * w, pos=pos)
+
+
+def _equirect_padded_ids(height: int) -> Tensor:
+    """Source texel ids ``i W + j`` of the padded equirect map ``(H + 2, W + 2)`` (:func:`pad_equirect`)."""
+    w = 2 * height
+    return pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
+
+
+def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_stride: int) -> Tensor:
+    native.taps(src, taps.channel_stride, taps.row, taps.base, taps.fx, taps.fy, taps.pos, taps.pix, taps.off,
+                taps.w, out, map_stride, channel_stride)
+    return out
+
+
+def _native_ok(x: Tensor, out_numel: int) -> bool:
+    """The native kernels can take this map: their int32 offsets reach every texel of one input and one output
+    map."""
+    return native.usable(x) and x[0].numel() < 2**31 and out_numel < 2**31
+
+
+def _native_taps_ok(x: Tensor, n_out: int, out_numel: int) -> bool:
+    # The taps cost 12 bytes per output texel: within the cache budget. Unused fast taps read texels 0, 1, row
+    # and row + 1 of a channel plane: planes of one row are left to torch.
+    return _native_ok(x, out_numel) and n_out * 12 <= _CACHE_BYTES and x.shape[-2] >= 2
+
+
+# --------------------------------------------------------------------------------------------- area
+
+
+def _bilinear_taps(px: Tensor, py: Tensor, id_map: Tensor) -> tuple[Tensor, Tensor]:
+    """Source texel ids ``(N, 4)`` and weights of bilinear taps at continuous padded coordinates.
+
+    ``px, py`` are in texels of a padded map (texel k spans [k, k+1]); ``id_map`` maps padded texels to ids.
+    """
+    x, y = px - 0.5, py - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    hi_x, hi_y = id_map.shape[-1] - 1, id_map.shape[-2] - 1
+    x0l, y0l = x0.long().clamp(0, hi_x), y0.long().clamp(0, hi_y)
+    x1l, y1l = (x0l + 1).clamp(max=hi_x), (y0l + 1).clamp(max=hi_y)
+    ids = torch.stack([id_map[y0l, x0l], id_map[y0l, x1l], id_map[y1l, x0l], id_map[y1l, x1l]], -1)
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return ids, w
+
+
+def _coo_block(rows: Tensor, ids: Tensor, w: Tensor, n_out: int, n_in: int) -> Tensor:
+    m = torch.sparse_coo_tensor(
+        torch.stack([rows.expand_as(ids).reshape(-1), ids.reshape(-1)]),
+        w.reshape(-1),
+        (n_out, n_in),
+        check_invariants=False,
+    )
+    return m.coalesce()
+
+
+def _finish(blocks: list[Tensor], n_out: int, n_in: int, device, dtype) -> Tensor:
+    idx = torch.cat([b.indices() for b in blocks], 1)
+    val = torch.cat([b.values() for b in blocks])
+    row_sum = torch.zeros(n_out, dtype=val.dtype).index_add_(0, idx[0], val)
+    val = val / row_sum[idx[0]]  # each output texel is a weighted mean: rows sum to one
+    m = torch.sparse_coo_tensor(idx, val, (n_out, n_in), check_invariants=False).coalesce()
+    with warnings.catch_warnings():  # CSR is "beta" in torch; it is the fast CPU sparse-dense path
+        warnings.simplefilter("ignore", UserWarning)
+        return m.to_sparse_csr().to(device=device, dtype=dtype)
+
+
+def _counts(extent: Tensor | float, spacing: float) -> Tensor:
+    # Strata per output texel along one axis: finer than half the source texel, capped for cost.
+    return torch.as_tensor(extent / spacing).ceil().clamp(1, 48).long()
+
+
+def _cube_source_ids(s: int, face: Tensor, fs: Tensor, ft: Tensor, box: bool) -> tuple[Tensor, Tensor]:
+    """Box (the texel containing the point) or bilinear taps of face coordinates in the seamless cube.
+
+    Bilinear corner borders are expanded to the three texels they average.
+    """
+    if box:
+        ids = (
+            face * s * s
+            + (ft * s).floor().long().clamp(0, s - 1) * s
+            + (fs * s).floor().long().clamp(0, s - 1)
+        )
+        return ids.unsqueeze(-1), torch.ones(ids.shape[0], 1, dtype=fs.dtype)
+    ids_map, members = cube_padded_ids(s)
+    flat_map = ids_map.reshape(6 * (s + 2), s + 2)
+    ids, w = _bilinear_taps(fs * s + 1, ft * s + 1 + face * (s + 2), flat_map)
+    return _expand_corners(ids, w, members, 6 * s * s)
+
+
+def _expand_corners(ids: Tensor, w: Tensor, members: Tensor, n_src: int) -> tuple[Tensor, Tensor]:
+    """Taps ``(N, K)`` with cube-corner ids (``>= n_src``) as ``(N, 3 K)``: a corner border texel is the mean of
+    the three texels ``members`` meeting there, so its weight is split over them. Unchanged without corners."""
+    corner = ids >= n_src
+    if not corner.any():
+        return ids, w
+    tri = members[torch.where(corner, ids - n_src, 0)]  # (N, K, 3)
+    tri = torch.where(corner.unsqueeze(-1), tri, ids.unsqueeze(-1).expand_as(tri))
+    first = torch.tensor([1.0, 0.0, 0.0], dtype=w.dtype)
+    w3 = torch.where(corner.unsqueeze(-1), w.unsqueeze(-1) / 3, w.unsqueeze(-1) * first)
+    return tri.reshape(ids.shape[0], -1), w3.reshape(ids.shape[0], -1)
+
+
+@constant_cache(maxsize=8)
+def _area_c2e(height: int, s: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    w_out, n_in = 2 * height, 6 * s * s
+    spacing = 0.5 / s  # half the finest cube texel (about 1/S rad at the face corners)
+    edges = torch.arange(height + 1, dtype=torch.float64) * (math.pi / height)
+    m_v = int(_counts(math.pi / height, spacing))
+    blocks = []
+    for i in range(height):
+        sin_max = (
+            max(math.sin(edges[i]), math.sin(edges[i + 1]))
+            if not (edges[i] < math.pi / 2 < edges[i + 1])
+            else 1.0
+        )
+        m_u = int(_counts(2 * math.pi / w_out * sin_max, spacing))
+        # Equal-solid-angle strata: uniform in longitude and in cos(colatitude).
+        cz = (
+            torch.cos(edges[i])
+            + (torch.cos(edges[i + 1]) - torch.cos(edges[i]))
+            * (torch.arange(m_v, dtype=torch.float64) + 0.5)
+            / m_v
+        )
+        lon = (torch.arange(w_out * m_u, dtype=torch.float64) + 0.5) * (2 * math.pi / (w_out * m_u))
+        sz = torch.sqrt((1 - cz * cz).clamp(min=0))
+        d = torch.stack(
+            [
+                sz.view(-1, 1) * torch.cos(lon),
+                cz.view(-1, 1).expand(-1, lon.numel()),
+                sz.view(-1, 1) * torch.sin(lon),
+            ],
+            -1,
+        ).reshape(-1, 3)
+        face, fs, ft = cube_coords(d)
+        ids, w = _cube_source_ids(s, face, fs, ft, box=max(m_u, m_v) >= 2)
+        col = (torch.arange(w_out * m_u) // m_u).repeat(m_v)
+        blocks.append(_coo_block((i * w_out + col).unsqueeze(-1), ids, w, height * w_out, n_in))
+    return _finish(blocks, height * w_out, n_in, device, dtype)
+
+
+@constant_cache(maxsize=8)
+def _area_e2c(s: int, height: int, device: torch.device, dtype: torch.dtype) -> Tensor:
+    w_in = 2 * height
+    n_in, n_out = height * w_in, 6 * s * s
+    m = int(_counts(2.0 / s, 0.5 * math.pi / height))  # centre texels subtend 2/S rad
+    ids_map = _equirect_padded_ids(height)
+    sub = (torch.arange(s * m, dtype=torch.float64) + 0.5) / (s * m)
+    ss, tt = torch.meshgrid(sub, sub, indexing="xy")  # (S m, S m)
+    a, b = 2 * ss - 1, 2 * tt - 1
+    jac = (1 + a * a + b * b) ** -1.5  # solid angle per unit face area
+    texel = ((tt * s).floor().long() * s + (ss * s).floor().long()).reshape(-1)
+    blocks = []
+    for f in range(6):
+        d = cube_to_dir(torch.full_like(ss, f, dtype=torch.long), torch.stack([ss, tt], -1)).reshape(-1, 3)
+        lon, colat = dir_to_lonlat(d)
+        if m >= 2:
+            j = (lon * (w_in / (2 * math.pi))).floor().long() % w_in
+            ids = ((colat * (height / math.pi)).floor().long().clamp(0, height - 1) * w_in + j).unsqueeze(-1)
+            w = torch.ones_like(ids, dtype=torch.float64)
+        else:
+            ids, w = _bilinear_taps(lon * (w_in / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map)
+        blocks.append(_coo_block((f * s * s + texel).unsqueeze(-1), ids, w * jac.reshape(-1, 1), n_out, n_in))
+    return _finish(blocks, n_out, n_in, device, dtype)
+
+
+def _sparse_apply(mat: Tensor, x: Tensor) -> Tensor:
+    """``(mat @ x.T).T`` for ``x (K, N_in)`` with contiguous rows, giving ``(K, N_out)``.
+
+    For a few maps, one sparse matrix-vector product per row of ``x`` avoids transposing the input;
+    for many, one transposed copy and a sparse-dense product win.
+    """
+    if x.shape[0] <= 8:
+        return torch.stack([torch.mv(mat, row) for row in x])
+    return (mat @ x.t().contiguous()).t()
+
+
+@constant_cache(maxsize=8)
+def _area_coo(build, n: int, m: int, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, ...]:
+    """``(rows, cols, values)`` of the cached area matrix ``build(n, m, device, dtype)``."""
+    mat = build(n, m, device, dtype)
+    counts = mat.crow_indices().diff()
+    rows = torch.repeat_interleave(torch.arange(mat.shape[0], device=device), counts)
+    return rows, mat.col_indices().clone(), mat.values().clone()  # not views of the sparse tensor
+
+
+def _area_apply(build, n: int, m: int, x: Tensor, n_out: int) -> Tensor:
+    """``(mat @ x.T).T`` for the area matrix ``mat = build(n, m, ...)`` and ``x (K, N_in)``.
+
+    Sparse tensors do not export: while a graph is captured the product is a gather of the source texels, a
+    multiply by the weights and a scatter-add into the output texels (the same sums, in another order).
+    """
+    if not capturing_graph():
+        return _sparse_apply(build(n, m, x.device, x.dtype), x)
+    rows, cols, values = _area_coo(build, n, m, x.device, x.dtype)
+    return x.new_zeros(x.shape[0], n_out).index_add(1, rows, x.index_select(1, cols) * values)
+
+
+@constant_cache(maxsize=8)
+def _area_native(build, n: int, m: int, offset) -> tuple[Tensor, ...] | None:
+    """The area matrix ``build(n, m)`` for the native kernel: int32 CSR ``(rowptr, col, w)`` with its columns
+    mapped to memory offsets by ``offset``, and its rows sorted by their first source offset, ``order`` giving
+    the output texel of each. Sorted, the rows sweep the source once, in memory order: each source texel is
+    fetched while its neighbours are still in cache (the sum is memory-bound)."""
+    mat = build(n, m, torch.device("cpu"), torch.float32)
+    rowptr, col, w = mat.crow_indices(), offset(mat.col_indices()), mat.values()
+    if col.numel() >= 2**31:  # beyond int32 row pointers (tens of GiB of weights): left to torch
+        return None
+    order = torch.argsort(col[rowptr[:-1].clamp(max=max(col.numel() - 1, 0))], stable=True)
+    counts = rowptr.diff()[order]
+    new_ptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+    # entry k of sorted row r is entry k - new_ptr[r] of row order[r]
+    sel = torch.repeat_interleave(rowptr[:-1][order] - new_ptr[:-1], counts) + torch.arange(col.numel())
+    i32 = torch.int32
+    return new_ptr.to(i32), col[sel].to(i32).contiguous(), w[sel].contiguous(), order.to(i32)
+
+
+@constant_cache(maxsize=8)
+def _sorted_face_positions(size: int, height: int, channels: int) -> Tensor:
+    """Where the sorted rows of the native equirect -> cube area matrix go in a ``(6, C, S, S)`` output."""
+    order = _area_native(_area_e2c, size, height, _PlainOffsets(2 * height * height))[-1]
+    return _face_positions(size, channels)[order.long()].contiguous()
+
+
+def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
+    b, _, c, s, _ = cube.shape
+    native_ok = _native_ok(cube, 2 * height * height * c)
+    table = _area_native(_area_c2e, height, s, _CubeOffsets(s, c)) if native_ok else None
+    if table is not None:
+        out = cube.new_empty(b, c, height, 2 * height)
+        n = 2 * height * height
+        *csr, order = table
+        native.csr(cube, s * s, csr, order, out, c * n, n)
+        return out
+    x = cube.transpose(1, 2).reshape(b * c, 6 * s * s)
+    out = _area_apply(_area_c2e, height, s, x, 2 * height * height)
+    return out.view(b, c, height, 2 * height)
+
+
+def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
+    b, c, h, w = equi.shape
+    native_ok = _native_ok(equi, 6 * size * size * c)
+    table = _area_native(_area_e2c, size, h, _PlainOffsets(h * w)) if native_ok else None
+    if table is not None:
+        out = equi.new_empty(b, 6, c, size, size)
+        *csr, _ = table
+        native.csr(equi, h * w, csr, _sorted_face_positions(size, h, c), out, 6 * c * size * size, size * size)
+        return out
+    out = _area_apply(_area_e2c, size, h, equi.reshape(b * c, h * w), 6 * size * size)  # (B C, 6 S S)
+    return out.view(b, c, 6, size, size).transpose(1, 2).contiguous()
+
+
+# --------------------------------------------------------------------------------------------- public
+
+
+def _check_work(x: Tensor, n_out: int, n_in: int, mode: str, what: str) -> None:
+    """Refuse sizes whose output and working memory cannot be allocated, before any work.
+
+    ``n_out`` / ``n_in``: texels of one output / input channel. Bilinear needs the output, a padded copy of
+    the input and grids (chunked beyond a cache budget); area also builds its weights in float64 (about 96
+    bytes per output and per input texel, the order of what the builder holds at its peak).
+    """
+    planes = x.shape[0] * x.shape[-3 if x.dim() == 4 else 2]
+    work = planes * (n_out + n_in) * x.element_size()
+    work += min(n_out * 16, 1 << 30) if mode == "bilinear" else (n_out + n_in) * 96
+    check_memory(work, what, x.device)
+
+
+
+def cube_to_equirect(cube: Tensor, height: int, mode: str = "bilinear") -> Tensor:
+    r"""Convert a cube map to an equirect map.
+
+    Output texel ``(i, j)`` looks along ``d(u, v)`` with ``u = (j + 0.5) / 2H``, ``v = (i + 0.5) / H``
+    (``docs/conventions.md``); see the module docstring for the modes.
+
+    Args:
+        cube: ``(B, 6, C, S, S)`` float cube map (GL face order).
+        height: output height ``H >= 1``; the width is ``2H``.
+        mode: ``"bilinear"`` or ``"area"``.
+
+    Returns:
+        ``(B, C, H, 2H)`` in the input dtype (half types are computed in float32).
+
+    Example:
+        >>> cube_to_equirect(torch.ones(1, 6, 3, 16, 16), 8).shape
+        torch.Size([1, 3, 8, 16])
+    """
+    check_cube(cube, "cube")
+    check_size(height, "height")
+    check_choice(mode, CONVERSION_MODES, "mode")
+    if cube.shape[0] == 0:  # an empty batch: a valid, empty result
+        return cube.new_zeros(0, cube.shape[2], height, 2 * height)
+    x = cube.to(compute_dtype(cube))
+    _check_work(x, 2 * height * height, 6 * cube.shape[-1] ** 2, mode,
+                f"cube_to_equirect of {tuple(cube.shape)} to height {height} ({mode})")
+    out = _cube_to_equirect_area(x, height) if mode == "area" else _cube_to_equirect_bilinear(x, height)
+    return out.to(cube.dtype)
+
+
+def equirect_to_cube(equi: Tensor, face_size: int, mode: str = "bilinear") -> Tensor:
+    r"""Convert an equirect map to a cube map (GL face order and orientation).
+
+    Args:
+        equi: ``(B, C, H, 2H)`` float equirect map.
+        face_size: output face size ``S >= 1``.
+        mode: ``"bilinear"`` or ``"area"``.
+
+    Returns:
+        ``(B, 6, C, S, S)`` in the input dtype.
+
+    Example:
+        >>> equirect_to_cube(torch.ones(2, 3, 16, 32), 8).shape
+        torch.Size([2, 6, 3, 8, 8])
+    """
+    check_equirect(equi, "equi")
+    check_size(face_size, "face_size")
+    check_choice(mode, CONVERSION_MODES, "mode")
+    if equi.shape[0] == 0:  # an empty batch: a valid, empty result
+        return equi.new_zeros(0, 6, equi.shape[1], face_size, face_size)
+    x = equi.to(compute_dtype(equi))
+    _check_work(x, 6 * face_size * face_size, 2 * equi.shape[-2] ** 2, mode,
+                f"equirect_to_cube of {tuple(equi.shape)} to face size {face_size} ({mode})")
+    out = _equirect_to_cube_area(x, face_size) if mode == "area" else _equirect_to_cube_bilinear(x, face_size)
+    return out.to(equi.dtype)
+
+
+class CubeToEquirect(nn.Module):
+    """Module form of :func:`cube_to_equirect`: ``forward(cube (B,6,C,S,S)) -> (B, C, height, 2 height)``.
+
+    Example:
+        >>> CubeToEquirect(8, mode="area")(torch.rand(1, 6, 3, 16, 16)).shape
+        torch.Size([1, 3, 8, 16])
+    """
+
+    def __init__(self, height: int, mode: str = "bilinear") -> None:
+        super().__init__()
+        self.height = check_size(height, "height")
+        self.mode = check_choice(mode, CONVERSION_MODES, "mode")
+
+    def forward(self, cube: Tensor) -> Tensor:
+        return cube_to_equirect(cube, self.height, self.mode)
+
+
+class EquirectToCube(nn.Module):
+    """Module form of :func:`equirect_to_cube`: ``forward(equi (B,C,H,2H)) -> (B, 6, C, S, S)``."""
+
+    def __init__(self, face_size: int, mode: str = "bilinear") -> None:
+        super().__init__()
+        self.face_size = check_size(face_size, "face_size")
+        self.mode = check_choice(mode, CONVERSION_MODES, "mode")
+
+    def forward(self, equi: Tensor) -> Tensor:
+        return equirect_to_cube(equi, self.face_size, self.mode)

@@ -1,0 +1,520 @@
+"""The deferred-shading demo (``torchenv demo``) and shading of saved G-buffers (``torchenv shade``).
+
+``torchenv demo`` bakes the embedded procedural cube map (6 x 1024^2), converts it to a 2048 x 1024 radial map
+at start-up as the original demo does, builds the pyramids once (pole-aware radial, box radial for the
+textbook lookup, cube mip chain), rasterizes the horse from ``--views`` orbit views and shades every view in
+each mode of :data:`MODES`: cube vs radial; a constant level (no LOD), per-pixel and per-object LOD at mip
+biases 0, 2, 4 on the flat-shaded horse; the Orange Book's lookup vs ours; Fresnel over a base colour. It writes
+
+* ``frames/v{k}_{mode}.exr`` (linear) and ``.png`` (ACES tone-mapped, sRGB) for every view and mode;
+* ``gbuffer/v0_normal.exr`` and ``gbuffer/v0_mask.png`` (view 0, for ``torchenv shade``);
+* ``contact_sheet.png``: the modes of view 0 side by side with labels, level-of-detail maps and all views;
+* ``summary.json``: timings, PSNRs between modes, the per-object levels, and the ``shade`` command of view 0.
+
+Existing outputs are refused (nothing is written) unless ``--overwrite``; each file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from torchenv.core._checks import check_size
+from torchenv.core.procedural import default_cube_map
+from torchenv.render.shading import DeferredShading, ShadingEnvironment, reflection_lod
+
+__all__ = [
+    "MODES",
+    "DemoMode",
+    "tonemap",
+    "demo_camera",
+    "load_environment",
+    "run_demo",
+    "add_demo_commands",
+]
+
+DEFAULT_OUT = "out/demo"
+DEFAULT_SIZE = 256
+DEFAULT_VIEWS = 4
+DEFAULT_ENV_SIZE = 1024  # cube face size; the radial map is (S, 2S)
+BIASES = (0, 2, 4)
+# Orbit: the mesh is normalised to the unit ball, which spans ~95% of the frame height from here.
+ORBIT = dict(radius=2.9, elevation_deg=15.0, azimuth_deg=-60.0, fov_y_deg=40.0)
+FRESNEL = dict(fresnel=True, f0=0.08, base_color=(0.30, 0.06, 0.04))
+
+
+@dataclass(frozen=True)
+class DemoMode:
+    """One rendering of the demo: ``DeferredShading`` options on the smooth or the flat-shaded horse."""
+
+    name: str
+    label: str
+    flat: bool = False
+    options: dict = field(default_factory=dict)
+
+
+MODES: tuple[DemoMode, ...] = (
+    DemoMode("radial", "radial map, no LOD", options=dict(source="radial")),
+    DemoMode("cube", "cube map, no LOD", options=dict(source="cube")),
+    DemoMode("orange_book", "Orange Book lookup\n(implicit derivative LOD)",
+             options=dict(lookup="orange-book", lod="pixel")),
+    DemoMode("ours", "ours: exact lookup,\nper-pixel LOD", options=dict(lod="pixel")),
+    DemoMode("fresnel", "ours + Schlick Fresnel\nover a base colour", options=dict(lod="pixel", **FRESNEL)),
+    *(DemoMode(f"flat_const_b{b}", f"flat: no LOD, level {b}", True, dict(lod="bias", bias=b)) for b in BIASES),
+    *(DemoMode(f"flat_pixel_b{b}", f"flat: per-pixel LOD, bias {b}", True, dict(lod="pixel", bias=b))
+      for b in BIASES),
+    *(DemoMode(f"flat_object_b{b}", f"flat: per-object LOD, bias {b}", True, dict(lod="object", bias=b))
+      for b in BIASES),
+)
+
+
+# --------------------------------------------------------------------------------------------- pieces
+
+
+def tonemap(x: Tensor, exposure: float = 1.0) -> Tensor:
+    r"""ACES filmic curve (Narkowicz's fit) of linear radiance, to ``[0, 1]`` (encode sRGB afterwards).
+
+    ``y = x (2.51 x + 0.03) / (x (2.43 x + 0.59) + 0.14)`` with ``x = exposure * radiance``, clamped; NaN -> 0.
+
+    Example:
+        >>> tonemap(torch.tensor([0.0, 1.0, 1e4]))
+        tensor([0.0000, 0.8038, 1.0000])
+    """
+    x = torch.nan_to_num(x * exposure, nan=0.0, posinf=1e6).clamp(min=0)
+    return (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0, 1)
+
+
+def load_environment(path: str | None, env_size: int = DEFAULT_ENV_SIZE, layout: str | None = None,
+                     progress: Callable[[str], None] | None = None, *,
+                     fix_nonfinite: bool = False) -> ShadingEnvironment:
+    """The demo's environment: the embedded one (``path`` None or ``'@default'``) or a file ``torchenv.io`` reads.
+
+    The embedded cube map (face ``env_size``) is converted to a radial map of height ``env_size`` now; a file's
+    missing kind is converted when a mode needs it. Only 3 colour channels are used (1 or 2 channels: the
+    first, as grey; 4: RGB without alpha). A file is checked for NaN/inf once, as it is read
+    (:func:`torchenv.io.read_env`): one inf texel would otherwise spread through the pyramids into whole frames.
+    The embedded map is finite by construction.
+
+    Args:
+        fix_nonfinite: replace a file's NaN/inf texels by the mean of their finite neighbours (a
+            :class:`~torchenv.io.FixedNonFiniteWarning` says how many) instead of refusing it.
+
+    Raises:
+        NonFiniteError: a file with NaN/inf texels (the message names it and the counts), unless
+            ``fix_nonfinite``.
+        ValueError: a file in a layout that cannot be told (the message lists the accepted aspects).
+    """
+    from torchenv.core.conversion import cube_to_equirect
+
+    def step(what: str) -> None:
+        if progress:
+            progress(what)
+
+    if path in (None, "@default"):
+        step("bake cube map")
+        cube = default_cube_map(env_size)
+        step("cube -> radial")
+        return ShadingEnvironment(equirect=cube_to_equirect(cube, env_size), cube=cube)
+    from torchenv import io
+
+    step("read environment")
+    kind, env = io.read_env(path, layout=layout, fix_nonfinite=fix_nonfinite)
+    ch = -3
+    c = env.shape[ch]
+    env = env.narrow(ch, 0, 3) if c >= 3 else env.narrow(ch, 0, 1).expand(*env.shape[:ch], 3, *env.shape[ch + 1:])
+    env = env.contiguous()
+    return ShadingEnvironment(equirect=env) if kind == "equirect" else ShadingEnvironment(cube=env)
+
+
+def demo_camera(views: int):
+    """The demo's ``views`` orbit cameras (:data:`ORBIT`, square images): view ``m`` at azimuth
+    ``-60 + 360 m / views`` degrees from +Z (the horse's front) toward +X.
+
+    View 0 is the same for any number of views: the horse's left flank from the front, 15 degrees up, where its
+    reflections cross the Orange Book's seam (the -X half-plane).
+    """
+    from torchenv.render.raster import Camera
+
+    az = torch.arange(views, dtype=torch.float64) * (2 * math.pi / views) + math.radians(ORBIT["azimuth_deg"])
+    el = math.radians(ORBIT["elevation_deg"])
+    eye = ORBIT["radius"] * torch.stack([az.sin() * math.cos(el), torch.full_like(az, math.sin(el)),
+                                         az.cos() * math.cos(el)], -1)
+    return Camera.look_at(eye.float(), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), ORBIT["fov_y_deg"])
+
+
+def _load_mesh(path: str | None):
+    from torchenv.render.mesh import default_horse, load_mesh, normalize_mesh
+
+    return normalize_mesh(default_horse() if path is None else load_mesh(path))
+
+
+def _outputs(out: Path, views: int) -> dict[str, Path]:
+    files = {f"v{k}_{m.name}.{e}": out / "frames" / f"v{k}_{m.name}.{e}"
+             for k in range(views) for m in MODES for e in ("exr", "png")}
+    files.update({"normal": out / "gbuffer" / "v0_normal.exr", "mask": out / "gbuffer" / "v0_mask.png",
+                  "sheet": out / "contact_sheet.png", "summary": out / "summary.json"})
+    return files
+
+
+def _psnr(a: Tensor, b: Tensor, mask: Tensor | None = None) -> float | None:
+    """PSNR (dB, peak 1) of two tone-mapped images ``(B, C, h, w)``, over the ``(B, 1, h, w)`` mask if given.
+
+    ``None`` for an empty mask (the object is out of view), ``inf`` for equal images.
+    """
+    err = (a.double() - b.double()) ** 2
+    if mask is not None:
+        err = err[(mask > 0.5).expand_as(err)]
+    if not err.numel():
+        return None
+    mse = float(err.mean())
+    return math.inf if mse == 0 else 10 * math.log10(1 / mse)
+
+
+def _db(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.1f} dB"
+
+
+# --------------------------------------------------------------------------------------------- demo
+
+
+def run_demo(
+    out: str | os.PathLike = DEFAULT_OUT,
+    size: int = DEFAULT_SIZE,
+    views: int = DEFAULT_VIEWS,
+    env: str | None = None,
+    mesh: str | None = None,
+    env_size: int = DEFAULT_ENV_SIZE,
+    layout: str | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+    fix_nonfinite: bool = False,
+) -> dict:
+    """Render the demo (module docstring) into ``out``; returns the summary written to ``summary.json``.
+
+    ``fix_nonfinite`` is that of :func:`load_environment`.
+
+    Raises:
+        FileExistsError: an output exists and ``overwrite`` is False (checked before any work).
+        NonFiniteError: ``env`` has NaN/inf texels and ``fix_nonfinite`` is False (before any rendering).
+        ValueError, OSError: a mesh or environment that does not load.
+    """
+    from tqdm import tqdm
+
+    from torchenv import io
+    from torchenv.render.raster import rasterize
+
+    t_start = time.perf_counter()
+    for name, v in (("size", size), ("views", views), ("env_size", env_size)):
+        check_size(v, name)
+    out = Path(out)
+    files = _outputs(out, views)
+    if not overwrite:
+        existing = [str(p) for p in files.values() if os.path.lexists(p)]
+        if existing:
+            raise FileExistsError(f"refusing to overwrite {len(existing)} existing output(s) in {out} "
+                                  f"(e.g. {existing[0]}); pass --overwrite")
+    times: dict[str, float] = {}
+    bar = tqdm(total=5 + len(MODES) + 2, desc="demo", unit="step", disable=quiet, leave=not quiet)
+
+    def step(what: str) -> None:
+        bar.set_postfix_str(what)
+
+    def tick(name: str, t0: float) -> float:
+        t = time.perf_counter()
+        times[name] = round(times.get(name, 0.0) + t - t0, 3)
+        bar.update(1)
+        return t
+
+    # load_environment announces each of its stages; time each up to the next announcement.
+    t = time.perf_counter()
+    stages: list[str] = []
+    keys = {"bake cube map": "bake", "cube -> radial": "cube to radial"}
+
+    def env_stage(what: str) -> None:
+        nonlocal t
+        if stages:
+            t = tick(keys.get(stages[-1], stages[-1]), t)
+        stages.append(what)
+        step(what)
+
+    shading_env = load_environment(env, env_size, layout, env_stage, fix_nonfinite=fix_nonfinite)
+    t = tick(keys.get(stages[-1], stages[-1]), t)
+    bar.update(2 - len(stages))  # the bar counts two environment stages; a file has one
+    step("pyramids")
+    for kind in ("radial", "box", "cube"):
+        shading_env.pyramid(kind)
+    t = tick("pyramids", t)
+    step("load mesh")
+    m = _load_mesh(mesh)
+    t = tick("mesh", t)
+    step("rasterize")
+    from torchenv.render.mesh import vertex_normals
+
+    cam = demo_camera(views)
+    rays = cam.rays(size, size)
+    smooth = rasterize(m.vertices, m.faces, cam, size, size, vertex_normals(m))
+    flat = rasterize(m.vertices, m.faces, cam, size, size)  # no vertex normals: per-face normals
+    t = tick("rasterize", t)
+    frames: dict[str, Tensor] = {}
+    for mode in MODES:
+        step(mode.name)
+        g = flat if mode.flat else smooth
+        with torch.no_grad():
+            frames[mode.name] = DeferredShading(shading_env, **mode.options)(g.normal, g.mask, rays)
+        t = tick(f"shade {mode.name}", t)
+    times["shade"] = round(sum(v for k, v in times.items() if k.startswith("shade ")), 3)
+    step("write frames")
+    shown = {k: tonemap(v) for k, v in frames.items()}
+    write = dict(overwrite=overwrite)
+    for sub in ("frames", "gbuffer"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    for name, img in frames.items():
+        for k in range(views):
+            io.write_image(files[f"v{k}_{name}.exr"], img[k], **write)
+            io.write_image(files[f"v{k}_{name}.png"], shown[name][k], srgb=True, **write)
+    io.write_image(files["normal"], smooth.normal[0], **write)
+    io.write_image(files["mask"], smooth.mask[0], **write)
+    t = tick("write frames", t)
+    step("contact sheet")
+    radial_h = shading_env.radial_map().shape[-2]
+    lods = {
+        "orange_book": reflection_lod(smooth.normal, smooth.mask, rays, radial_h, "pixel", 0.0, "orange-book"),
+        "ours": reflection_lod(smooth.normal, smooth.mask, rays, radial_h, "pixel"),
+        "flat_pixel_b2": reflection_lod(flat.normal, flat.mask, rays, radial_h, "pixel", 2.0),
+        "flat_object_b2": reflection_lod(flat.normal, flat.mask, rays, radial_h, "object", 2.0),
+    }
+    n_levels = len(shading_env.pyramid("radial"))
+    stats = {
+        "psnr_cube_vs_radial_object": _psnr(shown["cube"], shown["radial"], smooth.mask),
+        "psnr_cube_vs_radial_frame": _psnr(shown["cube"], shown["radial"]),
+        "psnr_orange_book_vs_ours_object": _psnr(shown["orange_book"], shown["ours"], smooth.mask),
+        "object_level_bias0": [round(float(x), 3) for x in lods["flat_object_b2"] - 2.0],
+        "levels": n_levels,
+    }
+    _contact_sheet(files["sheet"], shown, lods, smooth, flat, n_levels, views, stats, overwrite)
+    t = tick("contact sheet", t)
+    eye = cam.eye[0].tolist()
+    times["total"] = round(time.perf_counter() - t_start, 3)
+    summary = {
+        "size": size, "views": views, "env": env or "@default", "mesh": mesh or "@horse",
+        "radial_map": list(shading_env.radial_map().shape[-2:]), "cube_face": shading_env.cube_map().shape[-1],
+        "modes": {m.name: m.label.replace("\n", " ") for m in MODES},
+        "stats": stats, "seconds": times,
+        "shade_view0": (f"torchenv shade --normals {files['normal']} --mask {files['mask']} --out OUT.exr "
+                        f"--eye {eye[0]:.6f} {eye[1]:.6f} {eye[2]:.6f} --fov {ORBIT['fov_y_deg']}"
+                        + ("" if env is None else f" --env {env}") + f" --env-size {env_size}"
+                        + (" --fix-nan" if fix_nonfinite and env is not None else "")),
+    }
+    tmp = files["summary"].with_name(f".summary.json.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, files["summary"])
+    bar.close()
+    return summary
+
+
+def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, flat, n_levels: int, views: int,
+                   stats: dict, overwrite: bool) -> None:
+    """Labelled grid of view 0's modes (matplotlib, Agg), written atomically through ``torchenv.io``."""
+    # The object API with an explicit Agg canvas: no pyplot state, whatever backend the caller has chosen.
+    import numpy as np
+    from matplotlib import colormaps
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from torchenv import io
+    from torchenv.io import linear_to_srgb
+
+    def img(x: Tensor) -> np.ndarray:
+        return linear_to_srgb(x).clamp(0, 1).permute(1, 2, 0).numpy()
+
+    def lod_map(lvl, mask: Tensor) -> np.ndarray:
+        lvl = torch.as_tensor(lvl, dtype=torch.float32)
+        lvl = lvl.view(-1, 1, 1).expand(mask.shape[0], *mask.shape[-2:]) if lvl.dim() <= 1 else lvl
+        lvl = torch.nan_to_num(lvl[0], nan=0.0, neginf=0.0, posinf=n_levels - 1).clamp(0, n_levels - 1)
+        rgba = colormaps["magma"](lvl.numpy() / max(1, n_levels - 1))
+        rgba[..., :3] *= mask[0, 0].numpy()[..., None] > 0.5
+        return rgba
+
+    diff = ((shown["cube"][0] - shown["radial"][0]).abs() * 4).clamp(0, 1).permute(1, 2, 0).numpy()
+    grid = [
+        [(img(shown["radial"][0]), "radial map (2:1), no LOD"),
+         (img(shown["cube"][0]), "cube map, no LOD"),
+         (diff, f"|cube - radial| x4\nPSNR {_db(stats['psnr_cube_vs_radial_object'])} on the horse"),
+         (img(shown["fresnel"][0]), "ours + Schlick Fresnel\nover a base colour")],
+        [(img(shown["orange_book"][0]), "Orange Book lookup\n(box mips, derivative LOD)"),
+         (img(shown["ours"][0]), "ours: exact lookup, pole-aware\nmips, per-pixel LOD"),
+         (lod_map(lods["orange_book"], smooth.mask), "LOD: Orange Book\n(seam line = coarsest level)"),
+         (lod_map(lods["ours"], smooth.mask), "LOD: ours (reflection arcs)")],
+        [*[(img(shown[f"flat_const_b{b}"][0]), f"flat, no LOD: level {b}") for b in BIASES],
+         ((flat.normal[0].permute(1, 2, 0).numpy() * 0.5 + 0.5) * (flat.mask[0, 0].numpy()[..., None] > 0.5),
+          "flat-shaded normals")],
+        [*[(img(shown[f"flat_pixel_b{b}"][0]), f"flat, per-pixel LOD, bias {b}\n(facets show)") for b in BIASES],
+         (lod_map(lods["flat_pixel_b2"], flat.mask), "per-pixel level, bias 2\n(jumps at facet edges)")],
+        [*[(img(shown[f"flat_object_b{b}"][0]), f"flat, per-object LOD, bias {b}") for b in BIASES],
+         (lod_map(lods["flat_object_b2"], flat.mask),
+          f"per-object level, bias 2: {float(torch.as_tensor(lods['flat_object_b2'])[0]):.2f}\n(one number)")],
+        [(img(shown["ours"][k]), f"view {k}: ours") for k in range(min(views, 4))],
+    ]
+    cols = 4
+    fig = Figure(figsize=(cols * 2.6, len(grid) * 2.9), dpi=100)
+    canvas = FigureCanvasAgg(fig)
+    axes = fig.subplots(len(grid), cols, squeeze=False)
+    for r, row in enumerate(grid):
+        for c in range(cols):
+            ax = axes[r, c]
+            ax.set_axis_off()
+            if c < len(row):
+                ax.imshow(row[c][0], interpolation="nearest")
+                ax.set_title(row[c][1], fontsize=8)
+    fig.suptitle("torchenv deferred-shading demo: a mirror horse, cube vs radial, levels of detail "
+                 f"(levels 0..{n_levels - 1}, colour map magma)", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.98))
+    canvas.draw()
+    rgba = np.asarray(canvas.buffer_rgba())[..., :3].astype(np.float32) / 255.0
+    io.write_image(path, torch.from_numpy(rgba).permute(2, 0, 1).contiguous(), overwrite=overwrite)
+
+
+# --------------------------------------------------------------------------------------------- shade
+
+
+def _read_normals(path: str) -> Tensor:
+    from torchenv import io
+
+    img = io.read_image(path)
+    if img.shape[0] < 3:
+        raise ValueError(f"normals {path!r} must have 3 channels (x, y, z), got {img.shape[0]}")
+    n = img[:3]
+    if Path(path).suffix.lower() in (".png", ".jpg", ".jpeg"):
+        n = n * 2 - 1  # 8/16-bit normal maps store (n + 1) / 2
+    return n
+
+
+def shade_files(
+    normals: str,
+    mask: str,
+    out: str,
+    env: str | None = None,
+    env_size: int = DEFAULT_ENV_SIZE,
+    layout: str | None = None,
+    eye=None,
+    target=(0.0, 0.0, 0.0),
+    up=(0.0, 1.0, 0.0),
+    fov: float = ORBIT["fov_y_deg"],
+    overwrite: bool = False,
+    exposure: float = 1.0,
+    fix_nonfinite: bool = False,
+    **options,
+) -> Tensor:
+    """Shade a saved G-buffer (``torchenv shade``) and write the image; returns it ``(1, 3, h, w)``.
+
+    The camera is a pinhole ``Camera.look_at(eye, target, up, fov)`` with square pixels; the default ``eye`` is
+    the demo's view 0, so the demo's ``gbuffer/`` files reproduce its frame. ``.exr``/``.tif``/``.hdr`` outputs
+    are linear; ``.png``/``.jpg`` are tone-mapped (:func:`tonemap`) and sRGB-encoded.
+
+    The environment is checked for NaN/inf once (``fix_nonfinite`` as in :func:`load_environment`). The normals
+    and the mask need no check: the shading gives a zero or non-finite normal ``R = V`` and takes a non-finite
+    mask value as 0, so neither can make a non-finite pixel.
+
+    Raises:
+        ValueError: normals and mask of different sizes (the message names both), bad options.
+        NonFiniteError: an environment file with NaN/inf texels, unless ``fix_nonfinite``.
+    """
+    from torchenv import io
+    from torchenv.render.raster import Camera
+
+    check_size(env_size, "env_size")
+    if os.path.lexists(out) and not overwrite:
+        raise FileExistsError(f"refusing to overwrite {out} (pass --overwrite)")
+    n = _read_normals(normals)
+    mk = io.read_image(mask)[:1]
+    if n.shape[-2:] != mk.shape[-2:]:
+        raise ValueError(f"normals {normals!r} are {tuple(n.shape[-2:])} (h, w) but the mask {mask!r} is "
+                         f"{tuple(mk.shape[-2:])}: the G-buffer sizes disagree")
+    h, w = n.shape[-2:]
+    if eye is None:
+        eye = demo_camera(1).eye[0].tolist()
+    cam = Camera.look_at(eye, target, up, fov, aspect=w / h)
+    shading_env = load_environment(env, env_size, layout, fix_nonfinite=fix_nonfinite)
+    with torch.no_grad():
+        img = DeferredShading(shading_env, **options)(n[None], mk[None], cam.rays(h, w))
+    ext = Path(out).suffix.lower()
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    if ext in (".png", ".jpg", ".jpeg"):
+        io.write_image(out, tonemap(img[0], exposure), srgb=True, overwrite=overwrite)
+    else:
+        io.write_image(out, img[0], overwrite=overwrite)
+    return img
+
+
+# --------------------------------------------------------------------------------------------- CLI
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    summary = run_demo(args.out, args.size, args.views, args.env, args.mesh, args.env_size, args.layout,
+                       args.overwrite, args.quiet, fix_nonfinite=args.fix_nan)
+    if not args.quiet:
+        s = summary["stats"]
+        print(f"wrote {args.out}/contact_sheet.png and {len(MODES) * args.views} frames (EXR + PNG) in "
+              f"{summary['seconds']['total']:.1f} s; cube vs radial {_db(s['psnr_cube_vs_radial_object'])} "
+              f"on the horse, Orange Book vs ours {_db(s['psnr_orange_book_vs_ours_object'])}")
+    return 0
+
+
+def cmd_shade(args: argparse.Namespace) -> int:
+    shade_files(args.normals, args.mask, args.out, args.env, args.env_size, args.layout, args.eye,
+                args.target, args.up, args.fov, args.overwrite, args.exposure, args.fix_nan, source=args.source,
+                lod=args.lod, bias=args.bias, lookup=args.lookup, fresnel=args.fresnel)
+    if not args.quiet:
+        print(f"wrote {args.out}")
+    return 0
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    from torchenv.cli import add_fix_nan  # cli registers these commands, so import it only now
+    p.add_argument("--env", help="environment file (equirect or cube layout; default: the embedded one)")
+    p.add_argument("--env-size", type=int, default=DEFAULT_ENV_SIZE,
+                   help=f"face size of the embedded cube map (default {DEFAULT_ENV_SIZE}; radial map S x 2S)")
+    p.add_argument("--layout", help="cube layout of --env when its aspect cannot tell "
+                   "(equirect, hcross, vcross, strip-h, strip-v, 3x2, faces)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    add_fix_nan(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+
+
+def add_demo_commands(sub) -> None:
+    """Register ``demo`` and ``shade`` on the ``argparse`` subparsers of :mod:`torchenv.cli`."""
+    from torchenv.render.shading import LODS, LOOKUPS, SOURCES
+
+    d = sub.add_parser("demo", help="render the reflective horse in every shading mode, with a contact sheet")
+    d.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
+    d.add_argument("--size", type=int, default=DEFAULT_SIZE, help=f"image size (default {DEFAULT_SIZE})")
+    d.add_argument("--views", type=int, default=DEFAULT_VIEWS, help=f"orbit views (default {DEFAULT_VIEWS})")
+    d.add_argument("--mesh", help="OBJ/PLY/glTF mesh instead of the built-in horse")
+    _common(d)
+    d.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("shade", help="shade a saved G-buffer (normals + mask) with an environment map")
+    s.add_argument("--normals", required=True, help="world-space normals (EXR: raw; PNG: (n + 1) / 2)")
+    s.add_argument("--mask", required=True, help="coverage image (first channel, > 0.5 is inside)")
+    s.add_argument("--out", required=True, help="output image (.exr linear, .png tone-mapped)")
+    s.add_argument("--eye", type=float, nargs=3, help="camera position (default: the demo's view 0)")
+    s.add_argument("--target", type=float, nargs=3, default=(0.0, 0.0, 0.0), help="look-at point (default 0 0 0)")
+    s.add_argument("--up", type=float, nargs=3, default=(0.0, 1.0, 0.0), help="up vector (default 0 1 0)")
+    s.add_argument("--fov", type=float, default=ORBIT["fov_y_deg"], help="vertical field of view in degrees")
+    s.add_argument("--source", choices=SOURCES, default="radial")
+    s.add_argument("--lod", choices=LODS, default="none")
+    s.add_argument("--bias", type=float, default=0.0)
+    s.add_argument("--lookup", choices=LOOKUPS, default="ours")
+    s.add_argument("--fresnel", action="store_true")
+    s.add_argument("--exposure", type=float, default=1.0, help="exposure before tone mapping (PNG outputs)")
+    _common(s)
+    s.set_defaults(func=cmd_shade)

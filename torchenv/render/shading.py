@@ -1,0 +1,587 @@
+r"""Deferred shading of mirror-like surfaces from a G-buffer and an environment map.
+
+Per pixel, with the view ray ``V`` (unit, from the eye) and the unit normal ``N`` of the G-buffer:
+
+.. math::
+
+    R = V - 2 (V \cdot N) N, \qquad
+    L = \mathrm{mask}\; \big[F\, E(R) + (1 - F)\, c_\mathrm{base}\big] + (1 - \mathrm{mask})\; E(V),
+
+where ``E`` is the environment looked up along a direction (a radial map through
+:func:`~torchenv.core.sampling.radial_sample` or a cube map through :func:`~torchenv.core.sampling.cube_sample`) and
+``F`` is 1 (a perfect mirror) or Schlick's Fresnel term ``F = F_0 + (1 - F_0) (1 - |V \cdot N|)^5``.
+The background ``E(V)`` is read at level 0. ``R`` does not change when ``N`` flips, so back-facing normals
+shade like front-facing ones.
+
+Level of detail of the ``E(R)`` lookup (``lod``):
+
+* ``"none"``: bilinear at level 0;
+* ``"bias"``: the constant level ``bias`` (trilinear);
+* ``"pixel"``: per pixel, from the angle between the reflection directions of neighbouring pixels
+  (:func:`torchenv.core.lod.pixel_lod`, ``mode="arc"``), plus ``bias``;
+* ``"object"``: one level per image/object, :class:`torchenv.core.lod.ObjectMipLevel` over the mask, plus ``bias``.
+
+Neighbours outside the mask never enter the per-pixel differences, so silhouettes are not blurred; edges *inside*
+the object (facets of a flat-shaded mesh, occlusion edges) are: there ``R`` jumps. That is the deferred-shading
+artefact the per-object level avoids.
+
+``lookup="orange-book"`` is the textbook equirect lookup of the OpenGL Shading Language book (the "Orange
+Book", Rost and Kessenich, 3Dlabs' ``envmap.frag``), see :func:`orange_book_coords`, with the hardware's
+derivative-based level of detail for ``lod="pixel"`` (:func:`derivative_lod`).
+
+Bad input: normals that are not unit are normalised; zero or non-finite normals give ``N = 0``, so ``R = V``
+and ``F = 1``: the pixel shows the environment behind it (as if the surface were not there), never NaN.
+Zero or non-finite view rays look up the +Y pole (see :mod:`torchenv.core.geometry`). G-buffer parts whose sizes
+disagree raise :class:`ValueError` naming the shapes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
+from torchenv.core.geometry import components, unit_planes, uv_to_dir
+from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
+from torchenv.core.sampling import cube_sample, radial_sample
+
+__all__ = [
+    "SOURCES",
+    "LODS",
+    "LOOKUPS",
+    "reflect",
+    "schlick_fresnel",
+    "orange_book_coords",
+    "orange_book_uv",
+    "orange_book_dir",
+    "derivative_lod",
+    "env_tex_height",
+    "reflection_lod",
+    "shade",
+    "ShadingEnvironment",
+    "DeferredShading",
+    "ShadePyramid",
+]
+
+SOURCES = ("radial", "cube")
+LODS = ("none", "bias", "pixel", "object")
+LOOKUPS = ("ours", "orange-book")
+
+Pyramid = Tensor | list[Tensor] | tuple[Tensor, ...]
+
+
+# --------------------------------------------------------------------------------------------- pieces
+
+
+def _unit(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Unit vectors ``(..., 3)`` and the ``(...)`` mask of valid ones; zero or non-finite vectors give 0.
+
+    :func:`torchenv.core.geometry.unit_planes` (any scale, finite gradients), with 0 rather than +Y for bad input.
+    """
+    (px, py, pz), ok = unit_planes(x)
+    u = torch.stack([px, py, pz], -1)
+    return torch.where(ok.unsqueeze(-1), u, torch.zeros_like(u)), ok
+
+
+def _check_material(bias: object, f0: object, base_color: object) -> tuple[float, float, tuple[float, ...] | None]:
+    """Finite shading parameters, checked once where they come in (NaN ones would give NaN images)."""
+    bias = check_number(bias, "bias")
+    f0 = check_number(f0, "f0", 0.0, 1.0)
+    if base_color is not None:
+        values = base_color.detach().cpu().reshape(-1).tolist() if isinstance(base_color, Tensor) else base_color
+        try:
+            base_color = tuple(check_number(c, f"base_color[{i}]") for i, c in enumerate(values))
+        except TypeError:
+            raise TypeError(f"base_color must be a sequence of numbers, got {base_color!r}") from None
+    return bias, f0, base_color
+
+
+def _as_rays(rays: object, normal: Tensor) -> Tensor:
+    """``rays`` as a tensor: a ``(B, h, w, 3)`` tensor as given, or the rays of a
+    :class:`~torchenv.render.raster.Camera`."""
+    if isinstance(rays, Tensor):
+        return rays
+    from torchenv.render.raster import Camera
+
+    if not isinstance(rays, Camera):
+        raise TypeError("rays must be a (B, h, w, 3) tensor or a torchenv.render.raster.Camera, "
+                        f"got {type(rays).__name__}")
+    return rays.rays(normal.shape[-2], normal.shape[-1]).to(normal.device)
+
+
+def reflect(v: Tensor, n: Tensor) -> Tensor:
+    r"""Mirror reflection ``R = V - 2 (V . N) N`` of directions ``v`` about normals ``n`` (both ``(..., 3)``).
+
+    Like GLSL's ``reflect``: ``n`` should be unit; ``|R| = |V|`` then.
+
+    Example:
+        >>> reflect(torch.tensor([[1.0, -1.0, 0.0]]), torch.tensor([[0.0, 1.0, 0.0]]))
+        tensor([[1., 1., 0.]])
+    """
+    return v - 2 * (v * n).sum(-1, keepdim=True) * n
+
+
+def schlick_fresnel(cos_theta: Tensor, f0: float | Tensor = 0.04) -> Tensor:
+    r"""Schlick's approximation ``F = F_0 + (1 - F_0) (1 - cos theta)^5`` (``cos_theta`` clamped to ``[0, 1]``).
+
+    Example:
+        >>> schlick_fresnel(torch.tensor([1.0, 0.0]), 0.04)
+        tensor([0.0400, 1.0000])
+    """
+    c = 1 - cos_theta.clamp(0, 1)
+    c2 = c * c
+    return f0 + (1 - f0) * (c2 * c2 * c)
+
+
+def orange_book_coords(r: Tensor) -> Tensor:
+    r"""Texture coordinates ``(..., 2)`` ``(s, t)`` of the Orange Book's equirect lookup along ``r (..., 3)``.
+
+    The fragment shader of the OpenGL Shading Language book (``envmap.frag``, 3Dlabs), verbatim::
+
+        index.y = dot(normalize(reflectDir), Yunitvec);
+        reflectDir.y = 0.0;
+        index.x = dot(normalize(reflectDir), Xunitvec) * 0.5;
+        if (reflectDir.z >= 0.0)
+            index = (index + 1.0) * 0.5;
+        else {
+            index.t = (index.t + 1.0) * 0.5;
+            index.s = (-index.s) * 0.5 + 1.0;
+        }
+        envColor = vec3(texture2D(EnvMap, index));   // implicit derivatives pick the mip level
+
+    i.e. with ``\hat r = r / |r|`` and ``\hat x = r_x / \sqrt{r_x^2 + r_z^2}``:
+
+    .. math::
+
+        t = (\hat r_y + 1) / 2, \qquad
+        s = \begin{cases} 1/2 + \hat x / 4 & r_z \ge 0 \quad (s \in [1/4, 3/4]) \\
+                          1 - \hat x / 4 & r_z < 0 \quad (s \in [3/4, 5/4], \text{wrapped}) \end{cases}
+
+    Its two flaws, kept on purpose: ``t`` is linear in ``y = \cos(\text{colatitude})`` and ``s`` in
+    ``\cos(\text{azimuth})``, so the map is squashed toward the poles and toward the ``+-X`` meridians (exact
+    only on the axes; up to ~100 texels off on a 2048 x 1024 map); and ``s`` jumps from 1/4 to 5/4 across
+    the ``-X`` half-plane (``z = 0, x < 0``), which the hardware's derivative-based mip selection sees as a
+    footprint of the whole texture: a seam line of the coarsest level (:func:`derivative_lod`).
+
+    At the poles GLSL's ``normalize(vec3(0))`` is undefined; here ``\hat x = 1`` there.
+    """
+    x, y, z = components(r)
+    n = torch.sqrt(x * x + y * y + z * z)
+    rxz = torch.sqrt(x * x + z * z)
+    ok = rxz > 0
+    yh = torch.where(n > 0, y / torch.where(n > 0, n, torch.ones_like(n)), torch.ones_like(n))
+    xh = torch.where(ok, x / torch.where(ok, rxz, torch.ones_like(rxz)), torch.ones_like(rxz))
+    s = torch.where(z >= 0, 0.5 + 0.25 * xh, 1.0 - 0.25 * xh)
+    return torch.stack([s, 0.5 * (yh + 1)], -1)
+
+
+def orange_book_uv(st: Tensor) -> Tensor:
+    r"""Our equirect ``(u, v)`` of the Orange Book's ``(s, t)``: ``u = (3/4 - s) \bmod 1``, ``v = 1 - t``.
+
+    The change of layout that makes the book's formula agree with :func:`torchenv.core.geometry.dir_to_uv` wherever
+    the book is exact (the six axis directions and, in ``v``, the equator), so that both read the same map.
+    """
+    u = 0.75 - st[..., 0]
+    return torch.stack([u - torch.floor(u), 1 - st[..., 1]], -1)
+
+
+def orange_book_dir(r: Tensor) -> Tensor:
+    """Directions whose exact lookup reads the texel the Orange Book reads for ``r`` (for the samplers)."""
+    return uv_to_dir(orange_book_uv(orange_book_coords(r)))
+
+
+def _forward_diff(p: Tensor, dim: int) -> Tensor:
+    """Screen derivative along ``dim`` of ``(B, h, w, k)``: ``p[i + 1] - p[i]`` (backward at the last pixel)."""
+    n = p.shape[dim]
+    if n == 1:
+        return torch.zeros_like(p)
+    d = p.narrow(dim, 1, n - 1) - p.narrow(dim, 0, n - 1)
+    return torch.cat([d, d.narrow(dim, n - 2, 1)], dim)
+
+
+def derivative_lod(st: Tensor, width: int, height: int) -> Tensor:
+    r"""The hardware's implicit level of detail of texture coordinates ``st (B, h, w, 2)`` (OpenGL 4.6, 8.14.1).
+
+    .. math::
+
+        \lambda = \log_2 \max\Big(\big\|(W \partial_x s, H \partial_x t)\big\|,
+        \big\|(W \partial_y s, H \partial_y t)\big\|\Big)
+
+    with forward differences to the next pixel. ``s`` is not wrapped before differencing, as on a GPU: where it
+    jumps by 1 the footprint is the whole map, and the pixel before the jump reads the coarsest level. (GPUs
+    difference within 2x2 quads, so their seam line is two pixels wide where the jump falls inside a quad and
+    missing where it falls between two; the one-pixel line here is the same artefact without that lottery.)
+
+    Returns:
+        ``(B, h, w)`` levels, at least :data:`torchenv.core.lod.MIN_LOD` (-16: where the coordinates do not change).
+
+    Example:
+        >>> st = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="xy"), -1) / 64
+        >>> derivative_lod(st[None], 128, 64)[0, 0]
+        tensor([1., 1., 1., 1.])
+    """
+    scale = torch.tensor([float(width), float(height)], dtype=st.dtype, device=st.device)
+    dx = _forward_diff(st, 2) * scale
+    dy = _forward_diff(st, 1) * scale
+    rho2 = torch.maximum((dx * dx).sum(-1), (dy * dy).sum(-1))
+    return 0.5 * torch.log2(rho2.clamp_min(2.0 ** (2 * MIN_LOD)))
+
+
+def _shift(x: Tensor, dim: int, step: int, fill) -> Tensor:
+    """``x`` moved by ``step`` (+-1) along ``dim``: ``out[i] = x[i - step]``, ``fill`` where nothing comes."""
+    n = x.shape[dim]
+    pad = torch.full_like(x.narrow(dim, 0, 1), fill)
+    if n == 1:
+        return pad
+    if step > 0:
+        return torch.cat([pad, x.narrow(dim, 0, n - 1)], dim)
+    return torch.cat([x.narrow(dim, 1, n - 1), pad], dim)
+
+
+def _fill_outside(r: Tensor, inside: Tensor) -> Tensor:
+    """Give pixels outside the mask the ``r`` of an inside 4-neighbour (if any), so differences stop there."""
+    out, have = r, inside
+    for dim, step in ((2, 1), (2, -1), (1, 1), (1, -1)):
+        take = ~have & _shift(inside, dim, step, False)
+        out = torch.where(take.unsqueeze(-1), _shift(r, dim, step, 0.0), out)
+        have = have | take
+    return out
+
+
+def env_tex_height(levels: Sequence[Tensor], source: str) -> float:
+    r"""Height ``H`` of the equirect map whose texels subtend the angle of level 0's: ``\pi / H`` rad per texel.
+
+    For a radial map it is its height; for a cube map of face size ``S``, ``\pi S / 2`` (a face-centre texel
+    subtends ``2 / S`` rad, which is what the GPU's face-coordinate derivatives measure).
+    """
+    s = levels[0].shape[-1] if source == "cube" else levels[0].shape[-2]
+    return math.pi * s / 2 if source == "cube" else float(s)
+
+
+# --------------------------------------------------------------------------------------------- checks
+
+
+def _as_levels(env: Pyramid, source: str) -> list[Tensor]:
+    levels = list(env) if isinstance(env, list | tuple) else [env]
+    if not levels:
+        raise ValueError("environment pyramid is an empty list")
+    check = check_cube if source == "cube" else check_equirect
+    what = "cube map" if source == "cube" else "radial map (B, C, H, 2H)"
+    return [check(t, f"environment level {k} ({what})") for k, t in enumerate(levels)]
+
+
+def _gbuffer(normal: Tensor, mask: Tensor, rays: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Checked ``(n (B, h, w, 3) unit or 0, mask (B, h, w) in [0, 1], v (B, h, w, 3) unit or 0)``."""
+    check_float(normal, "normal")
+    check_float(rays, "rays")
+    if not isinstance(mask, Tensor) or not (mask.is_floating_point() or mask.dtype == torch.bool):
+        raise TypeError(f"mask must be a floating or bool tensor, got {getattr(mask, 'dtype', type(mask).__name__)}")
+    if normal.dim() != 4 or normal.shape[1] != 3:
+        raise ValueError(f"normal must be (B, 3, h, w), got shape {tuple(normal.shape)}")
+    b, _, h, w = normal.shape
+    if mask.dim() == 3:
+        mask = mask.unsqueeze(1)
+    if mask.dim() != 4 or mask.shape[1] != 1 or mask.shape[0] not in (1, b) or tuple(mask.shape[2:]) != (h, w):
+        raise ValueError(f"mask must be (B, 1, h, w) = ({b}, 1, {h}, {w}) like the normals "
+                         f"{tuple(normal.shape)}, got {tuple(mask.shape)}")
+    if rays.dim() != 4 or rays.shape[-1] != 3 or rays.shape[0] not in (1, b) or tuple(rays.shape[1:3]) != (h, w):
+        raise ValueError(f"rays must be (B, h, w, 3) = ({b}, {h}, {w}, 3) like the normals "
+                         f"{tuple(normal.shape)}, got {tuple(rays.shape)}")
+    if normal.device != rays.device or normal.device != mask.device:
+        raise ValueError(f"normal, mask and rays must be on one device, got {normal.device}, {mask.device}, "
+                         f"{rays.device}")
+    dt = compute_dtype(normal)
+    n, _ = _unit(normal.to(dt).permute(0, 2, 3, 1))
+    v, _ = _unit(rays.to(dt).expand(b, -1, -1, -1))
+    m = mask.to(dt)
+    m = torch.where(torch.isfinite(m), m, torch.zeros_like(m)).clamp(0, 1)[:, 0].expand(b, -1, -1)
+    return n, m, v
+
+
+def _lookup(levels: list[Tensor], source: str, dirs: Tensor, mode: str, lod) -> Tensor:
+    """Sample ``levels`` along ``dirs (B, h, w, 3)``; a single map (batch 1) serves every view."""
+    fn = cube_sample if source == "cube" else radial_sample
+    b, h, w, _ = dirs.shape
+    if levels[0].shape[0] == 1 and b > 1:
+        # Stack the views as rows of one image: the samplers broadcast directions, not textures.
+        if isinstance(lod, Tensor):
+            lod = (lod.reshape(-1, 1, 1) if lod.dim() <= 1 else lod).expand(b, h, w).reshape(1, b * h, w)
+        out = fn(levels, dirs.reshape(1, b * h, w, 3), mode, lod)
+        return out.view(out.shape[1], b, h, w).transpose(0, 1)
+    return fn(levels, dirs, mode, lod)
+
+
+# --------------------------------------------------------------------------------------------- shading
+
+
+def reflection_lod(
+    normal: Tensor,
+    mask: Tensor,
+    rays: Tensor,
+    tex_height: float,
+    lod: str = "pixel",
+    bias: float = 0.0,
+    lookup: str = "ours",
+) -> Tensor | float | None:
+    """The level of detail :func:`shade` uses for the reflection lookup (bias included, not yet clamped).
+
+    Args:
+        normal, mask, rays: the G-buffer, as in :func:`shade`.
+        tex_height: the level-0 texel size as an equirect height (:func:`env_tex_height`).
+        lod, bias, lookup: as in :func:`shade`.
+
+    Returns:
+        ``None`` for ``"none"``, the float ``bias`` for ``"bias"``, a ``(B, h, w)`` tensor for ``"pixel"``
+        (``MIN_LOD + bias`` = ``-16 + bias`` where nothing changes: level 0 after clamping) and ``(B,)`` for
+        ``"object"``.
+    """
+    check_choice(lod, LODS, "lod")
+    check_choice(lookup, LOOKUPS, "lookup")
+    n, m, v = _gbuffer(normal, mask, rays)
+    return _level(reflect(v, n), m > 0.5, tex_height, lod, float(bias), lookup)
+
+
+def _level(r: Tensor, inside: Tensor, tex_height: float, lod: str, bias: float, lookup: str):
+    if lod == "none":
+        return None
+    if lod == "bias":
+        return bias
+    height = max(1, int(round(tex_height)))
+    if lod == "object":
+        # One level per view: the object's footprint statistics, blind to edges inside it.
+        return ObjectMipLevel(height, bias)(r.permute(0, 3, 1, 2), inside.unsqueeze(1).to(r.dtype))
+    if lookup == "orange-book":
+        # The GPU's helper lanes extrapolate the surface; the nearest inside pixel is the G-buffer's stand-in.
+        return derivative_lod(orange_book_coords(_fill_outside(r, inside)), 2 * height, height) + bias
+    # pixel_lod skips zero directions: differences across the silhouette do not count.
+    return pixel_lod(torch.where(inside.unsqueeze(-1), r, torch.zeros_like(r)), height, bias=bias, mode="arc")
+
+
+def shade(
+    normal: Tensor,
+    mask: Tensor,
+    rays: Tensor,
+    env: Pyramid,
+    source: str = "radial",
+    lod: str = "none",
+    bias: float = 0.0,
+    lookup: str = "ours",
+    fresnel: bool = False,
+    f0: float = 0.04,
+    base_color: Sequence[float] | Tensor | None = None,
+    background: bool = True,
+) -> Tensor:
+    r"""Deferred mirror shading of a G-buffer with an environment map (see the module docstring for the math).
+
+    Args:
+        normal: ``(B, 3, h, w)`` world-space normals (normalised here; zero/non-finite ones give ``R = V``).
+        mask: ``(B, 1, h, w)`` (or ``(B, h, w)``) coverage in ``[0, 1]`` (bool, or float: soft edges blend).
+        rays: ``(B, h, w, 3)`` world-space view directions from the eye (e.g. ``Camera.rays(h, w)``); a batch
+            of 1 broadcasts.
+        env: the environment pyramid for ``source``, finest first: radial levels ``(1 or B, C, H, 2H)``
+            (e.g. :func:`~torchenv.core.mip.pole_aware_pyramid`) or cube levels ``(1 or B, 6, C, S, S)``
+            (:func:`~torchenv.core.mip.cube_mip_chain`); a single map is a one-level pyramid. A batch of 1 serves
+            all ``B`` views.
+        source: ``"radial"`` or ``"cube"``.
+        lod: ``"none"``, ``"bias"``, ``"pixel"`` or ``"object"`` (module docstring).
+        bias: mip bias in levels (``lod`` other than ``"none"``).
+        lookup: ``"ours"`` or ``"orange-book"`` (radial only: :func:`orange_book_coords`; with ``lod="pixel"``
+            its level is the hardware's :func:`derivative_lod`; pair it with
+            :func:`~torchenv.core.mip.naive_pyramid`, the box mips ``glGenerateMipmap`` makes).
+        fresnel: mix ``F E(R) + (1 - F) base_color`` with Schlick's ``F``; else a perfect mirror ``E(R)``.
+        f0: reflectance at normal incidence for ``fresnel``.
+        base_color: ``C`` values (default 0.5 grey) for ``fresnel``.
+        background: look the background up along ``V`` (level 0); else 0 outside the mask.
+
+    Returns:
+        ``(B, C, h, w)`` linear radiance in the compute dtype of the normals (float32 for half types).
+
+    Example:
+        >>> from torchenv.core.mip import pole_aware_pyramid
+        >>> env = pole_aware_pyramid(torch.rand(1, 3, 16, 32))
+        >>> n = torch.nn.functional.normalize(torch.randn(2, 3, 8, 8), dim=1)
+        >>> shade(n, torch.ones(2, 1, 8, 8), torch.randn(2, 8, 8, 3), env, lod="pixel").shape
+        torch.Size([2, 3, 8, 8])
+    """
+    check_choice(source, SOURCES, "source")
+    check_choice(lod, LODS, "lod")
+    check_choice(lookup, LOOKUPS, "lookup")
+    if lookup == "orange-book" and source != "radial":
+        raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
+    bias, f0, base_color = _check_material(bias, f0, base_color)
+    levels = _as_levels(env, source)
+    n, m, v = _gbuffer(normal, mask, rays)
+    b = n.shape[0]
+    if levels[0].shape[0] not in (1, b):
+        raise ValueError(f"environment batch {levels[0].shape[0]} does not match the G-buffer batch {b} (or 1)")
+    if levels[0].device != n.device:
+        raise ValueError(f"environment is on {levels[0].device} but the G-buffer on {n.device}")
+    levels = [t.to(n.dtype) for t in levels]
+    r = reflect(v, n)
+    level = _level(r, m > 0.5, env_tex_height(levels, source), lod, float(bias), lookup)
+    mode = "bilinear" if level is None else "linear-mipmap-linear"
+    dirs = orange_book_dir(r) if lookup == "orange-book" else r
+    surface = _lookup(levels, source, dirs, mode, level)
+    if fresnel:
+        c = levels[0].shape[-3]
+        base = torch.full((c,), 0.5) if base_color is None else torch.tensor(base_color)
+        if base.shape != (c,):
+            raise ValueError(f"base_color must have one value per channel ({c}), got shape {tuple(base.shape)}")
+        f = schlick_fresnel((v * n).sum(-1).abs(), f0).unsqueeze(1)
+        f = torch.where((n != 0).any(-1).unsqueeze(1), f, torch.ones_like(f))  # N = 0: see-through, F = 1
+        surface = f * surface + (1 - f) * base.to(surface).view(1, c, 1, 1)
+    mm = m.unsqueeze(1)
+    out = surface * mm
+    if background:
+        out = out + _lookup(levels[:1], source, v, "bilinear", None) * (1 - mm)
+    return out
+
+
+# --------------------------------------------------------------------------------------------- modules
+
+
+class ShadingEnvironment:
+    """An environment and the pyramids the shading modes read, each made once on first use and kept.
+
+    Give an equirect map, a cube map, or both; the missing one is converted (cube -> radial at height ``S``,
+    the original demo's 2048 x 1024 from 6 x 1024^2; radial -> cube at face size ``H / 2``).
+
+    * ``radial``: :func:`~torchenv.core.mip.pole_aware_pyramid` of the radial map (our lookup);
+    * ``box``: :func:`~torchenv.core.mip.naive_pyramid` (``glGenerateMipmap``'s box chain, for the Orange Book);
+    * ``cube``: :func:`~torchenv.core.mip.cube_mip_chain` of the cube map.
+
+    Example:
+        >>> env = ShadingEnvironment(cube=torch.rand(1, 6, 3, 8, 8))
+        >>> [t.shape[-1] for t in env.pyramid("radial")]
+        [16, 8, 4, 2]
+    """
+
+    def __init__(self, equirect: Tensor | None = None, cube: Tensor | None = None) -> None:
+        if equirect is None and cube is None:
+            raise ValueError("ShadingEnvironment needs an equirect map, a cube map or both")
+        self.equirect = None if equirect is None else check_equirect(equirect, "equirect")
+        self.cube = None if cube is None else check_cube(cube, "cube")
+        self._pyramids: dict[str, list[Tensor]] = {}
+
+    def radial_map(self) -> Tensor:
+        if self.equirect is None:
+            from torchenv.core.conversion import cube_to_equirect
+
+            self.equirect = cube_to_equirect(self.cube, self.cube.shape[-1])
+        return self.equirect
+
+    def cube_map(self) -> Tensor:
+        if self.cube is None:
+            from torchenv.core.conversion import equirect_to_cube
+
+            self.cube = equirect_to_cube(self.equirect, max(1, self.equirect.shape[-2] // 2))
+        return self.cube
+
+    def pyramid(self, kind: str) -> list[Tensor]:
+        """The ``"radial"``, ``"box"`` or ``"cube"`` pyramid (made on first use)."""
+        check_choice(kind, ("radial", "box", "cube"), "kind")
+        if kind not in self._pyramids:
+            from torchenv.core.mip import cube_mip_chain, naive_pyramid, pole_aware_pyramid
+
+            make = {"radial": lambda: pole_aware_pyramid(self.radial_map()),
+                    "box": lambda: naive_pyramid(self.radial_map()),
+                    "cube": lambda: cube_mip_chain(self.cube_map())}[kind]
+            with torch.no_grad():
+                self._pyramids[kind] = make()
+        return self._pyramids[kind]
+
+    def to(self, device: torch.device | str) -> ShadingEnvironment:
+        out = ShadingEnvironment(None if self.equirect is None else self.equirect.to(device),
+                                 None if self.cube is None else self.cube.to(device))
+        out._pyramids = {k: [t.to(device) for t in v] for k, v in self._pyramids.items()}
+        return out
+
+
+class DeferredShading(nn.Module):
+    """Module form of :func:`shade` that holds the environment and its pyramid (built once).
+
+    ``forward(normal (B, 3, h, w), mask (B, 1, h, w), rays (B, h, w, 3) or a Camera) -> (B, C, h, w)``.
+    The pyramid is a plain attribute (a list), not a buffer: for another device, pass
+    ``ShadingEnvironment.to(device)`` to :meth:`set_environment`.
+
+    Args:
+        env: a :class:`ShadingEnvironment` (shared between modules, so pyramids are made once), or an
+            equirect ``(1, C, H, 2H)`` or cube ``(1, 6, C, S, S)`` map.
+        source, lod, bias, lookup, fresnel, f0, base_color, background: as in :func:`shade`. The pyramid is
+            the pole-aware one for ``source="radial"``, the box chain for ``lookup="orange-book"`` and the
+            cube mip chain for ``source="cube"``.
+
+    Example:
+        >>> from torchenv.render.raster import orbit_cameras, rasterize
+        >>> from torchenv.render.mesh import make_sphere
+        >>> s, cam = make_sphere(2), orbit_cameras(2)
+        >>> g = rasterize(s.vertices, s.faces, cam, 16, 16, s.vertices)
+        >>> DeferredShading(torch.rand(1, 3, 16, 32), lod="pixel")(g.normal, g.mask, cam).shape
+        torch.Size([2, 3, 16, 16])
+    """
+
+    def __init__(
+        self,
+        env: ShadingEnvironment | Tensor,
+        source: str = "radial",
+        lod: str = "none",
+        bias: float = 0.0,
+        lookup: str = "ours",
+        fresnel: bool = False,
+        f0: float = 0.04,
+        base_color: Sequence[float] | None = None,
+        background: bool = True,
+    ) -> None:
+        super().__init__()
+        self.source = check_choice(source, SOURCES, "source")
+        self.lod = check_choice(lod, LODS, "lod")
+        self.lookup = check_choice(lookup, LOOKUPS, "lookup")
+        if lookup == "orange-book" and source != "radial":
+            raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
+        self.bias, self.f0, self.base_color = _check_material(bias, f0, base_color)
+        self.fresnel = bool(fresnel)
+        self.background = bool(background)
+        self.set_environment(env)
+
+    def set_environment(self, env: ShadingEnvironment | Tensor) -> DeferredShading:
+        """Use another environment (builds its pyramid now)."""
+        if isinstance(env, Tensor):
+            env = ShadingEnvironment(cube=env) if env.dim() == 5 else ShadingEnvironment(equirect=env)
+        if not isinstance(env, ShadingEnvironment):
+            raise TypeError(f"env must be a ShadingEnvironment or a map tensor, got {type(env).__name__}")
+        self.env = env
+        kind = "cube" if self.source == "cube" else ("box" if self.lookup == "orange-book" else "radial")
+        self.pyramid = env.pyramid(kind)
+        return self
+
+    def forward(self, normal: Tensor, mask: Tensor, rays) -> Tensor:
+        rays = _as_rays(rays, normal)
+        return shade(normal, mask, rays, self.pyramid, self.source, self.lod, self.bias, self.lookup,
+                     self.fresnel, self.f0, self.base_color, self.background)
+
+    def extra_repr(self) -> str:
+        return (f"source={self.source!r}, lod={self.lod!r}, bias={self.bias}, lookup={self.lookup!r}, "
+                f"fresnel={self.fresnel}, levels={len(self.pyramid)}")
+
+
+class ShadePyramid(nn.Module):
+    """:func:`shade` with the pyramid as an input, for export: ``forward(normal, mask, rays, levels)``.
+
+    ``torchenv.export.export_onnx(ShadePyramid(lod="pixel"), (normal, mask, rays, levels), path)`` gives a
+    graph with inputs ``normal, mask, rays, levels_0, levels_1, ...`` and the image as output.
+    """
+
+    def __init__(self, source: str = "radial", lod: str = "none", bias: float = 0.0, lookup: str = "ours",
+                 fresnel: bool = False, f0: float = 0.04, base_color: Sequence[float] | None = None,
+                 background: bool = True) -> None:
+        super().__init__()
+        bias, f0, base_color = _check_material(bias, f0, base_color)
+        self.opts = dict(source=check_choice(source, SOURCES, "source"), lod=check_choice(lod, LODS, "lod"),
+                         bias=bias, lookup=check_choice(lookup, LOOKUPS, "lookup"), fresnel=bool(fresnel),
+                         f0=f0, base_color=base_color, background=bool(background))
+
+    def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, levels: list[Tensor]) -> Tensor:
+        return shade(normal, mask, rays, levels, **self.opts)

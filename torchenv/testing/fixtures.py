@@ -1,0 +1,42 @@
+"""Helpers shared by the tests (and usable by anyone checking results): closed-form environments, the torch path.
+
+Import these from :mod:`torchenv.testing`, not from a ``conftest``.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+import torch
+
+__all__ = ["smooth_env", "native_off", "shared_data_dir"]
+
+_F = TypeVar("_F", bound=Callable)
+
+
+def smooth_env(d: torch.Tensor) -> torch.Tensor:
+    """A smooth closed-form environment ``(..., 2)`` of unit directions ``(..., 3)`` (two channels)."""
+    x, y, z = d.unbind(-1)
+    return torch.stack(
+        [1 + 0.5 * x + 0.3 * y * y - 0.2 * z * x, 0.5 + 0.4 * torch.sin(3 * x + 2 * z) * y], -1
+    )
+
+
+def native_off(fn: _F) -> _F:
+    """Run ``fn`` on the torch paths only (the fused kernels disabled): for tests of the torch arithmetic."""
+    from torchenv._kernels import native
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        with native.disabled():
+            return fn(*args, **kwargs)
+
+    return wrapper  # type: ignore[return-value]
+
+
+def shared_data_dir() -> Path:
+    """``../shared/data`` beside a source checkout (it may not exist: callers skip without it)."""
+    return Path(__file__).resolve().parents[3] / "shared" / "data"
