@@ -5,15 +5,16 @@
 
 Writes ``docs/bench_demo.json`` and prints a table:
 
-* timings: bake (6 x S^2 procedural cube), cube -> radial (first call, with its grid, and cached), pyramids,
+* timings: bake (6 x S^2 procedural cube), cube -> equirect (first call, with its grid, and cached), pyramids,
   rasterization per view (the 5k horse at 1024^2, and the 97k scan of ``../shared/data/mesh/horse.ply`` if
   present), shading per demo mode at the demo's size, and the whole ``torchenv demo`` command (a subprocess:
   start-up and imports included);
 * mirror sphere: PSNR of each shaded pixel against a direct lookup along the analytic reflection of its ray
   (exact ray-sphere G-buffer, and the rasterized icosphere), on a smooth closed-form environment (linear, peak 1)
   and on the demo's environment (tone-mapped, peak 1);
-* cube vs radial: PSNR (tone-mapped, over the horse) between the two renders at the default sizes, and as the
-  radial map grows (heights 256 ... 2048 from the 6 x 1024^2 cube), with no LOD and with per-pixel LOD;
+* cube vs equirect: PSNR (tone-mapped, over the horse) between the two renders at the default sizes, and as the
+  equirect map grows (heights 256 ... 2048 from the 6 x 1024^2 cube), with no LOD and with per-pixel LOD (the
+  JSON keys keep the demo's mode name ``radial``);
 * per-object LOD on the flat-shaded horse: median per-pixel level on facet edges vs facet interiors, and the
   per-object levels (flat and smooth);
 * the Orange Book: its level on its seam line vs beside it, and its PSNR against ours.
@@ -40,7 +41,7 @@ from torchenv.core.geometry import equirect_dirs  # noqa: E402
 from torchenv.core.mip import cube_mip_chain, naive_pyramid, pole_aware_pyramid  # noqa: E402
 from torchenv.core.procedural import default_cube_map  # noqa: E402
 from torchenv.core.sampling import radial_sample  # noqa: E402
-from torchenv.demo.run import MODES, _psnr, demo_camera, tonemap  # noqa: E402
+from torchenv.demo.run import DEMO_MODES, demo_camera, tonemap  # noqa: E402
 from torchenv.render.mesh import default_horse, load_mesh, make_sphere, normalize_mesh, vertex_normals  # noqa: E402
 from torchenv.render.raster import Camera, rasterize  # noqa: E402
 from torchenv.render.shading import (  # noqa: E402
@@ -88,11 +89,11 @@ def bench(quick: bool) -> dict:
     t = {}
     # ---- start-up stages
     cube, t["bake"] = timed(lambda: default_cube_map(env_size))
-    radial, t["cube_to_radial_first"] = timed(lambda: cube_to_equirect(cube, env_size))
+    equirect, t["cube_to_radial_first"] = timed(lambda: cube_to_equirect(cube, env_size))
     _, t["cube_to_radial_cached"] = timed(lambda: cube_to_equirect(cube, env_size), 3)
-    env = ShadingEnvironment(equirect=radial, cube=cube)
-    _, t["pyramid_pole_aware"] = timed(lambda: pole_aware_pyramid(radial))
-    _, t["pyramid_box"] = timed(lambda: naive_pyramid(radial))
+    env = ShadingEnvironment(equirect=equirect, cube=cube)
+    _, t["pyramid_pole_aware"] = timed(lambda: pole_aware_pyramid(equirect))
+    _, t["pyramid_box"] = timed(lambda: naive_pyramid(equirect))
     _, t["pyramid_cube"] = timed(lambda: cube_mip_chain(cube))
     for k in ("radial", "box", "cube"):
         env.pyramid(k)
@@ -117,7 +118,7 @@ def bench(quick: bool) -> dict:
     smooth = rasterize(horse.vertices, horse.faces, cam, size, size, vn)
     flat = rasterize(horse.vertices, horse.faces, cam, size, size)
     frames = {}
-    for m in MODES:
+    for m in DEMO_MODES:
         g = flat if m.flat else smooth
         mod = DeferredShading(env, **m.options)
         with torch.no_grad():
@@ -138,27 +139,27 @@ def bench(quick: bool) -> dict:
     acc["mirror_sphere_smooth_env_analytic_db"] = psnr(shade(normal, mask, srays, smooth_map)[0], want, inside)
     acc["mirror_sphere_smooth_env_icosphere5_db"] = psnr(shade(g_ico.normal, g_ico.mask, srays, smooth_map)[0], want,
                                                          both)
-    sky_want = tonemap(radial_sample(radial.double(), r_true))[0]
-    acc["mirror_sphere_sky_analytic_db"] = psnr(tonemap(shade(normal, mask, srays, radial))[0], sky_want, inside)
-    acc["mirror_sphere_sky_icosphere5_db"] = psnr(tonemap(shade(g_ico.normal, g_ico.mask, srays, radial))[0],
+    sky_want = tonemap(radial_sample(equirect.double(), r_true))[0]
+    acc["mirror_sphere_sky_analytic_db"] = psnr(tonemap(shade(normal, mask, srays, equirect))[0], sky_want, inside)
+    acc["mirror_sphere_sky_icosphere5_db"] = psnr(tonemap(shade(g_ico.normal, g_ico.mask, srays, equirect))[0],
                                                   sky_want, both)
-    # ---- cube vs radial
+    # ---- cube vs equirect
     shown = {k: tonemap(v) for k, v in frames.items()}
-    acc["cube_vs_radial_default_db"] = {"object": _psnr(shown["cube"], shown["radial"], smooth.mask),
-                                        "frame": _psnr(shown["cube"], shown["radial"])}
+    acc["cube_vs_radial_default_db"] = {"object": psnr(shown["cube"], shown["radial"], smooth.mask),
+                                        "frame": psnr(shown["cube"], shown["radial"])}
     cube_px = tonemap(shade(smooth.normal, smooth.mask, rays, env.pyramid("cube"), "cube", "pixel"))
     grow = {}
     for h in ((64, 128, 256, 512) if quick else (256, 512, 1024, 2048)):
-        rad = cube_to_equirect(cube, h, "area" if h < env_size else "bilinear")
-        pyr = pole_aware_pyramid(rad)
+        equi = cube_to_equirect(cube, h, "area" if h < env_size else "bilinear")
+        pyr = pole_aware_pyramid(equi)
         none = tonemap(shade(smooth.normal, smooth.mask, rays, pyr))
         px = tonemap(shade(smooth.normal, smooth.mask, rays, pyr, lod="pixel"))
-        grow[str(h)] = {"no_lod_object": _psnr(none, shown["cube"], smooth.mask),
-                        "no_lod_frame": _psnr(none, shown["cube"]),
-                        "pixel_lod_object": _psnr(px, cube_px, smooth.mask)}
+        grow[str(h)] = {"no_lod_object": psnr(none, shown["cube"], smooth.mask),
+                        "no_lod_frame": psnr(none, shown["cube"]),
+                        "pixel_lod_object": psnr(px, cube_px, smooth.mask)}
     acc["cube_vs_radial_by_radial_height_db"] = grow
     # ---- per-object vs per-pixel LOD on the flat-shaded horse
-    h0 = radial.shape[-2]
+    h0 = equirect.shape[-2]
     edge, interior = facet_masks(flat)
     lvl = reflection_lod(flat.normal, flat.mask, rays, h0, "pixel", 2.0)
     acc["facets_bias2"] = {
@@ -187,7 +188,7 @@ def bench(quick: bool) -> dict:
         "ours_level_on_line_median": ours[jump].median().item(),
         "ours_level_beside_median": ours[beside].median().item(),
     }
-    acc["orange_book_vs_ours_horse_db"] = _psnr(shown["orange_book"], shown["ours"], smooth.mask)
+    acc["orange_book_vs_ours_horse_db"] = psnr(shown["orange_book"], shown["ours"], smooth.mask)
     res["accuracy"] = acc
     # ---- the whole command, as a user runs it
     if not quick:
@@ -208,8 +209,8 @@ def table(res: dict) -> str:
     rows.append("")
     rows += [f"{k:<44}{a[k]:>10.1f}" for k in a if k.startswith("mirror_sphere")]
     d = a["cube_vs_radial_default_db"]
-    rows.append(f"{'cube vs radial, default sizes (object/frame)':<44}{d['object']:>10.1f}{d['frame']:>8.1f}")
-    rows.append(f"{'radial height: no LOD obj / frame / pixel LOD obj':<44}")
+    rows.append(f"{'cube vs equirect, default sizes (object/frame)':<44}{d['object']:>10.1f}{d['frame']:>8.1f}")
+    rows.append(f"{'equirect height: no LOD obj / frame / pixel LOD obj':<44}")
     for h, v in a["cube_vs_radial_by_radial_height_db"].items():
         rows.append(f"{'  ' + h:<44}{v['no_lod_object']:>10.1f}{v['no_lod_frame']:>8.1f}{v['pixel_lod_object']:>8.1f}")
     f = a["facets_bias2"]

@@ -6,7 +6,7 @@
 Writes ``docs/bench_mip.json`` and the speed-versus-accuracy chart ``docs/bench_mip.png``.
 
 * Accuracy: PSNR (peak 1) of each pyramid level >= 1 against the float64 brute-force reference
-  (:func:`torchenv.core.mip.brute_force_level`: the isotropic kernel summed over every texel with solid-angle
+  (:func:`torchenv.testing.reference.brute_force_level`: the isotropic kernel summed over every texel with solid-angle
   weights), in the polar band (|latitude| > 60) and the equatorial band (|latitude| < 30), on a 128x256 map of
   the sharp-edged and the smooth closed-form environments of :mod:`torchenv.testing.reference`. Methods: ours, the
   naive 2x2 chain, the sin-weighted chain, and ``maketx --envlatl`` (OpenImageIO) when it is on PATH.
@@ -45,8 +45,9 @@ sys.path.insert(0, str(ROOT))
 import torchenv.core.mip as mip  # noqa: E402
 from torchenv.core.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
 from torchenv.core.lod import pixel_lod  # noqa: E402
-from torchenv.core.mip import brute_force_level, naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
+from torchenv.core.mip import naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
 from torchenv.core.sampling import RadialSample, _equirect_atlas, radial_sample  # noqa: E402
+from torchenv.testing import reference  # noqa: E402
 from torchenv.testing.reference import caps_env, disc_maps, pinhole_dirs, psnr, second_moment, smooth_env  # noqa: E402
 
 METHODS = {"ours": pole_aware_pyramid, "naive": naive_pyramid, "sin-weighted": sin_weighted_pyramid}
@@ -65,6 +66,23 @@ def band_masks(h: int) -> dict[str, torch.Tensor]:
             (("pole", lat.abs() > 60), ("equator", lat.abs() < 30))}
 
 
+def _maketx(exe: str, x: torch.Tensor, tmp: str, *options: str) -> tuple[Path, float]:
+    """Write ``x`` (1, C, H, 2H) to a float EXR in ``tmp`` and run ``maketx --envlatl`` on it: the ``.tx`` file and
+    the seconds maketx took."""
+    import OpenImageIO as oiio
+
+    src, dst = Path(tmp) / "env.exr", Path(tmp) / "env.tx"
+    img = x[0].permute(1, 2, 0).float().contiguous().numpy()
+    out = oiio.ImageOutput.create(str(src))
+    out.open(str(src), oiio.ImageSpec(img.shape[1], img.shape[0], img.shape[2], "float"))
+    out.write_image(img)
+    out.close()
+    t = time.perf_counter()
+    subprocess.run([exe, "--envlatl", "-d", "float", *options, "-o", str(dst), str(src)], check=True,
+                   capture_output=True)
+    return dst, time.perf_counter() - t
+
+
 def maketx_levels(x: torch.Tensor) -> list[torch.Tensor] | None:
     """Run ``maketx --envlatl`` on an EXR of ``x`` (1, C, H, 2H) and read every MIP level back."""
     exe = shutil.which("maketx")
@@ -73,14 +91,7 @@ def maketx_levels(x: torch.Tensor) -> list[torch.Tensor] | None:
     import OpenImageIO as oiio
 
     with tempfile.TemporaryDirectory() as tmp:
-        src, dst = Path(tmp) / "env.exr", Path(tmp) / "env.tx"
-        img = x[0].permute(1, 2, 0).float().contiguous().numpy()
-        out = oiio.ImageOutput.create(str(src))
-        out.open(str(src), oiio.ImageSpec(img.shape[1], img.shape[0], img.shape[2], "float"))
-        out.write_image(img)
-        out.close()
-        subprocess.run([exe, "--envlatl", "-d", "float", "-o", str(dst), str(src)], check=True,
-                       capture_output=True)
+        dst, _ = _maketx(exe, x, tmp)
         inp = oiio.ImageInput.open(str(dst))
         levels, m = [], 0
         while inp.seek_subimage(0, m):
@@ -97,19 +108,8 @@ def maketx_seconds(x: torch.Tensor) -> float | None:
     exe = shutil.which("maketx")
     if exe is None:
         return None
-    import OpenImageIO as oiio
-
     with tempfile.TemporaryDirectory() as tmp:
-        src, dst = Path(tmp) / "env.exr", Path(tmp) / "env.tx"
-        img = x[0].permute(1, 2, 0).contiguous().numpy()
-        out = oiio.ImageOutput.create(str(src))
-        out.open(str(src), oiio.ImageSpec(img.shape[1], img.shape[0], img.shape[2], "float"))
-        out.write_image(img)
-        out.close()
-        t = time.perf_counter()
-        subprocess.run([exe, "--envlatl", "-d", "float", "--compression", "none", "-o", str(dst), str(src)],
-                       check=True, capture_output=True)
-        return time.perf_counter() - t
+        return _maketx(exe, x, tmp, "--compression", "none")[1]
 
 
 def interleaved_times(fns: dict, repeat: int) -> dict[str, list[float]]:
@@ -147,7 +147,7 @@ def accuracy(height: int) -> dict:
             pyramids["maketx --envlatl"] = tx
         res = {m: {"pole": [], "equator": []} for m in pyramids}
         for k in range(1, len(pyramids["ours"])):
-            ref = brute_force_level(x, k)
+            ref = reference.brute_force_level(x, k)
             masks = band_masks(ref.shape[-2])
             for m, levels in pyramids.items():
                 for band, mask in masks.items():

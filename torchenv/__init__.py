@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib
 
+from torchenv._runtime import clear_caches
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
 from torchenv.core.geometry import (
     cube_dirs,
@@ -20,7 +21,14 @@ from torchenv.core.geometry import (
     uv_to_dir,
 )
 from torchenv.core.procedural import default_cube_map, sky
-from torchenv.core.sampling import CubeSample, RadialSample, cube_sample, radial_sample
+from torchenv.core.sampling import (
+    CubeSample,
+    PreparedTexture,
+    RadialSample,
+    cube_sample,
+    prepare_texture,
+    radial_sample,
+)
 
 __version__ = "0.1.0"
 
@@ -72,6 +80,9 @@ __all__ = [
     "RadialSample",
     "cube_sample",
     "radial_sample",
+    "PreparedTexture",
+    "prepare_texture",
+    "clear_caches",
     "cube_dirs",
     "cube_texel_solid_angle",
     "cube_to_dir",

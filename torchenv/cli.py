@@ -15,26 +15,14 @@ from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-DEFAULT_ENV = "@default"  # the embedded procedural environment (torchenv.core.procedural)
+from torchenv.io import DEFAULT_ENV  # the embedded procedural environment (torchenv.core.procedural)
+
 DEFAULT_FACE = 256  # face size of the embedded environment for convert, unless --face-size
 _IMAGE_EXTS = {".exr", ".hdr", ".tif", ".tiff", ".png", ".jpg", ".jpeg"}
 
 
 class UsageError(Exception):
     """A bad command line: reported with exit status 2."""
-
-
-def _load_env(path: str, layout: str | None, face_size: int = DEFAULT_FACE, fix_nonfinite: bool = False):
-    """``(kind, tensor)`` of an environment file (checked for NaN/inf once), or of the embedded default (a cube map).
-
-    The embedded map is finite by construction, so it needs no check.
-    """
-    from torchenv import io
-    from torchenv.core.procedural import default_cube_map
-
-    if path == DEFAULT_ENV:
-        return "cube", default_cube_map(face_size)
-    return io.read_env(path, layout=layout, fix_nonfinite=fix_nonfinite)
 
 
 # --------------------------------------------------------------------------------------------- convert
@@ -147,7 +135,8 @@ def _convert_one(job: _Job, args: argparse.Namespace) -> str:
     from torchenv import io
     from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
 
-    kind, env = _load_env(job.src, args.layout, args.face_size or DEFAULT_FACE, args.fix_nan)
+    kind, env = io.load_env(job.src, layout=args.layout, face_size=args.face_size or DEFAULT_FACE,
+                            fix_nonfinite=args.fix_nan)
     to = args.to or _other_kind(kind)
     dst = job.dst
     if to == "equirect":

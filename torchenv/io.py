@@ -67,6 +67,8 @@ __all__ = [
     "read_cube",
     "write_cube",
     "read_env",
+    "load_env",
+    "DEFAULT_ENV",
     "peek_env",
     "env_files",
     "cube_files",
@@ -74,6 +76,7 @@ __all__ = [
 ]
 
 PathLike = str | os.PathLike
+DEFAULT_ENV = "@default"  # the name of the embedded procedural environment (torchenv.core.procedural)
 
 # Layout -> (tile columns, tile rows, (row, column) of each GL face, faces stored rotated by 180 degrees).
 _GRIDS: dict[str, tuple[int, int, tuple[tuple[int, int], ...], tuple[int, ...]]] = {
@@ -476,7 +479,7 @@ def _unpack(img: Tensor, layout: str, name: str) -> Tensor:
     return torch.stack([f.flip(-2, -1) if i in rotated else f for i, f in enumerate(faces)])
 
 
-def _pack(faces: Tensor, layout: str) -> Tensor:
+def _pack_faces(faces: Tensor, layout: str) -> Tensor:
     """``(6, C, S, S)`` faces -> ``(C, rows * S, cols * S)`` layout image; unused tiles are 0."""
     cols, rows, cells, rotated = _GRIDS[layout]
     _, c, s, _ = faces.shape
@@ -572,7 +575,7 @@ def write_cube(
         raise ValueError(f"cube map must have shape (1, 6, C, S, S) or (6, C, S, S), got {shape}")
     cube = cube.reshape(shape[-4:])
     if layout != "faces":
-        arr, dt = _encode(name, _pack(cube, layout), srgb, dtype)
+        arr, dt = _encode(name, _pack_faces(cube, layout), srgb, dtype)
         _write_all([(name, arr, dt)], overwrite)
         return
     _write_all([(f, *_encode(f, img, srgb, dtype)) for f, img in zip(files, cube, strict=True)], overwrite)
@@ -621,6 +624,30 @@ def read_env(
     if w == 2 * h:
         return "equirect", _finite_map(img[None], name, fix_nonfinite)
     return "cube", _finite_map(_unpack(img, _detect_layout(w, h, name), name)[None], name, fix_nonfinite)
+
+
+def load_env(
+    path: PathLike, *, layout: str | None = None, face_size: int = 256, fix_nonfinite: bool = False
+) -> tuple[str, Tensor]:
+    """:func:`read_env`, or for ``path`` :data:`DEFAULT_ENV` (``'@default'``) the embedded cube map.
+
+    The embedded map (:func:`torchenv.core.procedural.default_cube_map` of face ``face_size``) is finite by
+    construction, so it is not checked; a file is read and checked by :func:`read_env` (``layout`` and
+    ``fix_nonfinite`` as there).
+
+    Returns:
+        ``('equirect', (1, C, H, 2H))`` or ``('cube', (1, 6, C, S, S))``.
+
+    Example:
+        >>> kind, env = load_env("@default", face_size=8)
+        >>> kind, tuple(env.shape)
+        ('cube', (1, 6, 3, 8, 8))
+    """
+    if os.fspath(path) == DEFAULT_ENV:
+        from torchenv.core.procedural import default_cube_map
+
+        return "cube", default_cube_map(face_size)
+    return read_env(path, layout=layout, fix_nonfinite=fix_nonfinite)
 
 
 def env_files(path: PathLike, *, layout: str | None = None) -> list[str]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -13,7 +14,7 @@ import torch
 from torchenv import io
 from torchenv.cli import main
 from torchenv.core.procedural import default_cube_map
-from torchenv.demo.run import MODES, ORBIT, demo_camera, tonemap
+from torchenv.demo.run import DEMO_MODES, MODES, ORBIT, demo_camera, load_environment, tonemap
 
 SMALL = ["--size", "64", "--views", "2", "--env-size", "128"]
 
@@ -27,8 +28,8 @@ def demo_dir(tmp_path_factory) -> Path:
 
 def test_demo_writes_frames_sheet_and_summary(demo_dir: Path):
     frames = sorted((demo_dir / "frames").iterdir())
-    assert len(frames) == len(MODES) * 2 * 2  # every mode, both views, EXR + PNG
-    for m in MODES:
+    assert len(frames) == len(DEMO_MODES) * 2 * 2  # every mode, both views, EXR + PNG
+    for m in DEMO_MODES:
         exr = io.read_image(demo_dir / "frames" / f"v1_{m.name}.exr")
         png = io.read_image(demo_dir / "frames" / f"v1_{m.name}.png")
         assert exr.shape == (3, 64, 64) and png.shape == (3, 64, 64)
@@ -61,7 +62,7 @@ def test_demo_modes_differ_as_documented(demo_dir: Path):
     assert levels[0] > levels[1] > levels[2], levels
     # Outside the horse every mode shows the same background (level 0 along V) ...
     bg = frame("radial")[:, ~mask]
-    for m in MODES:
+    for m in DEMO_MODES:
         if m.options.get("source", "radial") == "radial":
             assert torch.allclose(frame(m.name)[:, ~mask], bg, atol=1e-6), m.name
     # ... and on it the textbook lookup reads other texels than ours.
@@ -197,6 +198,27 @@ def test_tonemap_and_cameras():
     cam = demo_camera(4)
     assert torch.allclose(cam.eye.norm(dim=-1), torch.full((4,), ORBIT["radius"]))
     assert torch.allclose(demo_camera(1).eye[0], cam.eye[0])  # view 0 is the same for any count
+    # View m at azimuth -60 + 90 m degrees from +Z toward +X, 15 degrees up: view 1 at 30 degrees.
+    el, az = math.radians(ORBIT["elevation_deg"]), math.radians(30.0)
+    want = ORBIT["radius"] * torch.tensor([math.sin(az) * math.cos(el), math.sin(el), math.cos(az) * math.cos(el)])
+    torch.testing.assert_close(cam.eye[1], want, rtol=0, atol=1e-6)
+    assert MODES is DEMO_MODES  # the public name before issue 10
+
+
+def test_load_environment_uses_three_channels(tmp_path: Path):
+    stages: list[str] = []
+    env = load_environment(None, 8, progress=stages.append)
+    assert stages == ["bake cube map", "cube -> radial"]
+    assert env.cube.shape == (1, 6, 3, 8, 8) and env.equirect.shape == (1, 3, 8, 16)
+    grey = torch.rand(1, 4, 8, generator=torch.Generator().manual_seed(0))
+    io.write_image(tmp_path / "grey.exr", grey)
+    stages.clear()
+    env = load_environment(str(tmp_path / "grey.exr"), progress=stages.append)
+    assert stages == ["read environment"] and env.cube is None
+    assert torch.equal(env.equirect, grey.expand(3, 4, 8)[None])  # one channel: grey RGB
+    rgba = torch.rand(4, 4, 8, generator=torch.Generator().manual_seed(1))
+    io.write_image(tmp_path / "rgba.exr", rgba)
+    assert torch.equal(load_environment(str(tmp_path / "rgba.exr")).equirect, rgba[None, :3])  # alpha dropped
 
 
 def test_bake_matches_the_procedural_scene():

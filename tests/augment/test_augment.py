@@ -58,8 +58,7 @@ def test_rotation_matrices_follow_the_documented_convention():
 
 @pytest.mark.parametrize("sign", [1, -1])
 def test_yaw_of_one_texel_is_a_roll_by_one_column(sign):
-    torch.manual_seed(0)
-    x = torch.rand(2, 3, 32, 64)
+    x = torch.rand(2, 3, 32, 64, generator=torch.Generator().manual_seed(0))
     rot = _angles((sign * 360 / 64, 0.0, 0.0))
     # float32 grid coordinates round to about W * 6e-8 texels: 4e-6 here on values in [0, 1].
     assert (rotate_equirect(x, rot) - x.roll(-sign, -1)).abs().max() < 1e-5
@@ -70,8 +69,7 @@ def test_yaw_of_one_texel_is_a_roll_by_one_column(sign):
 
 
 def test_identity_reproduces_the_input_exactly():
-    torch.manual_seed(0)
-    x = torch.rand(3, 2, 16, 32)
+    x = torch.rand(3, 2, 16, 32, generator=torch.Generator().manual_seed(0))
     for mode in ("bilinear", "nearest", "area"):
         assert torch.equal(rotate_equirect(x, torch.eye(3), mode), x)
     assert torch.equal(RandomEquirectRotation(yaw=0.0, p=1.0)(x), x)
@@ -83,8 +81,7 @@ def test_identity_reproduces_the_input_exactly():
 
 @pytest.mark.parametrize("mode", ["bilinear", "nearest"])
 def test_rotation_is_radial_sample_along_rotated_directions(mode):
-    torch.manual_seed(0)
-    x = torch.rand(6, 3, 16, 32)
+    x = torch.rand(6, 3, 16, 32, generator=torch.Generator().manual_seed(0))
     rot = _angles(*HARD, (33.3, 0.0, 0.0), (-100.0, 0.0, 0.0))  # and two about +Y alone: shifted columns
     dirs = (equirect_dirs(16).view(1, -1, 3) @ rot).view(6, 16, 32, 3)
     out = rotate_equirect(x, rot, mode)
@@ -98,10 +95,10 @@ def test_rotation_is_radial_sample_along_rotated_directions(mode):
 @pytest.mark.parametrize("mode", ["bilinear", "nearest", "area"])
 def test_fast_and_graph_paths_agree(mode):
     # Eagerly, rotations about +Y alone shift columns; with gradients to R every rotation takes the grid path.
-    torch.manual_seed(1)
-    x = torch.rand(4, 2, 32, 64)
+    g = torch.Generator().manual_seed(1)
+    x = torch.rand(4, 2, 32, 64, generator=g)
     # and rotations about +Y alone, which have a grid of their own
-    rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 2) * 360 - 180)),
+    rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 2, generator=g) * 360 - 180)),
                      _angles((33.3, 0.0, 0.0), (-170.0, 0.0, 0.0))])
     x = x.repeat(2, 1, 1, 1)
     fast, graph = rotate_equirect(x, rot, mode), rotate_equirect(x, rot.clone().requires_grad_(), mode)
@@ -110,8 +107,7 @@ def test_fast_and_graph_paths_agree(mode):
 
 def test_same_result_on_one_thread_under_no_grad_and_inference_mode():
     # The result does not depend on the thread count or the grad mode.
-    torch.manual_seed(2)
-    x = torch.rand(3, 2, 32, 64)
+    x = torch.rand(3, 2, 32, 64, generator=torch.Generator().manual_seed(2))
     rot = _angles(*HARD[:3])
     ref = rotate_equirect(x, rot)
     threads = torch.get_num_threads()
@@ -141,8 +137,8 @@ def test_rotation_matches_an_analytically_rotated_environment():
 
 
 def test_inverse_round_trip_is_small_and_falls_with_resolution():
-    torch.manual_seed(0)
-    rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 4) * 360 - 180))])
+    g = torch.Generator().manual_seed(0)
+    rot = torch.cat([_angles(*HARD), rotation_from_angles(*(torch.rand(3, 4, generator=g) * 360 - 180))])
     errors = []
     for h in (32, 64, 128):
         env = _env(h).expand(8, -1, -1, -1)
@@ -286,13 +282,13 @@ def test_onnx_export_of_a_fixed_rotation_matches_onnxruntime(tmp_path):
     pytest.importorskip("onnxscript")
     from torchenv.export import export_onnx, run_onnx
 
-    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
     rot = _angles((30.0, 60.0, -20.0), (-150.0, 90.0, 45.0))
-    x = torch.rand(2, 3, 16, 32)
+    x = torch.rand(2, 3, 16, 32, generator=g)
     for mode in ("bilinear", "area"):
         module = EquirectRotation(rot, mode, area_samples=2)
         path = export_onnx(module, (x,), tmp_path / f"rot_{mode}.onnx")
-        y = torch.rand(2, 3, 16, 32)  # other values than the example's
+        y = torch.rand(2, 3, 16, 32, generator=g)  # other values than the example's
         got = torch.from_numpy(run_onnx(path, y)[0])
         assert (got - module(y)).abs().max() <= 1e-4
 

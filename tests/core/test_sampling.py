@@ -6,7 +6,7 @@ import torch
 from torchenv import native
 from torchenv.core.geometry import cube_coords, cube_dirs, equirect_dirs
 from torchenv.core.sampling import CubeSample, RadialSample, cube_atlas, cube_sample, radial_sample
-from torchenv.testing import native_off, smooth_env
+from torchenv.testing import smooth_env
 
 
 def _rand_dirs(b, h, w, dtype=torch.float32):
@@ -320,33 +320,25 @@ def test_texture_batch_broadcasts_over_direction_batch():
     assert torch.allclose(cube_sample(cube, d)[2:], cube_sample(cube, d[2:]))
 
 
-def test_native_pyramid_lookups_reuse_the_module_atlas():
-    if not native.available():
+@pytest.mark.parametrize("path", ["native", "torch"])
+def test_modules_hold_no_state_and_equal_the_functions(path):
+    """The modules are the functions with their mode and bias: no hidden atlas, the same path and result."""
+    if path == "native" and not native.available():
         pytest.skip("native kernels unavailable")
-    m = RadialSample("linear-mipmap-linear")
-    pyr = [torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)]
-    d = _rand_dirs(1, 5, 5)
-    first = m(pyr, d, lod=0.5)
-    atlas = m._cache.atlas
-    assert atlas is not None and torch.equal(m(pyr, d, lod=0.5), first) and m._cache.atlas is atlas
-
-
-@native_off
-def test_module_reuses_its_atlas_until_the_texture_changes():
-    # The torch path always samples the padded atlas (the native one pads only pyramids).
-    m = RadialSample()
-    tex = torch.rand(1, 3, 8, 16)
-    d = _rand_dirs(1, 5, 5)
-    first = m(tex, d)
-    atlas = m._cache.atlas
-    assert torch.equal(m(tex, d), first) and m._cache.atlas is atlas  # same tensor: reused
-    tex.mul_(2)  # in place: the version counter moves, the atlas is rebuilt
-    assert torch.allclose(m(tex, d), 2 * first) and m._cache.atlas is not atlas
-    other = torch.rand(1, 3, 8, 16)
-    assert torch.allclose(m(other, d), radial_sample(other, d))
-    g = torch.rand(1, 3, 8, 16, requires_grad=True)  # textures that need gradients are never cached
-    m(g, d).sum().backward()
-    assert g.grad is not None and m._cache._state[0][0] is other
-    c = CubeSample()
-    cube = torch.rand(1, 6, 3, 4, 4)
-    assert torch.equal(c(cube, d), c(cube, d)) and torch.allclose(c(cube, d), cube_sample(cube, d))
+    g = torch.Generator().manual_seed(3)
+    pyr = [torch.rand(1, 3, 8, 16, generator=g), torch.rand(1, 3, 4, 8, generator=g)]
+    cubes = [torch.rand(1, 6, 3, 4, 4, generator=g), torch.rand(1, 6, 3, 2, 2, generator=g)]
+    d = torch.randn(2, 5, 5, 3, generator=g)
+    lod = torch.rand(2, 5, 5, generator=g) * 2
+    plain = set(vars(torch.nn.Module()))
+    with native.disabled() if path == "torch" else torch.no_grad():
+        for mode in ("nearest", "bilinear", "linear-mipmap-linear"):
+            r, c = RadialSample(mode, bias=0.5), CubeSample(mode, bias=0.5)
+            assert set(vars(r)) - plain == set(vars(c)) - plain == {"mode", "bias"}
+            assert torch.equal(r(pyr, d, lod), radial_sample(pyr, d, mode, lod, 0.5))
+            assert torch.equal(c(cubes, d, lod), cube_sample(cubes, d, mode, lod, 0.5))
+        m = RadialSample()
+        first = m(pyr[0], d)
+        pyr[0].mul_(2)  # changed in place: the next call sees the new texels (nothing was kept)
+        assert torch.equal(m(pyr[0], d), 2 * first)  # (doubling is exact in floating point)
+        assert torch.equal(m(pyr[0], d), radial_sample(pyr[0], d))

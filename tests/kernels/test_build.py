@@ -30,7 +30,7 @@ out = radial_sample(tex, d)
 with n.disabled():
     ref = radial_sample(tex, d)
 assert torch.isfinite(out).all() and (out - ref).abs().max() < 1e-5
-print(n.available(), n._lib._name if n._lib is not None else None)
+print(n.available(), n._lib.path if n._lib is not None else None)
 """
 
 
@@ -72,7 +72,7 @@ def _damage_no_record(lib: Path) -> None:
                          ids=["truncated", "same-size", "no-record"])
 def test_damaged_cache_entry_is_rebuilt(tmp_path, damage):
     # The library this process uses, with its record, copied into a fresh cache (the same key): then damaged.
-    src = Path(native._lib._name)
+    src = Path(native.library().path)
     lib = tmp_path / src.name
     shutil.copy(src, lib)
     if _record(src).exists():

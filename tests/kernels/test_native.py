@@ -1,36 +1,23 @@
-"""The native CPU kernels against the torch paths they stand in for (those are the definition)."""
+"""The native kernels beyond equality with the torch path (tests/kernels/test_equivalence.py): exactness where
+the kernel is better than float32 torch, thread independence, HDR values, and the switches (disabled(),
+TORCHENV_NATIVE, a failed build)."""
 
 import math
 import subprocess
 import sys
+import threading
 import warnings
 
 import pytest
 import torch
 
 from torchenv import native
+from torchenv._kernels import ops
 from torchenv.augment import rotate_equirect, rotation_from_angles
 from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
-from torchenv.core.sampling import RadialSample, radial_sample
+from torchenv.core.sampling import RadialSample, pad_equirect, radial_sample
 
 pytestmark = pytest.mark.skipif(not native.available(), reason="no C compiler: native kernels unavailable")
-
-# Directions where methods fail: poles (both zeros), the seam (both zeros of z), the +-X and +-Z axes, zero,
-# NaN, inf and tiny or huge vectors.
-SPECIAL = torch.tensor([
-    [0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [-0.0, 1.0, -0.0], [-0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [-1.0, 0.0, -0.0],
-    [-1.0, 0.3, 0.0], [-1.0, -0.3, -0.0], [1.0, 0.0, 0.0], [1.0, 0.0, -0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0],
-    [0.0, 0.0, 0.0], [-0.0, -0.0, -0.0], [math.nan, 0.0, 1.0], [math.inf, 1.0, 0.0], [1e-30, 0.0, 0.0],
-    [3e19, 1.0, 0.0], [1e-3, 1.0, 0.0], [-1e-3, -1.0, 1e-3],
-])
-
-
-def _dirs(b: int, h: int, w: int, seed: int = 0) -> torch.Tensor:
-    g = torch.Generator().manual_seed(seed)
-    d = torch.randn(b, h, w, 3, generator=g)
-    n = min(len(SPECIAL), b * h * w)
-    d.view(-1, 3)[:n] = SPECIAL[:n]
-    return d
 
 
 def _both(fn):
@@ -41,48 +28,18 @@ def _both(fn):
 
 
 @pytest.mark.parametrize("mode", ["nearest", "bilinear"])
-@pytest.mark.parametrize("shape", [(1, 3, 16, 32), (2, 1, 1, 2), (3, 5, 7, 14)])
-def test_level_zero_lookups_match_torch(mode, shape):
-    tex = torch.rand(*shape)
-    d = _dirs(shape[0], 9, 11)
-    out, ref = _both(lambda: radial_sample(tex, d, mode))
-    tol = 0.0 if mode == "nearest" else 1e-5  # nearest picks the same texel (ties on the axes included)
-    assert torch.isfinite(out).all() and (out - ref).abs().max() <= tol
-
-
-@pytest.mark.parametrize("mode", ["nearest", "bilinear"])
-def test_module_atlas_and_unpadded_kernels_agree_exactly(mode):
-    # The module keeps a padded atlas and samples it; the function reads the unpadded map: the same taps.
-    tex = torch.rand(2, 3, 16, 32)
-    d = _dirs(2, 20, 30)
-    assert torch.equal(RadialSample(mode)(tex, d), radial_sample(tex, d, mode))
-
-
-@pytest.mark.parametrize("mode", ["linear-mipmap-nearest", "linear-mipmap-linear"])
-def test_pyramid_lookups_match_torch(mode):
-    torch.manual_seed(1)
-    pyr = [torch.rand(2, 3, 32 >> k, 64 >> k) for k in range(6)]
-    d = _dirs(2, 12, 10)
-    lods = [0.0, 1.3, 2.0, 9.0, -3.0, torch.tensor([0.5, 4.2]), torch.rand(2, 12, 10) * 8 - 1,
-            torch.rand(1, 12, 10) * 5, torch.tensor(2.5), torch.full((2, 12, 10), math.nan)]
-    for lod in lods:
-        out, ref = _both(lambda lod=lod: radial_sample(pyr, d, mode, lod=lod, bias=0.25))
-        assert (out - ref).abs().max() < 1e-5, lod
-
-
-def test_broadcast_noncontiguous_and_many_channels():
-    tex = torch.rand(1, 70, 8, 16)  # more channels than one kernel call takes
-    d = _dirs(3, 5, 6).transpose(1, 2)  # non-contiguous, batch broadcast against the texture
-    out, ref = _both(lambda: radial_sample(tex, d))
-    assert out.shape == (3, 70, 6, 5) and (out - ref).abs().max() < 1e-5
-    pyr = [tex.transpose(2, 3).contiguous().transpose(2, 3), tex[..., ::2, ::2]]  # strided levels
-    out, ref = _both(lambda: radial_sample(pyr, d, "linear-mipmap-linear", lod=0.4))
-    assert (out - ref).abs().max() < 1e-5
+def test_atlas_and_unpadded_kernels_agree_exactly(mode):
+    # A padded atlas (what a prepared texture holds) and the unpadded map (the kernel reads the wrap and the
+    # rows across the poles in place) give the same taps, to the last bit.
+    g = torch.Generator().manual_seed(0)
+    tex, d = torch.rand(2, 3, 16, 32, generator=g), torch.randn(2, 20, 30, 3, generator=g)
+    atlas = ops.atlas_sample(pad_equirect(tex), torch.tensor([[0.0, 0.0, 32.0, 16.0]]), d, mode, None, 0.0, 0.0)
+    assert torch.equal(atlas, ops.equirect_sample(tex, d, mode))
 
 
 def test_half_input_and_module():
-    tex = torch.rand(2, 3, 16, 32).half()
-    d = _dirs(2, 4, 4).half()
+    g = torch.Generator().manual_seed(1)
+    tex, d = torch.rand(2, 3, 16, 32, generator=g).half(), torch.randn(2, 4, 4, 3, generator=g).half()
     out, ref = _both(lambda: RadialSample()(tex, d))
     assert out.dtype == ref.dtype == torch.float16 and (out.float() - ref.float()).abs().max() < 1e-3
 
@@ -121,40 +78,38 @@ def test_position_accuracy_against_float64():
     assert err_u < 2e-3 and err_v < 2e-3 and err_u <= 1.5 * ref_u, (err_u, err_v, ref_u)
 
 
-def test_rotation_matches_torch_and_threads_do_not_change_results():
-    torch.manual_seed(5)
-    x = torch.rand(3, 2, 16, 32)
-    rot = rotation_from_angles(torch.tensor([30.0, -100.0, 7.0]), torch.tensor([20.0, -80.0, 90.0]),
-                               torch.tensor([5.0, 0.0, -45.0]))
-    for mode in ("bilinear", "nearest", "area"):
-        out, ref = _both(lambda m=mode: rotate_equirect(x, rot, m))
-        assert (out - ref).abs().max() <= (0.0 if mode == "nearest" else 1e-5), mode
+def test_threads_do_not_change_results():
+    g = torch.Generator().manual_seed(5)
+    big = torch.rand(2, 3, 256, 512, generator=g)
+    cube = torch.rand(1, 6, 3, 96, 96, generator=g)
+    pyr = [big, big[..., ::2, ::2].contiguous()]
+    d = torch.randn(2, 192, 192, 3, generator=g)
+    rot = rotation_from_angles(torch.tensor([30.0, -100.0]), torch.tensor([20.0, -80.0]), torch.tensor([5.0, 0.0]))
+    calls = [lambda: rotate_equirect(big, rot), lambda: radial_sample(big, d),
+             lambda: radial_sample(pyr, d, "linear-mipmap-linear", lod=0.3), lambda: cube_to_equirect(cube, 128),
+             lambda: cube_to_equirect(cube, 128, "area"), lambda: equirect_to_cube(big, 96, "area")]
+    ref = [f() for f in calls]
     threads = torch.get_num_threads()
-    big = torch.rand(2, 3, 256, 512)
-    r2 = rot[:2]
-    ref = rotate_equirect(big, r2)
     try:
         torch.set_num_threads(1)
-        single = rotate_equirect(big, r2)
+        single = [f() for f in calls]
     finally:
         torch.set_num_threads(threads)
-    assert torch.equal(single, ref)
+    assert all(torch.equal(a, b) for a, b in zip(single, ref, strict=True))
 
 
-@pytest.mark.parametrize("s,h,c", [(8, 8, 3), (16, 24, 5), (7, 9, 1), (1, 1, 2), (32, 5, 3)])
-def test_conversions_match_torch(s, h, c):
-    # The torch path rounds positions to its float32 grid: about (atlas size) x 6e-8 texels, a few 1e-5 on
-    # random content for the tall (6 (S + 2) rows) cube atlas; the kernel's taps come from float64.
-    tol = 1e-5 + 6e-8 * 6 * (s + 2)
-    torch.manual_seed(6)
-    cube = torch.rand(2, 6, c, s, s)
-    equi = torch.rand(2, c, h, 2 * h)
-    out, ref = _both(lambda: cube_to_equirect(cube, h))
-    assert out.shape == ref.shape and (out - ref).abs().max() < tol
-    out, ref = _both(lambda: equirect_to_cube(equi, s))
-    assert out.shape == ref.shape and out.is_contiguous() and (out - ref).abs().max() < 1e-5
-    out, ref = _both(lambda: cube_to_equirect(cube.transpose(3, 4), h))  # non-contiguous faces
-    assert (out - ref).abs().max() < tol
+@pytest.mark.parametrize("mode", ["bilinear", "area"])
+def test_one_row_and_one_texel_sources(mode):
+    # A 1x2 equirect map (one row: no texel has a row below) and 1x1 faces: every tap crosses an edge, so the
+    # taps kernel skips all texels and the general gather writes them.
+    g = torch.Generator().manual_seed(9)
+    equi, cube = torch.rand(2, 1, 1, 2, generator=g), torch.rand(2, 6, 1, 1, 1, generator=g)
+    fn = native.library().te_gather_f32 if mode == "bilinear" else native.library().te_csr_f32
+    before = fn.calls
+    for call in (lambda: equirect_to_cube(equi, 3, mode), lambda: cube_to_equirect(cube, 2, mode)):
+        out, ref = _both(call)
+        assert (out - ref).abs().max() <= 1e-5
+    assert fn.calls > before
 
 
 def test_infinite_texels_stay_infinite():
@@ -162,31 +117,25 @@ def test_infinite_texels_stay_infinite():
     e = torch.full((1, 3, 8, 16), math.inf)
     cube = torch.full((1, 6, 3, 4, 4), math.inf)
     pyr = [e, e[..., ::2, ::2]]
-    d = _dirs(1, 6, 6)
-    for out in (radial_sample(e, d), RadialSample()(e, d), radial_sample(pyr, d, "linear-mipmap-linear", lod=0.5),
-                cube_to_equirect(cube, 4), equirect_to_cube(e, 4), cube_to_equirect(cube, 2, "area")):
+    d = torch.randn(1, 6, 6, 3, generator=torch.Generator().manual_seed(6))
+    rot = rotation_from_angles(torch.tensor([30.0]), torch.tensor([20.0]), torch.tensor([5.0]))
+    for out in (radial_sample(e, d), radial_sample(pyr, d, "linear-mipmap-linear", lod=0.5),
+                rotate_equirect(e, rot), cube_to_equirect(cube, 4), equirect_to_cube(e, 4),
+                cube_to_equirect(cube, 2, "area")):
         assert torch.isposinf(out).all()
 
 
 def test_level_plus_bias_rounds_like_torch():
     # lod + bias of a level tensor is a float32 sum in torch: the kernel adds in float32 too, so the level
     # nearest to 0.4 + 0.09999999 (0.5 in float32) is the same.
-    pyr = [torch.rand(1, 3, 16, 32), torch.rand(1, 3, 8, 16)]
-    d = _dirs(1, 5, 5)
+    g = torch.Generator().manual_seed(7)
+    pyr = [torch.rand(1, 3, 16, 32, generator=g), torch.rand(1, 3, 8, 16, generator=g)]
+    d = torch.randn(1, 5, 5, 3, generator=g)
     out, ref = _both(lambda: radial_sample(pyr, d, "linear-mipmap-nearest", lod=torch.tensor([0.4]), bias=0.09999999))
     assert (out - ref).abs().max() < 1e-5
 
 
-def test_int32_offsets_guard_the_native_path():
-    from torchenv.core.conversion import _native_ok
-
-    assert _native_ok(torch.rand(1, 3, 2, 4), 6 * 3 * 70 * 70)
-    assert not _native_ok(torch.rand(1, 3, 2, 4), 6 * 1000 * 700 * 700)  # output offsets beyond int32
-
-
 def test_disabled_is_per_thread():
-    import threading
-
     seen = []
     with native.disabled():
         t = threading.Thread(target=lambda: seen.append(native.available()))
@@ -198,10 +147,30 @@ def test_disabled_is_per_thread():
 
 def test_gradients_take_the_torch_path():
     tex = torch.rand(1, 2, 8, 16, requires_grad=True)
-    d = _dirs(1, 4, 4)
+    d = torch.randn(1, 4, 4, 3)
+    fn = native.library().te_equirect_f32
+    before = fn.calls
     radial_sample(tex, d).sum().backward()
-    assert tex.grad is not None and torch.isfinite(tex.grad).all()
-    assert not native.usable(tex) and native.usable(tex.detach())
+    assert fn.calls == before and tex.grad is not None and torch.isfinite(tex.grad).all()
+    with torch.no_grad():
+        radial_sample(tex, d)
+    assert fn.calls > before
+
+
+def test_compiled_code_follows_disabled():
+    # disabled() is part of the compiled code's guards: inside the block the model is compiled again, on torch
+    # (whose grid_sample_parallel asks the thread count: a graph break, so not fullgraph here).
+    m = torch.compile(RadialSample(), backend="eager")
+    g = torch.Generator().manual_seed(8)
+    tex, d = torch.rand(1, 3, 8, 16, generator=g), torch.randn(1, 4, 4, 3, generator=g)
+    fn = native.library().te_equirect_f32
+    before = fn.calls
+    out = m(tex, d)
+    assert fn.calls > before
+    before = fn.calls
+    with native.disabled():
+        ref = m(tex, d)
+    assert fn.calls == before and (out - ref).abs().max() < 1e-5
 
 
 def test_disabled_by_environment_variable():

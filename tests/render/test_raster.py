@@ -273,6 +273,8 @@ def test_invalid_inputs():
         Camera.look_at((0.0, 0.0, 5.0), (0.0, 0.0, 0.0), near=2.0, far=1.0)
     with pytest.raises(ValueError):
         orbit_cameras(3, elevation_deg=90.0)
+    with pytest.raises(ValueError, match="finite azimuth"):
+        orbit_cameras(3, azimuth_deg=float("nan"))
 
 
 def test_camera_matrices_and_rays():
@@ -310,6 +312,9 @@ def test_orbit_cameras():
     expect = torch.tensor([[0, 1, c], [c, 1, 0], [0, 1, -c], [-c, 1, 0]], dtype=torch.float32)
     assert torch.allclose(off, expect, atol=1e-5)  # from +Z towards +X
     assert torch.allclose(-cams.rotation[:, 2], -off / 2, atol=1e-6)  # all look at the target
+    # azimuth_deg turns the ring: 90 degrees puts view 0 where view 1 was.
+    turned = orbit_cameras(4, radius=2.0, elevation_deg=30.0, target=(0.0, 1.0, 0.0), azimuth_deg=90.0)
+    assert torch.allclose(turned.eye, cams.eye.roll(-1, 0), atol=1e-6)
 
 
 def test_float64_and_gradients():

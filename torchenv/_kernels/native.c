@@ -1,8 +1,10 @@
-/* CPU kernels for the float32 no-autograd fast paths; built and called by native.py.
+/* CPU kernels for the float32 no-autograd fast paths: built by native.py, declared in bindings.py, called by
+ * ops.py.
  *
- * They compute what the torch paths of sampling.py and conversion.py compute (the conventions of geometry.py,
- * bilinear filtering of padded textures with border clamping) in one pass per pixel, without the temporaries
- * of eager elementwise torch code. The tests pin every kernel to its torch path.
+ * They compute what the torch paths of core/sampling.py, core/conversion.py and augment/rotation.py compute
+ * (the conventions of core/geometry.py, bilinear filtering of padded textures with border clamping) in one
+ * pass per pixel, without the temporaries of eager elementwise torch code. tests/kernels/test_equivalence.py
+ * pins every kernel to its torch path.
  *
  * Each kernel works on the flattened (batch, pixel) range [q0, q1), split over nt threads with OpenMP. Built
  * with -fopenmp the library shares the OpenMP runtime torch has loaded (same soname), so its threads are the
@@ -24,7 +26,7 @@
         }                                                                                 \
     } while (0)
 
-/* Whether the threads are real (OpenMP), else native.py splits the work over Python threads. */
+/* Whether the threads are real (OpenMP), else ops.py splits the work over Python threads. */
 int te_openmp(void) {
 #ifdef _OPENMP
     return 1;
@@ -250,7 +252,8 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
 
 /* Bilinear taps precomputed per output pixel (the conversions): out[b, c, pos[p]] is the bilinear mix with
  * weights (fx[p], fy[p]) of the texels base[p] + {0, 1, row, row + 1} of channel plane c (stride cs) of map b
- * (stride tbs). pos NULL means pos[p] = p. */
+ * (stride tbs). pos NULL means pos[p] = p. A negative base marks a pixel whose taps are not neighbours: it is
+ * skipped here (te_gather_f32 writes it), so no texel outside the map is ever read. */
 static void taps_range(const float *tex, int64_t tbs, int channels, int64_t cs, int64_t row, const int32_t *base,
                  const float *fx, const float *fy, const int32_t *pos, float *out, int64_t obs, int64_t ocs,
                  int64_t n, int64_t q0, int64_t q1) {
@@ -264,6 +267,7 @@ static void taps_range(const float *tex, int64_t tbs, int channels, int64_t cs, 
             const float *tc = t + c * cs;
             float *oc = o + c * ocs;
             for (int64_t p = p0; p < p0 + len; p++) {
+                if (base[p] < 0) continue;
                 const float *s = tc + base[p];
                 float top = (1.0f - fx[p]) * s[0] + fx[p] * s[1];
                 float bot = (1.0f - fx[p]) * s[row] + fx[p] * s[row + 1];
@@ -377,13 +381,14 @@ static void equirect_range(const float *tex, int64_t tbs, int64_t cs, int channe
 }
 
 /* Sparse rows (CSR, the area filter of the conversions): out[b, c, pos[r]] = sum over k in [rowptr[r],
- * rowptr[r + 1]) of w[k] * tex[b, c, col[k]], over the flattened (map, row) range [q0, q1). */
-static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, const int32_t *rowptr,
+ * rowptr[r + 1]) of w[k] * tex[b, c, col[k]], over the flattened (map, row) range [q0, q1). Row pointers are
+ * 64-bit (a table may hold more than 2^31 weights); columns are offsets in one map, 32-bit. */
+static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, const int64_t *rowptr,
                       const int32_t *col, const float *w, const int32_t *pos, int64_t rows, float *out, int64_t obs,
                       int64_t ocs, int64_t q0, int64_t q1) {
     for (int64_t q = q0; q < q1; q++) {
         const int64_t b = q / rows, r = q % rows;
-        const int32_t k0 = rowptr[r], k1 = rowptr[r + 1];
+        const int64_t k0 = rowptr[r], k1 = rowptr[r + 1];
         float *o = out + b * obs + (pos ? pos[r] : r);
         const float *t = tex + b * tbs;
         int c = 0;
@@ -391,7 +396,7 @@ static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, c
             const float *t0 = t + c * cs, *t1 = t0 + cs, *t2 = t1 + cs;
             float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f;
 #pragma omp simd reduction(+ : a0, a1, a2)
-            for (int32_t k = k0; k < k1; k++) {
+            for (int64_t k = k0; k < k1; k++) {
                 a0 += w[k] * t0[col[k]];
                 a1 += w[k] * t1[col[k]];
                 a2 += w[k] * t2[col[k]];
@@ -404,7 +409,7 @@ static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, c
             const float *tc = t + c * cs;
             float acc = 0.0f;
 #pragma omp simd reduction(+ : acc)
-            for (int32_t k = k0; k < k1; k++) acc += w[k] * tc[col[k]];
+            for (int64_t k = k0; k < k1; k++) acc += w[k] * tc[col[k]];
             o[c * ocs] = acc;
         }
     }
@@ -446,7 +451,7 @@ void te_equirect_f32(const float *tex, int64_t tbs, int64_t cs, int channels, in
 #undef CALL
 }
 
-void te_csr_f32(const float *tex, int64_t tbs, int channels, int64_t cs, const int32_t *rowptr, const int32_t *col,
+void te_csr_f32(const float *tex, int64_t tbs, int channels, int64_t cs, const int64_t *rowptr, const int32_t *col,
                 const float *w, const int32_t *pos, int64_t rows, float *out, int64_t obs, int64_t ocs, int64_t q0,
                 int64_t q1, int nt) {
 #define CALL(a, b) csr_range(tex, tbs, channels, cs, rowptr, col, w, pos, rows, out, obs, ocs, a, b)

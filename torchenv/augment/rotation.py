@@ -12,7 +12,7 @@ from kornia.augmentation import random_generator as rg
 from kornia.constants import Resample
 from torch import Tensor, nn
 
-from torchenv._kernels import native
+from torchenv._kernels import dispatch, tables
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
 from torchenv.core.geometry import dir_to_lonlat, equirect_dirs, uv_to_dir
@@ -70,9 +70,11 @@ def _output_dirs(height: int, k: int, device: torch.device, dtype: torch.dtype) 
     return d.permute(0, 3, 1, 2).reshape(-1, 3, d.shape[1] * d.shape[2]).to(device, dtype).contiguous()
 
 
+@tables.register("rotation_strata")
 @constant_cache(maxsize=32)
 def _output_dirs_interleaved(height: int, k: int) -> Tensor:
-    """:func:`_output_dirs` as ``(k^2, H, W, 3)`` float32 on the CPU, the layout of the native kernel."""
+    """:func:`_output_dirs` as ``(k^2, H, W, 3)`` float32 on the CPU, the layout of the native kernel (which
+    fetches them by name: a compiled or exported graph holds no directions)."""
     d = _output_dirs(height, k, torch.device("cpu"), torch.float32)
     return d.view(k * k, 3, height, 2 * height).permute(0, 2, 3, 1).contiguous()
 
@@ -85,21 +87,24 @@ def _grid(rot: Tensor, d: Tensor, h: int, w: int) -> Tensor:
     return equirect_grid(lon, colat, 0, 0, w, h, w + 2, h + 2, lon_offset=math.pi)
 
 
-def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
-    """``tex (B, C, H, W)`` looked up along ``R^T d`` for ``rot (B or 1, 3, 3)``, one ``grid_sample`` of the
-    padded map (:func:`torchenv.core.sampling.pad_equirect`) per stratum of ``dirs`` (see :func:`_output_dirs`).
-    """
-    b, _, h, w = tex.shape
-    # One rotation for the whole batch (same_on_batch, a fixed EquirectRotation): one grid, broadcast.
-    if b > 1 and not capturing_graph() and not rot.requires_grad and bool((rot == rot[:1]).all()):
+def _rotate(tex: Tensor, rot: Tensor, k: int, kernel: str) -> Tensor:
+    """``tex (B, C, H, W)`` looked up along ``R^T d`` for ``rot (B or 1, 3, 3)``, averaged over the ``k x k``
+    strata ``d`` of each output texel (:func:`_output_dirs`): the one dispatch of the rotations, to the fused
+    kernel (:mod:`torchenv._kernels.dispatch`) or to :func:`_rotate_grid`."""
+    h = tex.shape[-2]
+    # One rotation for the whole batch (same_on_batch, a fixed EquirectRotation): one grid, or one matrix.
+    if tex.shape[0] > 1 and not capturing_graph() and not rot.requires_grad and bool((rot == rot[:1]).all()):
         rot = rot[:1]
-    if native.usable(tex, rot):  # R^T d, uv and the filtering fused, one pass per stratum
-        out = tex.new_empty(tex.shape)  # contiguous whatever the input's layout
-        strata = _output_dirs_interleaved(h, math.isqrt(dirs.shape[0]))
-        for s, d in enumerate(strata.unbind(0)):
-            native.equirect(tex, d.unsqueeze(0), kernel == "nearest", rot=rot.transpose(1, 2), out=out,
-                            alpha=1.0 / len(strata), add=s > 0)
+    out = dispatch.rotate_equirect(tex, rot, "rotation_strata", (h, k), kernel)
+    if out is not None:  # R^T d, uv and the filtering fused, one pass per stratum
         return out
+    return _rotate_grid(tex, rot, _output_dirs(h, k, tex.device, tex.dtype), kernel)
+
+
+def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
+    """The torch steps of :func:`_rotate`: one ``grid_sample`` of the padded map
+    (:func:`torchenv.core.sampling.pad_equirect`) per stratum of ``dirs`` (see :func:`_output_dirs`)."""
+    b, _, h, w = tex.shape
     padded = pad_equirect(tex)
     one_pass = rot.shape[0] == 1 or capturing_graph() or tex.device.type != "cpu"
     acc = None
@@ -111,6 +116,38 @@ def _rotate_grid(tex: Tensor, rot: Tensor, dirs: Tensor, kernel: str) -> Tensor:
         out = grid_sample_parallel(padded, grid.expand(b, -1, -1, -1), kernel)
         acc = out if acc is None else acc + out
     return acc if len(dirs) == 1 else acc / len(dirs)
+
+
+def _about_y(rot: Tensor, mode: str) -> Tensor | None:
+    """Which of the rotations ``(B, 3, 3)`` turn about +Y alone (row and column 1 exactly ``e_y``; the identity
+    among them), whose lookups stay on the row centres: a shift of the columns (:func:`_shift_columns`); for
+    ``"area"`` only the identity (its strata filter even without a rotation). ``None`` where none does."""
+    e_y = torch.tensor([0.0, 1.0, 0.0], dtype=rot.dtype, device=rot.device)
+    about_y = (rot[:, 1] == e_y).all(1) & (rot[:, :, 1] == e_y).all(1)
+    if mode == "area":
+        about_y &= (rot == torch.eye(3, dtype=rot.dtype, device=rot.device)).flatten(1).all(1)
+    return about_y if bool(about_y.any()) else None
+
+
+def _rotate_some_about_y(tex: Tensor, rot: Tensor, about_y: Tensor, k: int, mode: str) -> Tensor:
+    """Maps rotated about +Y alone by shifting their columns, the others by :func:`_rotate`."""
+    b, w = tex.shape[0], tex.shape[-1]
+    # out(u) = in(u + yaw / 2pi), the yaw of R_Y being atan2(R_02, R_00); in float64 (whole-column exactness).
+    yaw = torch.atan2(rot[:, 0, 2].double(), rot[:, 0, 0].double())
+    shifts = (yaw * (w / (2 * math.pi))).tolist()
+    others = (~about_y).nonzero().squeeze(1)
+    nearest = mode == "nearest"
+    rotated = _rotate(tex[others], rot[others], k, "nearest" if nearest else "bilinear") if others.numel() else None
+    if torch.is_grad_enabled() and tex.requires_grad:  # differentiable: stacked from per-map results
+        rest = iter(rotated.unbind(0) if rotated is not None else ())
+        return torch.stack([_shift_columns(tex[s], shifts[s], nearest) if bool(about_y[s]) else next(rest)
+                            for s in range(b)])
+    out = torch.empty_like(tex)
+    for s in about_y.nonzero().squeeze(1).tolist():
+        _shift_columns(tex[s], shifts[s], nearest, out[s])
+    if rotated is not None:
+        out[others] = rotated
+    return out
 
 
 def _shift_columns(x: Tensor, shift: float, nearest: bool, out: Tensor | None = None) -> Tensor:
@@ -157,8 +194,9 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     (two ``atan2`` per texel) and make one ``grid_sample`` of the padded map of
     :func:`torchenv.core.sampling.pad_equirect`, exact across the seam and the poles by construction; rotations
     that are the same for the whole batch share one grid. On the CPU in float32 without gradients the rotation,
-    the lookup and the filtering are one fused pass of :mod:`torchenv._kernels.native` instead (the same result to
-    float32 rounding). Gradients flow to ``equi`` and to ``rotation``.
+    the lookup and the filtering are one fused pass of the native kernel ``torchenv::equirect_rotate`` instead
+    (the same result to float32 rounding; also under ``torch.compile`` and ``torch.export``). Gradients flow to
+    ``equi`` and to ``rotation``.
 
     Args:
         equi: ``(B, C, H, 2H)`` maps (any channel count; half types are filtered in float32).
@@ -191,35 +229,14 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
         return equi.new_zeros(equi.shape)
     dtype = compute_dtype(equi)
     tex, rot = equi.to(dtype), rotation.to(dtype).reshape(-1, 3, 3)
-    dirs = _output_dirs(equi.shape[-2], k, tex.device, dtype)
     kernel = "nearest" if mode == "nearest" else "bilinear"
-    if capturing_graph() or (torch.is_grad_enabled() and rot.requires_grad):
-        return _rotate_grid(tex, rot, dirs, kernel).to(equi.dtype)
-    # Rotations about +Y alone (row and column 1 exactly e_y; the identity among them) shift columns, exactly
-    # (see _shift_columns). The others are rotated as one batch.
-    rot = rot.expand(b, 3, 3)
-    e_y = torch.tensor([0.0, 1.0, 0.0], dtype=dtype, device=rot.device)
-    about_y = (rot[:, 1] == e_y).all(1) & (rot[:, :, 1] == e_y).all(1)
-    if mode == "area":  # its strata filter even without a rotation; only the identity is a plain copy
-        about_y &= (rot == torch.eye(3, dtype=dtype, device=rot.device)).flatten(1).all(1)
-    if not bool(about_y.any()):
-        return _rotate_grid(tex, rot, dirs, kernel).to(equi.dtype)
-    # out(u) = in(u + yaw / 2pi), the yaw of R_Y being atan2(R_02, R_00); in float64 (whole-column exactness).
-    yaw = torch.atan2(rot[:, 0, 2].double(), rot[:, 0, 0].double())
-    shifts = (yaw * (equi.shape[-1] / (2 * math.pi))).tolist()
-    others = (~about_y).nonzero().squeeze(1)
-    rotated = _rotate_grid(tex[others], rot[others], dirs, kernel) if others.numel() else None
-    nearest = mode == "nearest"
-    if torch.is_grad_enabled() and tex.requires_grad:  # differentiable: stacked from per-map results
-        rest = iter(rotated.unbind(0) if rotated is not None else ())
-        return torch.stack([_shift_columns(tex[s], shifts[s], nearest) if bool(about_y[s]) else next(rest)
-                            for s in range(b)]).to(equi.dtype)
-    out = torch.empty_like(tex)
-    for s in about_y.nonzero().squeeze(1).tolist():
-        _shift_columns(tex[s], shifts[s], nearest, out[s])
-    if rotated is not None:
-        out[others] = rotated
-    return out.to(equi.dtype)
+    # Column shifts need data-dependent tests (and are not differentiable in the rotation): never in a graph.
+    if not capturing_graph() and not (torch.is_grad_enabled() and rot.requires_grad):
+        rot = rot.expand(b, 3, 3)
+        about_y = _about_y(rot, mode)
+        if about_y is not None:
+            return _rotate_some_about_y(tex, rot, about_y, k, mode).to(equi.dtype)
+    return _rotate(tex, rot, k, kernel).to(equi.dtype)
 
 
 class EquirectRotation(nn.Module):

@@ -84,9 +84,10 @@ def check_memory(nbytes: int, what: str, device: torch.device | str | None = Non
     """Refuse up front (``ValueError`` with the estimate) work whose memory cannot be allocated.
 
     A huge size would otherwise end deep inside torch ("can't allocate memory") after seconds of work, or be
-    killed by the OS. Sizes are Python ints here; symbolic sizes (tracing) are not checked.
+    killed by the OS. Sizes are Python ints here; symbolic sizes (tracing) are not checked, nor anything while
+    ``torch.compile`` traces (the OS cannot be asked from a graph: it would break it; eager calls check).
     """
-    if not isinstance(nbytes, int):
+    if not isinstance(nbytes, int) or torch.compiler.is_compiling():
         return
     limit = available_memory(device)
     if nbytes > limit:

@@ -4,8 +4,7 @@ Two modes:
 
 * ``"bilinear"``: point sampling at the output texel centres through the seamless padded textures of
   :mod:`torchenv.core.sampling`. The sampling grid depends only on the sizes, so it is computed once per
-  (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample`` (on the
-  CPU in float32 without gradients, one gather of cached bilinear taps in :mod:`torchenv._kernels.native`).
+  (sizes, device, dtype) and cached: converting a batch or a stream of maps costs one ``grid_sample``.
 * ``"area"``: each output texel is the solid-angle-weighted mean of the source texels over the texel's
   footprint on the sphere, each source texel weighted by the solid angle it shares with the footprint. The
   footprint is cut into equal-solid-angle strata finer than half a source texel, each stratum credited to the
@@ -15,22 +14,27 @@ Two modes:
   output is coarser than the source anywhere: equirect rows near the poles are heavily oversampled, and a
   cube-face corner texel covers less solid angle than a centre one. Building the weights costs seconds for
   megapixel maps (once per size pair and device); the product itself costs 2-3x bilinear sampling (it reads
-  every source texel; on the CPU in float32 it is a native sparse-row kernel).
+  every source texel).
+
+Each conversion is decided in one place, :func:`_convert`: on the CPU in float32 without gradients the
+weights are applied by a native kernel (``torchenv::convert_taps`` / ``convert_rows`` of
+:mod:`torchenv._kernels`, through the tables registered here), otherwise by the torch steps below (the
+definition): cached grids or row chunks for bilinear, the sparse product (or, while a graph is captured, a
+gather and scatter-add) for area.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
 
-from torchenv._kernels import native
+from torchenv._kernels import dispatch, tables
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_memory, check_size, compute_dtype
-from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
+from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, equirect_dirs, uv_to_dir
 from torchenv.core.sampling import (
     cube_atlas,
     cube_grid,
@@ -44,12 +48,43 @@ __all__ = ["cube_to_equirect", "equirect_to_cube", "CubeToEquirect", "EquirectTo
 
 CONVERSION_MODES = ("bilinear", "area")
 # Above this, grids are made per chunk of output rows instead of cached, and the cube atlas per channel,
-# so that huge conversions stay within input + output + about 1 GiB.
-_CACHE_BYTES = 256 << 20
+# so that huge conversions stay within input + output + about 1 GiB; the kernels' taps are cached within it too.
+_CACHE_BYTES = dispatch.TABLE_BUDGET
 _CHUNK_TEXELS = 1 << 20
+_TAP_BYTES = 12  # per output texel: the native taps' int32 offset and two float32 weights
 
 
-# --------------------------------------------------------------------------------------------- bilinear
+# --------------------------------------------------------------------------------------------- dispatch
+
+
+def _convert(x: Tensor, to: str, mode: str, size: int) -> Tensor:
+    """The conversion of the maps ``x`` to ``to`` (``"equirect"`` of height ``size``, or ``"cube"`` of face
+    size ``size``): the native kernel where :mod:`torchenv._kernels.dispatch` takes it, else the torch steps."""
+    if to == "equirect":
+        s, c = x.shape[-1], x.shape[2]
+        key, shape, n_out = (size, s, c), (c, size, 2 * size), 2 * size * size
+    else:
+        h, c = x.shape[-2], x.shape[1]
+        key, shape, n_out = (size, h, c), (6, c, size, size), 6 * size * size
+    table = f"{'c2e' if to == 'equirect' else 'e2c'}_{mode}"  # the names registered below
+    out = dispatch.convert(x, table, key, shape, rows=mode == "area",
+                           table_bytes=n_out * _TAP_BYTES if mode == "bilinear" else 0, budget=_CACHE_BYTES)
+    if out is not None:
+        return out
+    return _TORCH[table](x, size)
+
+
+def _equirect_texels(lon: Tensor, colat: Tensor, width: int, height: int) -> tuple[Tensor, Tensor]:
+    """Continuous texel coordinates of ``lon, colat`` in the padded ``(height + 2, width + 2)`` equirect map
+    (texel ``k`` spans ``[k, k + 1]``; the map's own texels are ``1 .. width`` and ``1 .. height``).
+
+    They are :func:`~torchenv.core.sampling.equirect_grid`'s coordinates in an atlas two texels wide and high,
+    where its normalisation ``X * 2 / 2 - 1`` only moves the origin back by the one texel ``x0 = y0 = 1`` adds.
+    """
+    return equirect_grid(lon, colat, 1, 1, width, height, 2, 2).unbind(-1)
+
+
+# --------------------------------------------------------------------------------------------- bilinear, torch
 
 
 def _c2e_grid_rows(height: int, size: int, r0: int, r1: int, device, dtype) -> Tensor:
@@ -76,16 +111,18 @@ def _e2c_grid(size: int, height: int, device: torch.device, dtype: torch.dtype) 
     return equirect_grid(lon, colat, 0, 0, 2 * height, height, 2 * height + 2, height + 2).to(dtype)
 
 
-def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
+def _c2e_bilinear(cube: Tensor, height: int) -> Tensor:
+    """One ``grid_sample`` of the cube atlas with the cached grid; in row chunks beyond the cache budget."""
+    b, s = cube.shape[0], cube.shape[-1]
+    if height * 2 * height * 2 * cube.element_size() > _CACHE_BYTES:
+        return _c2e_bilinear_chunked(cube, height)
+    grid = _c2e_grid(height, s, cube.device, cube.dtype).expand(b, -1, -1, -1)
+    return grid_sample_parallel(cube_atlas(cube), grid, "bilinear")
+
+
+def _c2e_bilinear_chunked(cube: Tensor, height: int) -> Tensor:
+    """Huge outputs: rows in chunks with their own grids, and the atlas one channel at a time if it is large."""
     b, _, c, s, _ = cube.shape
-    if _native_taps_ok(cube, 2 * height * height, 2 * height * height * c):
-        out = cube.new_empty(b, c, height, 2 * height)
-        return _apply_taps(cube, _c2e_taps(height, s, c), out, c * 2 * height * height, 2 * height * height)
-    grid_bytes = height * 2 * height * 2 * cube.element_size()
-    if grid_bytes <= _CACHE_BYTES:
-        grid = _c2e_grid(height, s, cube.device, cube.dtype).expand(b, -1, -1, -1)
-        return grid_sample_parallel(cube_atlas(cube), grid, "bilinear")
-    # Huge output: rows in chunks with their own grids, and the atlas one channel at a time if it is large.
     out = cube.new_empty(b, c, height, 2 * height)
     step = max(1, _CHUNK_TEXELS // (2 * height))
     per_channel = 6 * (s + 2) ** 2 * c * b * cube.element_size() > 2 * _CACHE_BYTES
@@ -100,128 +137,66 @@ def _cube_to_equirect_bilinear(cube: Tensor, height: int) -> Tensor:
     return out
 
 
-def _equirect_to_cube_bilinear(equi: Tensor, size: int) -> Tensor:
+def _e2c_bilinear(equi: Tensor, size: int) -> Tensor:
+    """The six faces' cached grid in the padded map: the faces of each map as a pseudo-batch sharing one view
+    of it (the lookups run in parallel), or, while a graph is captured, the faces stacked as rows of one lookup
+    (no Python loop over a possibly dynamic batch)."""
     b, c = equi.shape[:2]
-    if _native_taps_ok(equi, 6 * size * size, 6 * size * size * c):
-        out = equi.new_empty(b, 6, c, size, size)
-        return _apply_taps(equi, _e2c_taps(size, equi.shape[-2], c), out, 6 * c * size * size, size * size)
     grid = _e2c_grid(size, equi.shape[-2], equi.device, equi.dtype)  # (6, S, S, 2)
     padded = pad_equirect(equi)
     if capturing_graph():
-        # One lookup with the faces stacked as rows: no Python loop over the (possibly dynamic) batch.
         rows = grid.reshape(1, 6 * size, size, 2).expand(b, -1, -1, -1)
         return grid_sample_parallel(padded, rows, "bilinear").view(b, c, 6, size, size).transpose(1, 2)
-    # The six faces are a pseudo-batch sharing one texture view: the kernel runs them in parallel.
-    faces = [grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)]
-    return torch.stack(faces)
+    return torch.stack([grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)])
 
 
-# ------------------------------------------------------------------------------- bilinear, native taps
+# --------------------------------------------------------------------------------------------- bilinear, taps
 
 
-@dataclass
-class _Taps:
-    """Bilinear taps of every output texel, for the native gather (``native.taps`` / ``native.gather``).
-
-    ``base, fx, fy``: the top-left texel offset and the weights where the four taps are neighbours in the
-    source layout (``base + {0, 1, row, row + 1}``); ``pix, off, w``: explicit taps for the other texels (the
-    footprint crosses a cube-face edge or corner, the seam or a pole); ``pos``: output offsets, or None.
-    """
-
-    base: Tensor
-    fx: Tensor
-    fy: Tensor
-    pix: Tensor
-    off: Tensor
-    w: Tensor
-    pos: Tensor | None
-    row: int
-    channel_stride: int
-
-
-def _make_taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, first_id, id_map: Tensor, offset,
-               row: int, channel_stride: int, members: Tensor | None = None, pos: Tensor | None = None) -> _Taps:
-    """Taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]).
+def _taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, first_id, id_map: Tensor,
+          members: Tensor | None, offsets, **layout) -> tables.TapTable:
+    """The bilinear taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]) as a tap table.
 
     The real texels of the pixel's map are columns ``1..nx`` and rows ``y_base + 1..ny`` of the padding;
     where all four taps are real the top-left one is ``first_id(x0, y0)`` (0-based in that map), the others
     its neighbours. The rest (a few percent: taps in the padding) take their ids from ``id_map`` (source ids of
-    the padded texels; ids ``>= offset.n`` are cube corners, the mean of the three ``members``, as
-    :func:`~torchenv.core.sampling.cube_atlas` stores them). ``offset(ids)`` gives memory offsets.
+    the padded texels; cube-corner ids are the mean of the three ``members``, as
+    :func:`~torchenv.core.sampling.cube_atlas` stores them). ``offsets(ids)`` gives memory offsets; ``layout``
+    is passed on to :func:`torchenv._kernels.tables.tap_table`.
     """
     x, y = px - 0.5, py - 0.5
     x0, y0 = x.floor(), y.floor()
-    fx, fy = x - x0, y - y0
     xl, yl = x0.long() - 1, (y0 - y_base).long() - 1  # top-left tap in the map's own texels
     fast = (xl >= 0) & (xl <= nx - 2) & (yl >= 0) & (yl <= ny - 2)
-    base = offset(first_id(xl.clamp(0, max(nx - 2, 0)), yl.clamp(0, max(ny - 2, 0))))
-    pix = torch.nonzero(~fast).squeeze(1)
-    gi, gw = _bilinear_taps(px[pix], py[pix], id_map)  # (M, 4)
-    if members is not None:
-        gi, gw = _expand_corners(gi, gw, members, offset.n)
-    i32 = torch.int32
-    return _Taps(torch.where(fast, base, 0).to(i32).contiguous(),
-                 torch.where(fast, fx, 0).float().contiguous(), torch.where(fast, fy, 0).float().contiguous(),
-                 (pos[pix] if pos is not None else pix).to(i32).contiguous(), offset(gi).to(i32).contiguous(),
-                 gw.float().contiguous(), pos.to(i32).contiguous() if pos is not None else None, row, channel_stride)
+    base = offsets(first_id(xl.clamp(0, max(nx - 2, 0)), yl.clamp(0, max(ny - 2, 0))))
+    general = torch.nonzero(~fast).squeeze(1)
+    ids, w = _bilinear_taps(px[general], py[general], id_map)  # (M, 4)
+    if members is not None:  # a cube (nx = ny = S): ids from 6 S^2 on are its corners
+        ids, w = _expand_corners(ids, w, members, 6 * nx * nx)
+    return tables.tap_table(fast, base, x - x0, y - y0, offsets(ids), w, **layout)
 
 
-@dataclass(frozen=True)
-class _CubeOffsets:
-    """Memory offsets, channel 0 of map 0, of cube texel ids ``f S^2 + i S + j`` in ``(B, 6, C, S, S)``.
-
-    Frozen (hashable by value): a key of the cached tables.
-    """
-
-    size: int
-    channels: int
-
-    @property
-    def n(self) -> int:
-        return 6 * self.size * self.size
-
-    def __call__(self, ids: Tensor) -> Tensor:
-        s2 = self.size * self.size
-        return (ids // s2) * (self.channels * s2) + ids % s2
-
-
-@dataclass(frozen=True)
-class _PlainOffsets:
-    """Ids are offsets (an equirect ``(B, C, H, W)``: id ``i W + j``)."""
-
-    n: int
-
-    def __call__(self, ids: Tensor) -> Tensor:
-        return ids
-
-
+@tables.register("c2e_bilinear")
 @constant_cache(maxsize=8)
-def _c2e_taps(height: int, size: int, channels: int) -> _Taps:
-    w = 2 * height
-    u = (torch.arange(w, dtype=torch.float64) + 0.5) / w
-    v = (torch.arange(height, dtype=torch.float64) + 0.5) / height
-    face, fs, ft = cube_coords(uv_to_dir(torch.stack(torch.meshgrid(u, v, indexing="xy"), -1)).reshape(-1, 3))
+def _c2e_taps(height: int, size: int, channels: int) -> tables.TapTable:
+    face, fs, ft = cube_coords(equirect_dirs(height, dtype=torch.float64).reshape(-1, 3))
     ids_map, members = cube_padded_ids(size)
-    return _make_taps(fs * size + 1, ft * size + 1 + face * (size + 2), face * (size + 2), size, size,
-                      lambda x, y: face * size * size + y * size + x, ids_map.reshape(6 * (size + 2), size + 2),
-                      _CubeOffsets(size, channels), size, size * size, members)
+    return _taps(fs * size + 1, ft * size + 1 + face * (size + 2), face * (size + 2), size, size,
+                 lambda x, y: face * size * size + y * size + x, ids_map.reshape(6 * (size + 2), size + 2), members,
+                 lambda ids: tables.cube_offsets(ids, size, channels), row=size, channels=channels,
+                 src_shape=(6, channels, size, size), src_channel_stride=size * size,
+                 out_shape=(channels, height, 2 * height), out_channel_stride=2 * height * height)
 
 
-@constant_cache(maxsize=16)
-def _face_positions(size: int, channels: int) -> Tensor:
-    """Offsets in a ``(6, C, S, S)`` cube map of its texels ``f S^2 + i S + j``, channel 0 (int32)."""
-    p = torch.arange(6 * size * size)
-    return ((p // (size * size)) * (channels * size * size) + p % (size * size)).to(torch.int32)
-
-
+@tables.register("e2c_bilinear")
 @constant_cache(maxsize=8)
-def _e2c_taps(size: int, height: int, channels: int) -> _Taps:
+def _e2c_taps(size: int, height: int, channels: int) -> tables.TapTable:
     w = 2 * height
-    lon, colat = dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3))
-    ids_map = _equirect_padded_ids(height)
-    pos = _face_positions(size, channels).long()  # into (B, 6, C, S, S)
-    return _make_taps(lon * (w / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, 0, w, height,
-                      lambda x, y: y * w + x, ids_map, _PlainOffsets(height * w), w, height * w, pos=pos)
+    px, py = _equirect_texels(*dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3)), w, height)
+    pos = tables.cube_offsets(torch.arange(6 * size * size), size, channels)  # into (6, C, S, S)
+    return _taps(px, py, 0, w, height, lambda x, y: y * w + x, _equirect_padded_ids(height), None, lambda ids: ids,
+                 row=w, channels=channels, src_shape=(channels, height, w), src_channel_stride=height * w,
+                 out_shape=(6, channels, size, size), out_channel_stride=size * size, pos=pos)
 
 
 def _equirect_padded_ids(height: int) -> Tensor:
@@ -230,25 +205,7 @@ def _equirect_padded_ids(height: int) -> Tensor:
     return pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
 
 
-def _apply_taps(src: Tensor, taps: _Taps, out: Tensor, map_stride: int, channel_stride: int) -> Tensor:
-    native.taps(src, taps.channel_stride, taps.row, taps.base, taps.fx, taps.fy, taps.pos, taps.pix, taps.off,
-                taps.w, out, map_stride, channel_stride)
-    return out
-
-
-def _native_ok(x: Tensor, out_numel: int) -> bool:
-    """The native kernels can take this map: their int32 offsets reach every texel of one input and one output
-    map."""
-    return native.usable(x) and x[0].numel() < 2**31 and out_numel < 2**31
-
-
-def _native_taps_ok(x: Tensor, n_out: int, out_numel: int) -> bool:
-    # The taps cost 12 bytes per output texel: within the cache budget. Unused fast taps read texels 0, 1, row
-    # and row + 1 of a channel plane: planes of one row are left to torch.
-    return _native_ok(x, out_numel) and n_out * 12 <= _CACHE_BYTES and x.shape[-2] >= 2
-
-
-# --------------------------------------------------------------------------------------------- area
+# --------------------------------------------------------------------------------------------- area, weights
 
 
 def _bilinear_taps(px: Tensor, py: Tensor, id_map: Tensor) -> tuple[Tensor, Tensor]:
@@ -376,13 +333,13 @@ def _area_e2c(s: int, height: int, device: torch.device, dtype: torch.dtype) -> 
     blocks = []
     for f in range(6):
         d = cube_to_dir(torch.full_like(ss, f, dtype=torch.long), torch.stack([ss, tt], -1)).reshape(-1, 3)
-        lon, colat = dir_to_lonlat(d)
-        if m >= 2:
-            j = (lon * (w_in / (2 * math.pi))).floor().long() % w_in
-            ids = ((colat * (height / math.pi)).floor().long().clamp(0, height - 1) * w_in + j).unsqueeze(-1)
+        px, py = _equirect_texels(*dir_to_lonlat(d), w_in, height)
+        if m >= 2:  # the texel each stratum falls in (padded coordinates: the map's texel k spans [k + 1, k + 2])
+            j = (px - 1).floor().long() % w_in
+            ids = ((py - 1).floor().long().clamp(0, height - 1) * w_in + j).unsqueeze(-1)
             w = torch.ones_like(ids, dtype=torch.float64)
         else:
-            ids, w = _bilinear_taps(lon * (w_in / (2 * math.pi)) + 1, colat * (height / math.pi) + 1, ids_map)
+            ids, w = _bilinear_taps(px, py, ids_map)
         blocks.append(_coo_block((f * s * s + texel).unsqueeze(-1), ids, w * jac.reshape(-1, 1), n_out, n_in))
     return _finish(blocks, n_out, n_in, device, dtype)
 
@@ -419,58 +376,47 @@ def _area_apply(build, n: int, m: int, x: Tensor, n_out: int) -> Tensor:
     return x.new_zeros(x.shape[0], n_out).index_add(1, rows, x.index_select(1, cols) * values)
 
 
+
+@tables.register("c2e_area")
 @constant_cache(maxsize=8)
-def _area_native(build, n: int, m: int, offset) -> tuple[Tensor, ...] | None:
-    """The area matrix ``build(n, m)`` for the native kernel: int32 CSR ``(rowptr, col, w)`` with its columns
-    mapped to memory offsets by ``offset``, and its rows sorted by their first source offset, ``order`` giving
-    the output texel of each. Sorted, the rows sweep the source once, in memory order: each source texel is
-    fetched while its neighbours are still in cache (the sum is memory-bound)."""
-    mat = build(n, m, torch.device("cpu"), torch.float32)
-    rowptr, col, w = mat.crow_indices(), offset(mat.col_indices()), mat.values()
-    if col.numel() >= 2**31:  # beyond int32 row pointers (tens of GiB of weights): left to torch
-        return None
-    order = torch.argsort(col[rowptr[:-1].clamp(max=max(col.numel() - 1, 0))], stable=True)
-    counts = rowptr.diff()[order]
-    new_ptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
-    # entry k of sorted row r is entry k - new_ptr[r] of row order[r]
-    sel = torch.repeat_interleave(rowptr[:-1][order] - new_ptr[:-1], counts) + torch.arange(col.numel())
-    i32 = torch.int32
-    return new_ptr.to(i32), col[sel].to(i32).contiguous(), w[sel].contiguous(), order.to(i32)
+def _c2e_rows(height: int, size: int, channels: int) -> tables.RowTable:
+    """The cube -> equirect area matrix as native rows: columns as offsets in a ``(6, C, S, S)`` map."""
+    mat = _area_c2e(height, size, torch.device("cpu"), torch.float32)
+    return tables.row_table(mat.crow_indices(), tables.cube_offsets(mat.col_indices(), size, channels),
+                            mat.values(), torch.arange(mat.shape[0]), channels=channels,
+                            src_shape=(6, channels, size, size), src_channel_stride=size * size,
+                            out_shape=(channels, height, 2 * height), out_channel_stride=2 * height * height)
 
 
+@tables.register("e2c_area")
 @constant_cache(maxsize=8)
-def _sorted_face_positions(size: int, height: int, channels: int) -> Tensor:
-    """Where the sorted rows of the native equirect -> cube area matrix go in a ``(6, C, S, S)`` output."""
-    order = _area_native(_area_e2c, size, height, _PlainOffsets(2 * height * height))[-1]
-    return _face_positions(size, channels)[order.long()].contiguous()
+def _e2c_rows(size: int, height: int, channels: int) -> tables.RowTable:
+    """The equirect -> cube area matrix as native rows: each row's output offset in a ``(6, C, S, S)`` map."""
+    mat = _area_e2c(size, height, torch.device("cpu"), torch.float32)
+    return tables.row_table(mat.crow_indices(), mat.col_indices(), mat.values(),
+                            tables.cube_offsets(torch.arange(mat.shape[0]), size, channels), channels=channels,
+                            src_shape=(channels, height, 2 * height), src_channel_stride=2 * height * height,
+                            out_shape=(6, channels, size, size), out_channel_stride=size * size)
 
 
-def _cube_to_equirect_area(cube: Tensor, height: int) -> Tensor:
+# --------------------------------------------------------------------------------------------- area, torch
+
+
+def _c2e_area(cube: Tensor, height: int) -> Tensor:
     b, _, c, s, _ = cube.shape
-    native_ok = _native_ok(cube, 2 * height * height * c)
-    table = _area_native(_area_c2e, height, s, _CubeOffsets(s, c)) if native_ok else None
-    if table is not None:
-        out = cube.new_empty(b, c, height, 2 * height)
-        n = 2 * height * height
-        *csr, order = table
-        native.csr(cube, s * s, csr, order, out, c * n, n)
-        return out
     x = cube.transpose(1, 2).reshape(b * c, 6 * s * s)
-    out = _area_apply(_area_c2e, height, s, x, 2 * height * height)
-    return out.view(b, c, height, 2 * height)
+    return _area_apply(_area_c2e, height, s, x, 2 * height * height).view(b, c, height, 2 * height)
 
 
-def _equirect_to_cube_area(equi: Tensor, size: int) -> Tensor:
+def _e2c_area(equi: Tensor, size: int) -> Tensor:
     b, c, h, w = equi.shape
-    native_ok = _native_ok(equi, 6 * size * size * c)
-    table = _area_native(_area_e2c, size, h, _PlainOffsets(h * w)) if native_ok else None
-    if table is not None:
-        out = equi.new_empty(b, 6, c, size, size)
-        *csr, _ = table
-        native.csr(equi, h * w, csr, _sorted_face_positions(size, h, c), out, 6 * c * size * size, size * size)
-        return out
     out = _area_apply(_area_e2c, size, h, equi.reshape(b * c, h * w), 6 * size * size)  # (B C, 6 S S)
     return out.view(b, c, 6, size, size).transpose(1, 2).contiguous()
+
+
+# The torch steps of each conversion (the definition), by the names of their native tables.
+_TORCH = {"c2e_bilinear": _c2e_bilinear, "e2c_bilinear": _e2c_bilinear, "c2e_area": _c2e_area,
+          "e2c_area": _e2c_area}
 
 
 # --------------------------------------------------------------------------------------------- public
@@ -516,8 +462,7 @@ def cube_to_equirect(cube: Tensor, height: int, mode: str = "bilinear") -> Tenso
     x = cube.to(compute_dtype(cube))
     _check_work(x, 2 * height * height, 6 * cube.shape[-1] ** 2, mode,
                 f"cube_to_equirect of {tuple(cube.shape)} to height {height} ({mode})")
-    out = _cube_to_equirect_area(x, height) if mode == "area" else _cube_to_equirect_bilinear(x, height)
-    return out.to(cube.dtype)
+    return _convert(x, "equirect", mode, height).to(cube.dtype)
 
 
 def equirect_to_cube(equi: Tensor, face_size: int, mode: str = "bilinear") -> Tensor:
@@ -543,8 +488,7 @@ def equirect_to_cube(equi: Tensor, face_size: int, mode: str = "bilinear") -> Te
     x = equi.to(compute_dtype(equi))
     _check_work(x, 6 * face_size * face_size, 2 * equi.shape[-2] ** 2, mode,
                 f"equirect_to_cube of {tuple(equi.shape)} to face size {face_size} ({mode})")
-    out = _equirect_to_cube_area(x, face_size) if mode == "area" else _equirect_to_cube_bilinear(x, face_size)
-    return out.to(equi.dtype)
+    return _convert(x, "cube", mode, face_size).to(equi.dtype)
 
 
 class CubeToEquirect(nn.Module):

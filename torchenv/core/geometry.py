@@ -24,6 +24,7 @@ __all__ = [
     "FACE_NAMES",
     "unit_planes",
     "sanitize_dirs",
+    "normalize",
     "components",
     "dir_to_lonlat",
     "dir_to_uv",
@@ -79,6 +80,29 @@ def sanitize_dirs(d: Tensor) -> tuple[Tensor, Tensor]:
     """
     (x, y, z), valid = unit_planes(d)
     return torch.stack([x, y, z], -1), valid
+
+
+def normalize(x: Tensor) -> tuple[Tensor, Tensor]:
+    """Unit vectors ``(..., 3)``, the zero vector for zero-length and non-finite ones, and the validity mask.
+
+    :func:`unit_planes` (any scale, finite gradients) with 0 rather than +Y for invalid vectors: for normals and
+    other vectors where "no direction" must stay visible (a zero normal shades as see-through, a zero-area face
+    has no normal) instead of becoming a direction.
+
+    Args:
+        x: ``(..., 3)`` floating vectors.
+
+    Returns:
+        ``(unit, valid)``: ``unit`` in the dtype used for geometry (float32 for half types) and the ``(...)``
+        boolean mask of the finite non-zero vectors.
+
+    Example:
+        >>> normalize(torch.tensor([[0.0, 3.0, 4.0], [0.0, 0.0, 0.0]]))
+        (tensor([[0.0000, 0.6000, 0.8000],
+                [0.0000, 0.0000, 0.0000]]), tensor([ True, False]))
+    """
+    u, valid = sanitize_dirs(x)
+    return torch.where(valid.unsqueeze(-1), u, torch.zeros_like(u)), valid
 
 
 def components(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -50,10 +50,10 @@ def _arc(a: tuple[Tensor, ...], b: tuple[Tensor, ...]) -> Tensor:
     return 2.0 * torch.atan2(_safe_sqrt(d2), _safe_sqrt(4.0 - d2))
 
 
-def _shift(t: tuple[Tensor, ...], dim: int, first: bool) -> tuple[Tensor, ...]:
-    """All but the last (``first``) or all but the first entries of each plane along ``dim``."""
-    n = t[0].shape[dim]
-    return tuple(p.narrow(dim, 0, n - 1) if first else p.narrow(dim, 1, n - 1) for p in t)
+def _neighbour_arcs(n: tuple[Tensor, ...], dim: int) -> Tensor:
+    """Angles between the unit directions (planes) of neighbouring pixels along ``dim`` (one fewer there)."""
+    m = n[0].shape[dim]
+    return _arc(tuple(p.narrow(dim, 1, m - 1) for p in n), tuple(p.narrow(dim, 0, m - 1) for p in n))
 
 
 def _pad1(t: Tensor, dim: int, before: bool) -> Tensor:
@@ -75,7 +75,8 @@ def _both_sides(diff: Tensor, ok: Tensor, dim: int) -> Tensor:
     return num / cnt.clamp_min(1)
 
 
-def _level(footprint: Tensor, tex_height: int, bias: float) -> Tensor:
+def _footprint_lod(footprint: Tensor, tex_height: int, bias: float) -> Tensor:
+    """``log2(footprint / (pi / H)) + bias``; footprints below ``2^MIN_LOD`` texels count as that."""
     texel = math.pi / tex_height
     floor = texel * 2.0**MIN_LOD
     return torch.log(footprint.clamp_min(floor) / texel) / _LN2 + bias
@@ -119,8 +120,8 @@ def pixel_lod(dirs: Tensor, tex_height: int, bias: float = 0.0, mode: str = "arc
     ok_x = valid[:, :, 1:] & valid[:, :, :-1]
     ok_y = valid[:, 1:] & valid[:, :-1]
     if mode == "arc":
-        fx = _both_sides(_arc(_shift(n, 2, False), _shift(n, 2, True)), ok_x, 2)
-        fy = _both_sides(_arc(_shift(n, 1, False), _shift(n, 1, True)), ok_y, 1)
+        fx = _both_sides(_neighbour_arcs(n, 2), ok_x, 2)
+        fy = _both_sides(_neighbour_arcs(n, 1), ok_y, 1)
     else:
         uv = dir_to_uv(torch.stack(n, -1))
         s, t = uv[..., 0] * (2.0 * tex_height), uv[..., 1] * tex_height
@@ -129,7 +130,7 @@ def pixel_lod(dirs: Tensor, tex_height: int, bias: float = 0.0, mode: str = "arc
         texel = math.pi / tex_height
         fx = _safe_sqrt(gx[0] * gx[0] + gx[1] * gx[1]) * texel
         fy = _safe_sqrt(gy[0] * gy[0] + gy[1] * gy[1]) * texel
-    return _level(torch.maximum(fx, fy), tex_height, bias)
+    return _footprint_lod(torch.maximum(fx, fy), tex_height, bias)
 
 
 class PixelLod(nn.Module):
@@ -202,10 +203,10 @@ class ObjectMipLevel(nn.Module):
         means, counts = [], []
         for dim in (2, 1):
             ok = inside.narrow(dim, 1, inside.shape[dim] - 1) & inside.narrow(dim, 0, inside.shape[dim] - 1)
-            arc = _arc(_shift(n, dim, False), _shift(n, dim, True)).clamp(max=self.max_jump)
+            arc = _neighbour_arcs(n, dim).clamp(max=self.max_jump)
             ang = torch.where(ok, arc, 0.0)
             cnt = ok.to(arc.dtype).sum((1, 2))
             means.append(ang.sum((1, 2)) / cnt.clamp_min(1))
             counts.append(cnt)
-        level = _level(torch.maximum(means[0], means[1]), self.tex_height, self.bias)
+        level = _footprint_lod(torch.maximum(means[0], means[1]), self.tex_height, self.bias)
         return torch.where(counts[0] + counts[1] > 0, level, 0.0)

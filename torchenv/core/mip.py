@@ -13,8 +13,9 @@ by one isotropic kernel of constant angular size, a spherical Gaussian (von Mise
 (``gamma`` the angle between ``c`` and ``d``, ``s = sigma`` in level-``k`` texels, 0.5 by default: about
 ``2^k`` level-0 texels wide at the equator, the same on the whole sphere), applied with solid-angle weights
 ``omega(d)`` and sampled at the level's texel centres ``c``:
-``L_k(c) = sum_d K_k(c, d) omega(d) L_0(d) / sum_d K_k(c, d) omega(d)``. :func:`brute_force_level` evaluates
-exactly that, in float64, over every texel (the reference of the tests and the benchmark).
+``L_k(c) = sum_d K_k(c, d) omega(d) L_0(d) / sum_d K_k(c, d) omega(d)``.
+:func:`torchenv.testing.reference.brute_force_level` evaluates exactly that, in float64, over every texel (the
+reference of the tests and the benchmark).
 
 How the fast path gets it in ``O(log W)`` per texel (row FFTs; no loop over the sphere):
 
@@ -48,24 +49,19 @@ colatitude, no horizontal widening, as OpenImageIO's ``maketx --envlatl``) are t
 
 from __future__ import annotations
 
-import functools
 import math
-import threading
-from collections import OrderedDict
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields, is_dataclass
-from functools import lru_cache
-from typing import Any, NamedTuple, TypeVar
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from torchenv._runtime import capturing_graph
+from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_cube, check_equirect, compute_dtype
 from torchenv.core.finite import check_finite
-from torchenv.core.geometry import equirect_dirs, equirect_texel_solid_angle
 
 __all__ = [
     "pole_aware_pyramid",
@@ -74,7 +70,7 @@ __all__ = [
     "sin_weighted_pyramid",
     "cube_mip_chain",
     "CubeMipChain",
-    "brute_force_level",
+    "brute_force_level",  # noqa: F822 (served by __getattr__ from torchenv.testing.reference)
     "level_kappa",
 ]
 
@@ -84,9 +80,6 @@ _BLOCK = 16  # output rows per block of the banded vertical matmul
 _DENSE = 8  # levels of at most this many rows: one dense step from the last level of >= _DENSE_SRC rows
 _DENSE_SRC = 64
 _SMALL = 16  # levels of at most this many rows are computed exactly, row pair by row pair
-
-_F = TypeVar("_F", bound=Callable)
-
 
 # --------------------------------------------------------------------------------------------- kernel sizes
 
@@ -140,9 +133,19 @@ def _graph_mode() -> bool:
 
     The one switch of this module: then the rows are filtered by real DFT matmuls (:func:`_step_graph`, no
     complex tensors, which the ONNX exporter cannot translate) instead of the FFTs, and the device caches
-    are bypassed (the tracer's tensors are fake or symbolic: a cache must never hold them).
+    (:func:`_device_cache`) store nothing (the tracer's tensors are fake or symbolic: a cache must never hold
+    them).
     """
     return capturing_graph()
+
+
+def _device_cache(maxsize: int) -> Callable:
+    """The package's :func:`~torchenv._runtime.constant_cache` for the device tables made from the numpy ones,
+    with this module's switch :func:`_graph_mode` as its "graph captured" predicate (looked up at each call).
+
+    The numpy tables themselves (``*_cpu``) are plain ``constant_cache`` entries: they hold no tensors.
+    """
+    return constant_cache(maxsize, capturing=lambda: _graph_mode())
 
 
 def _to_tensors(device: torch.device, dtype: torch.dtype) -> Callable[[np.ndarray | None], Tensor | None]:
@@ -162,64 +165,6 @@ def _to_tensors(device: torch.device, dtype: torch.dtype) -> Callable[[np.ndarra
         return torch.as_tensor(np.ascontiguousarray(a, dtype=target), device=device)
 
     return conv
-
-
-class _CacheInfo(NamedTuple):
-    hits: int
-    misses: int
-    maxsize: int
-    currsize: int
-
-
-def _plain(value: Any) -> bool:
-    """Whether every tensor of a table (a tensor or a plan) is a plain tensor, none a tracer's subclass."""
-    items = [getattr(value, f.name) for f in fields(value)] if is_dataclass(value) else [value]
-    return all(type(t) is Tensor for t in items if isinstance(t, Tensor))
-
-
-def _device_cache(maxsize: int) -> Callable[[_F], _F]:
-    """LRU cache of device tensors built from the numpy tables, for eager calls only.
-
-    While a graph is captured the tensors are built afresh on every call (they become the graph's constants)
-    and nothing is stored; nor is anything that is not a plain tensor (a fake or proxy tensor of a tracer this
-    module did not detect). Eager entries are built outside inference mode, so that a first call under
-    ``torch.inference_mode()`` does not leave tensors that later autograd calls cannot save.
-    """
-
-    def decorate(fn: _F) -> _F:
-        entries: OrderedDict[tuple, Any] = OrderedDict()
-        lock = threading.Lock()
-        stats = [0, 0]  # hits, misses
-
-        @functools.wraps(fn)
-        def wrapper(*args):
-            if _graph_mode():
-                return fn(*args)
-            with lock:
-                if args in entries:
-                    entries.move_to_end(args)
-                    stats[0] += 1
-                    return entries[args]
-                stats[1] += 1
-            with torch.inference_mode(False):
-                value = fn(*args)
-            if _plain(value):
-                with lock:
-                    entries[args] = value
-                    while len(entries) > maxsize:
-                        entries.popitem(last=False)
-            return value
-
-        def cache_clear() -> None:
-            with lock:
-                entries.clear()
-                stats[:] = [0, 0]
-
-        wrapper.cache_clear = cache_clear
-        wrapper.cache_info = lambda: _CacheInfo(stats[0], stats[1], maxsize, len(entries))
-        return wrapper
-
-    return decorate
 
 
 def _i0e(x: np.ndarray) -> np.ndarray:
@@ -290,7 +235,7 @@ def _row_transfer(kappa_h: np.ndarray, w_in: int) -> tuple[np.ndarray, np.ndarra
     return real, q.sum(-1)
 
 
-@lru_cache(maxsize=64)
+@constant_cache(maxsize=64)
 def _plan_cpu(hp: int, kappa: float) -> _Plan:
     """Float64 numpy tables for one step, cached per (rows, kappa); made tensors by :func:`_plan`.
 
@@ -426,7 +371,7 @@ def _real_coefficients(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return np.stack([re, im], -4)
 
 
-@lru_cache(maxsize=16)
+@constant_cache(maxsize=16)
 def _graph_plan_cpu(hp: int, kappa: float) -> _GraphPlan:
     """Float64 numpy tables of :func:`_step_graph` for one step (see its docstring for the algebra)."""
     plan = _plan_cpu(hp, kappa)
@@ -502,7 +447,7 @@ def _step_graph(x: Tensor, kappa: float) -> Tensor:
 # --------------------------------------------------------------------------------------------- small levels
 
 
-@lru_cache(maxsize=32)
+@constant_cache(maxsize=32)
 def _dense_cpu(h_src: int, h_out: int, kappa: float) -> np.ndarray:
     """``(N_src, N_out)`` float64 numpy matrix of the discrete vMF from every source texel to every output centre."""
     src = _dirs(h_src)
@@ -658,46 +603,13 @@ def sin_weighted_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor
     return out
 
 
-def brute_force_level(
-    equi: Tensor, k: int, sigma: float = 0.5, rows: Sequence[int] | None = None, chunk: int = 1 << 22
-) -> Tensor:
-    """Reference (float64, slow by design): level ``k`` of :func:`pole_aware_pyramid` by direct summation.
+def __getattr__(name: str):
+    # brute_force_level is a reference, not a layer: it lives in torchenv.testing.reference; the old name stays.
+    if name == "brute_force_level":
+        from torchenv.testing.reference import brute_force_level
 
-    For every level-``k`` texel centre ``c`` and every level-0 texel ``d`` (its centre direction and solid
-    angle ``omega``): ``sum_d exp(kappa_k (c . d - 1)) omega(d) L_0(d) / sum_d exp(kappa_k (c . d - 1))
-    omega(d)``: ``O(N_k N_0)``, for small maps (tests and the benchmark).
-
-    Args:
-        equi: ``(B, C, H, 2H)``; ``H`` divisible by ``2^k``.
-        k: level, ``>= 0`` (0 returns the map in float64).
-        sigma: as in :func:`pole_aware_pyramid`.
-        rows: only these output rows (all by default), for bigger maps.
-        chunk: kernel entries evaluated at a time.
-
-    Returns:
-        ``(B, C, H / 2^k, 2H / 2^k)`` float64 (``(B, C, len(rows), 2H / 2^k)`` with ``rows``).
-    """
-    equi = check_equirect(equi, "equi").double()
-    b, c, height, width = equi.shape
-    if k < 0 or height % (2**k):
-        raise ValueError(f"level {k} needs H divisible by 2^{k}, got H = {height}")
-    hk = height // 2**k
-    rows = list(range(hk)) if rows is None else list(rows)
-    if k == 0:
-        return equi[:, :, rows]
-    kappa = level_kappa(height, k, sigma)
-    src = equirect_dirs(height, equi.device, torch.float64).reshape(-1, 3)
-    omega = equirect_texel_solid_angle(height, equi.device).view(-1, 1).expand(height, width).reshape(-1)
-    dst = equirect_dirs(hk, equi.device, torch.float64)[rows].reshape(-1, 3)
-    vals = equi.reshape(b * c, -1).T  # (N0, B C)
-    step = max(1, chunk // src.shape[0])
-    out = []
-    for s in range(0, dst.shape[0], step):
-        d = dst[s : s + step]
-        # c . d - 1 in float64: its rounding (~1e-16) is far below the kernel's scale 1 / kappa
-        wgt = torch.exp(kappa * (d @ src.T - 1.0)) * omega
-        out.append((wgt @ vals) / wgt.sum(-1, keepdim=True))
-    return torch.cat(out).T.reshape(b, c, len(rows), 2 * hk)
+        return brute_force_level
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------------------------- cube maps

@@ -16,6 +16,11 @@ That is the definition, and what runs for autograd, CUDA, float64 and ONNX expor
 that need no gradient take the fused kernel of :mod:`torchenv._kernels.native` instead: the same lookup in one pass per
 pixel (reading level 0 straight from the unpadded map, pyramids from the atlas), with equal results to float32
 rounding.
+
+Padding (and packing) is a pass over the texture that :func:`radial_sample` and :func:`cube_sample` make on every
+call. For many lookups into one environment the caller prepares it once: :func:`prepare_texture` gives an
+immutable :class:`PreparedTexture` that holds the atlas and goes wherever a map goes, with the same results. The
+samplers keep no state of their own: the modules are the functions with their mode and bias.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from torchenv._kernels import native
+from torchenv._kernels import dispatch
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import (
     check_choice,
@@ -43,6 +48,9 @@ from torchenv.core.geometry import TWO_PI, cube_coords, cube_to_dir, dir_to_lonl
 
 __all__ = [
     "MODES",
+    "KINDS",
+    "PreparedTexture",
+    "prepare_texture",
     "radial_sample",
     "cube_sample",
     "RadialSample",
@@ -383,8 +391,155 @@ def _as_levels(tex: Textures, check, name: str) -> list[Tensor]:
     return [t.to(dtype) for t in levels]
 
 
+# --------------------------------------------------------------------------------------------- prepared textures
+
+KINDS = ("equirect", "cube")
+
+
+class PreparedTexture:
+    r"""A map or a mip pyramid made ready for lookups: its padded atlas, built once and held by the caller.
+
+    Every lookup samples a *padded* texture (see the module docstring): an equirect level gets its wrapped
+    columns and the rows across the poles, a cube level the borders of its neighbouring faces, and a pyramid is
+    packed into one atlas. :func:`radial_sample` and :func:`cube_sample` build that atlas on every call; a
+    prepared texture builds it once, so a stream of lookups into one environment (the frames of a renderer, the
+    batches of a data loader) packs it once. Pass it wherever a map or a pyramid goes: :func:`radial_sample`,
+    :class:`RadialSample` (``kind="equirect"``), :func:`cube_sample`, :class:`CubeSample` (``kind="cube"``) and
+    :func:`torchenv.render.shading.shade`. Results equal those of the map or pyramid it was made from, exactly,
+    in every mode (modes that read level 0 read the atlas's level-0 block through a view).
+
+    It holds the checked levels (the source tensors themselves, no copy, unless half types: those in float32),
+    the atlas (a copy) and its layout, what both the torch path and the fused CPU kernel read: the atlas adds
+    about the memory of the pyramid.
+
+    * **Immutable.** No attribute can be set, and a lookup only reads it, so one prepared texture serves any
+      number of threads with no lock. It is a snapshot of the source: after an in-place change of the source
+      tensors some modes would read the new texels (level 0 of the map itself) and others the old ones (the
+      atlas), so prepare again.
+    * **Gradients.** Made (with grad enabled) from levels that require grad, it keeps the autograd graph from
+      the levels to the atlas, and lookups differentiate through it into the levels. That graph is the one of
+      the step that made it: when training the map, prepare it again in every step (after the optimiser
+      changed the levels), or gradients would flow into a stale graph (and a second backward through it
+      fails). Made under ``torch.no_grad()``, it is a constant (its levels are detached).
+
+    Make one with :func:`prepare_texture` (or ``PreparedTexture(tex, kind)``, the same).
+
+    Args:
+        tex: an equirect map ``(B, C, H, 2H)`` or a pyramid of them (a list, finest first) for
+            ``kind="equirect"``; a cube map ``(B, 6, C, S, S)`` or a mip chain for ``kind="cube"``.
+        kind: ``"equirect"`` or ``"cube"``.
+
+    Example:
+        >>> pyr = [torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)]
+        >>> env = prepare_texture(pyr)
+        >>> env
+        PreparedTexture(kind='equirect', levels=2, batch=1, channels=3, size=(8, 16), atlas=(10, 28), dtype=float32)
+        >>> d = torch.randn(1, 4, 5, 3)
+        >>> torch.equal(radial_sample(env, d, "linear-mipmap-linear", lod=0.5),
+        ...             radial_sample(pyr, d, "linear-mipmap-linear", lod=0.5))
+        True
+    """
+
+    __slots__ = ("kind", "levels", "dtype", "_atlas", "_atlas0")
+
+    kind: str
+    levels: tuple[Tensor, ...]
+    dtype: torch.dtype
+
+    def __init__(self, tex: Textures, kind: str = "equirect") -> None:
+        check_choice(kind, KINDS, "kind")
+        cube = kind == "cube"
+        levels = _as_levels(tex, check_cube if cube else check_equirect, "cube" if cube else "tex")
+        if not (torch.is_grad_enabled() and any(t.requires_grad for t in levels)):
+            # A constant: no graph to keep, and the fused kernel may read it.
+            levels = [t.detach() for t in levels]
+        atlas = (_cube_mip_atlas if cube else _equirect_atlas)(levels)
+        # Modes that read level 0 sample its block of the atlas alone (a view): the same texture, size and
+        # coordinates as the map by itself, so results equal those of the unprepared lookup exactly.
+        _, _, w, h = atlas.rows[0]
+        block = atlas.tex[..., : atlas.tex.shape[-2] if cube else h + 2, : w + 2]
+        atlas0 = atlas if len(levels) == 1 else _Atlas(block, atlas.table[:1], atlas.rows[:1])
+        for name, value in (("kind", kind), ("levels", tuple(levels)), ("dtype", levels_dtype(tex)),
+                            ("_atlas", atlas), ("_atlas0", atlas0)):
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError("a PreparedTexture is immutable: prepare a new one (prepare_texture) instead")
+
+    def __delattr__(self, name: str) -> None:
+        raise AttributeError("a PreparedTexture is immutable")
+
+    @property
+    def atlas(self) -> Tensor:
+        """The padded atlas ``(B, C, AH, AW)`` of every level (layout: :attr:`layout`)."""
+        return self._atlas.tex
+
+    @property
+    def layout(self) -> tuple[tuple[int, int, int, int], ...]:
+        """``(x0, y0, w, h)`` of each level in :attr:`atlas`, in texels, padding excluded."""
+        return tuple(self._atlas.rows)
+
+    @property
+    def device(self) -> torch.device:
+        return self.levels[0].device
+
+    @property
+    def requires_grad(self) -> bool:
+        """Whether lookups differentiate into the levels (it was made from levels that require grad)."""
+        return self._atlas.tex.requires_grad
+
+    def _read(self, mode: str) -> tuple[list[Tensor], _Atlas]:
+        """The levels and the atlas a lookup in ``mode`` reads (level 0 alone for the modes without mips)."""
+        if mode in _MIP_MODES:
+            return list(self.levels), self._atlas
+        return [self.levels[0]], self._atlas0
+
+    def __repr__(self) -> str:
+        t = self.levels[0]
+        return (f"PreparedTexture(kind={self.kind!r}, levels={len(self.levels)}, batch={t.shape[0]}, "
+                f"channels={t.shape[-3]}, size={tuple(t.shape[-2:])}, atlas={tuple(self.atlas.shape[-2:])}, "
+                f"dtype={str(self.dtype).removeprefix('torch.')}" + (", requires_grad=True)" if self.requires_grad
+                                                                    else ")"))
+
+
+def prepare_texture(tex: Textures | PreparedTexture, kind: str = "equirect") -> PreparedTexture:
+    """Prepare a map or a mip pyramid for lookups: the :class:`PreparedTexture` of ``tex`` (its padded atlas).
+
+    Make it once per environment and pass it to the lookups in place of ``tex``: they then never pad or pack
+    again. Immutable; made from levels that require grad it keeps their graph (prepare it in every training
+    step), see :class:`PreparedTexture`. A prepared texture of the same ``kind`` is returned as it is.
+
+    Args:
+        tex: ``(B, C, H, 2H)`` or a list of such levels (finest first) for ``kind="equirect"``; ``(B, 6, C, S, S)``
+            or a list of such levels for ``kind="cube"``.
+        kind: ``"equirect"`` (for :func:`radial_sample`) or ``"cube"`` (for :func:`cube_sample`).
+
+    Example:
+        >>> cube = [torch.rand(1, 6, 3, 8, 8), torch.rand(1, 6, 3, 4, 4)]
+        >>> env = prepare_texture(cube, "cube")
+        >>> CubeSample("linear-mipmap-linear")(env, torch.randn(1, 2, 2, 3), lod=0.5).shape
+        torch.Size([1, 3, 2, 2])
+    """
+    if isinstance(tex, PreparedTexture):
+        check_choice(kind, KINDS, "kind")
+        if tex.kind != kind:
+            raise ValueError(f"tex is a prepared {tex.kind!r} texture, not {kind!r}")
+        return tex
+    return PreparedTexture(tex, kind)
+
+
+def _unprepared(tex: object, kind: str, fn: str) -> bool:
+    """Whether ``tex`` is a map or a pyramid (not a :class:`PreparedTexture`); refuses one of the other kind."""
+    if not isinstance(tex, PreparedTexture):
+        return True
+    if tex.kind != kind:
+        other = "cube_sample" if tex.kind == "cube" else "radial_sample"
+        raise ValueError(f"{fn} needs a {kind!r} texture, got a prepared {tex.kind!r} one (for {other})")
+    return False
+
+
 def radial_sample(
-    tex: Textures,
+    tex: Textures | PreparedTexture,
     dirs: Tensor,
     mode: str = "bilinear",
     lod: Lod = None,
@@ -397,7 +552,9 @@ def radial_sample(
 
     Args:
         tex: ``(B, C, H, 2H)`` map, or a pyramid: a list of such maps from finest to coarsest
-            (e.g. :class:`~torchenv.core.mip.PoleAwareMipPyramid`). Any channel count; HDR values are not clamped.
+            (e.g. :class:`~torchenv.core.mip.PoleAwareMipPyramid`), or the :class:`PreparedTexture` of one
+            (:func:`prepare_texture`: padded and packed once, for many lookups; the same results). Any channel
+            count; HDR values are not clamped.
         dirs: ``(B, h, w, 3)`` directions, need not be normalised; a batch of 1 on either side broadcasts.
             Zero or non-finite directions look up the north pole (+Y) and get a zero gradient.
         mode: ``"nearest"``, ``"linear"`` (alias ``"bilinear"``), ``"linear-mipmap-nearest"`` or
@@ -414,15 +571,20 @@ def radial_sample(
         torch.Size([1, 3, 4, 5])
     """
     check_choice(mode, MODES, "mode")
-    levels = _as_levels(tex, check_equirect, "tex")
+    if _unprepared(tex, "equirect", "radial_sample"):
+        levels = _as_levels(tex, check_equirect, "tex")
+        levels = levels if mode in _MIP_MODES else levels[:1]
+        atlas_fn, out_dtype = (lambda: _equirect_atlas(levels)), levels_dtype(tex)
+    else:
+        levels, atlas = tex._read(mode)
+        atlas_fn, out_dtype = (lambda: atlas), tex.dtype
     dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
-    levels = levels if mode in _MIP_MODES else levels[:1]
-    return _radial(levels, lambda: _equirect_atlas(levels), dirs, mode, lod, bias, levels_dtype(tex))
+    return _radial(levels, atlas_fn, dirs, mode, lod, bias, out_dtype)
 
 
 def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, mode: str, lod: Lod, bias: float,
             out_dtype: torch.dtype, cached: bool = False) -> Tensor:
-    """The lookup; ``atlas_fn()`` gives the padded atlas of ``levels``, kept between calls if ``cached``."""
+    """The lookup; ``atlas_fn()`` gives the padded atlas of ``levels`` (built now, or a prepared texture's)."""
     b, h, w = dirs.shape[:3]
     tex0 = levels[0]
     lod = _check_lod(lod, bias, b, h, w, tex0.device, tex0.dtype)
@@ -431,15 +593,11 @@ def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, 
     if mode not in _MIP_MODES or len(levels) == 1:
         mode = "nearest" if mode == "nearest" else "bilinear"
     d = dirs.to(tex0.dtype)
-    if native.usable(*levels, d, *([lod] if isinstance(lod, Tensor) else [])):
-        # The fused CPU kernel (torchenv._kernels.native): level 0 straight from the map, pyramids from the atlas.
-        if mode in ("nearest", "bilinear") and not cached and tex0[0, 0].numel() < 2**31:
-            # No padded copy to make: the kernel reads the wrap and the far side of the poles where they are
-            # (a kept atlas, as in the modules, is a little faster still).
-            return native.equirect(tex0, d, mode == "nearest").to(out_dtype)
-        atlas = atlas_fn()
-        if atlas.tex[0, 0].numel() < 2**31:
-            return native.radial(atlas.tex, atlas.table, d, mode, lod, bias).to(out_dtype)
+    # The fused CPU kernel where torchenv._kernels.dispatch takes the lookup: level 0 straight from the map
+    # (no padded copy to make), pyramids and held atlases from the atlas.
+    out = dispatch.sample_equirect(levels, d, mode, lod, bias, atlas_fn, atlas_ready=cached)
+    if out is not None:
+        return out.to(out_dtype)
     atlas = atlas_fn().broadcast(b)
     lon, colat = dir_to_lonlat(d, from_minus_x=True)
     return _sample(
@@ -454,7 +612,7 @@ def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, 
 
 
 def cube_sample(
-    cube: Textures,
+    cube: Textures | PreparedTexture,
     dirs: Tensor,
     mode: str = "bilinear",
     lod: Lod = None,
@@ -467,7 +625,8 @@ def cube_sample(
     that meet there (as GPUs with seamless cube filtering do).
 
     Args:
-        cube: ``(B, 6, C, S, S)`` or a list of such maps from finest to coarsest (e.g. :func:`cube_mip_chain`).
+        cube: ``(B, 6, C, S, S)`` or a list of such maps from finest to coarsest (e.g. :func:`cube_mip_chain`),
+            or the :class:`PreparedTexture` of one (``prepare_texture(cube, "cube")``).
         dirs: ``(B, h, w, 3)`` directions; zero or non-finite ones look up the centre of +Y.
         mode, lod, bias: as in :func:`radial_sample`.
 
@@ -480,12 +639,14 @@ def cube_sample(
         torch.Size([2, 3, 4, 4])
     """
     check_choice(mode, MODES, "mode")
-    levels = _as_levels(cube, check_cube, "cube")
+    prepared = not _unprepared(cube, "cube", "cube_sample")
+    levels = list(cube.levels) if prepared else _as_levels(cube, check_cube, "cube")
+    out_dtype = cube.dtype if prepared else levels_dtype(cube)
     dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
     if dirs.numel() == 0:  # an empty batch or image: no atlas to build
-        return _cube_empty(levels[0], dirs, lod, bias, levels_dtype(cube))
-    atlas = _cube_mip_atlas(levels if mode in _MIP_MODES else levels[:1])
-    return _cube(atlas, dirs, mode, lod, bias, levels_dtype(cube))
+        return _cube_empty(levels[0], dirs, lod, bias, out_dtype)
+    atlas = cube._read(mode)[1] if prepared else _cube_mip_atlas(levels if mode in _MIP_MODES else levels[:1])
+    return _cube(atlas, dirs, mode, lod, bias, out_dtype)
 
 
 def _cube_empty(cube: Tensor, dirs: Tensor, lod: Lod, bias: float, out_dtype: torch.dtype) -> Tensor:
@@ -511,50 +672,16 @@ def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dty
     )
 
 
-class _AtlasCache:
-    """The padded atlas of the last textures seen, reused while they are the same tensors, unmodified.
-
-    Only for textures that need no gradient (a cached atlas would carry a stale graph), and never while a
-    graph is captured (a traced atlas must not outlive the trace). Thread-safe without a lock: the state is
-    one tuple, read once and replaced whole, so a thread only ever returns an atlas built from its own
-    textures.
-    """
-
-    def __init__(self) -> None:
-        # (levels, key, atlas); levels are held so that identity checks cannot be fooled by a reused id.
-        self._state: tuple[list[Tensor], tuple, _Atlas] | None = None
-
-    @property
-    def atlas(self) -> _Atlas | None:
-        """The atlas held now (None before the first cached call)."""
-        state = self._state
-        return None if state is None else state[2]
-
-    def get(self, levels: list[Tensor], build) -> _Atlas:
-        if capturing_graph() or torch.is_inference_mode_enabled() or any(t.is_inference() for t in levels) \
-                or (torch.is_grad_enabled() and any(t.requires_grad for t in levels)):
-            return build(levels)  # (inference tensors have no version counter to key on)
-        key = tuple((t._version, t.shape, t.dtype, t.device) for t in levels)
-        state = self._state
-        if state is not None:
-            held, held_key, atlas = state
-            if len(held) == len(levels) and all(a is b for a, b in zip(levels, held, strict=True)) \
-                    and held_key == key:
-                return atlas
-        atlas = build(levels)
-        self._state = (list(levels), key, atlas)
-        return atlas
-
-
 class RadialSample(nn.Module):
     """Module form of :func:`radial_sample`: ``forward(tex, dirs, lod=None) -> (B, C, h, w)``.
 
-    The padded texture (or pyramid atlas) is kept and reused while the same texture tensors come back
-    unmodified and need no gradient, so shading a stream of frames from one environment pads it once.
+    Holds only its mode and bias: ``RadialSample(mode, bias)(tex, dirs, lod)`` is
+    ``radial_sample(tex, dirs, mode, lod, bias)``, with the same work and results. To look up one environment
+    many times without padding it every call, pass a :class:`PreparedTexture` as ``tex``.
 
     Example:
-        >>> RadialSample("linear-mipmap-linear", bias=1.0)([torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)],
-        ...     torch.randn(1, 2, 2, 3), lod=0.5).shape
+        >>> env = prepare_texture([torch.rand(1, 3, 8, 16), torch.rand(1, 3, 4, 8)])
+        >>> RadialSample("linear-mipmap-linear", bias=1.0)(env, torch.randn(1, 2, 2, 3), lod=0.5).shape
         torch.Size([1, 3, 2, 2])
     """
 
@@ -562,33 +689,32 @@ class RadialSample(nn.Module):
         super().__init__()
         self.mode = check_choice(mode, MODES, "mode")
         self.bias = check_number(bias, "bias")
-        self._cache = _AtlasCache()
 
-    def forward(self, tex: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
-        levels = _as_levels(tex, check_equirect, "tex")
-        levels = levels if self.mode in _MIP_MODES else levels[:1]
-        dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
-        return _radial(levels, lambda: self._cache.get(levels, _equirect_atlas), dirs, self.mode, lod, self.bias,
-                       levels_dtype(tex), cached=True)
+    def forward(self, tex: Textures | PreparedTexture, dirs: Tensor, lod: Lod = None) -> Tensor:
+        return radial_sample(tex, dirs, self.mode, lod, self.bias)
+
+    def extra_repr(self) -> str:
+        return f"mode={self.mode!r}, bias={self.bias}"
 
 
 class CubeSample(nn.Module):
     """Module form of :func:`cube_sample`: ``forward(cube, dirs, lod=None) -> (B, C, h, w)``.
 
-    Like :class:`RadialSample`, it reuses the padded cube atlas while the same cube tensors come back.
+    Like :class:`RadialSample`, it holds only its mode and bias; pass ``prepare_texture(cube, "cube")`` to pack
+    the cube atlas once for many lookups.
+
+    Example:
+        >>> CubeSample()(torch.rand(2, 6, 3, 8, 8), torch.randn(2, 4, 4, 3)).shape
+        torch.Size([2, 3, 4, 4])
     """
 
     def __init__(self, mode: str = "bilinear", bias: float = 0.0) -> None:
         super().__init__()
         self.mode = check_choice(mode, MODES, "mode")
         self.bias = check_number(bias, "bias")
-        self._cache = _AtlasCache()
 
-    def forward(self, cube: Textures, dirs: Tensor, lod: Lod = None) -> Tensor:
-        levels = _as_levels(cube, check_cube, "cube")
-        levels = levels if self.mode in _MIP_MODES else levels[:1]
-        dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
-        if dirs.numel() == 0:
-            return _cube_empty(levels[0], dirs, lod, self.bias, levels_dtype(cube))
-        atlas = self._cache.get(levels, _cube_mip_atlas)
-        return _cube(atlas, dirs, self.mode, lod, self.bias, levels_dtype(cube))
+    def forward(self, cube: Textures | PreparedTexture, dirs: Tensor, lod: Lod = None) -> Tensor:
+        return cube_sample(cube, dirs, self.mode, lod, self.bias)
+
+    def extra_repr(self) -> str:
+        return f"mode={self.mode!r}, bias={self.bias}"

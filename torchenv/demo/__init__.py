@@ -1,9 +1,10 @@
 """The demo: a reflective horse lit by the embedded environment, from either map, with levels of detail.
 
-The application layer: may import everything below it (core, render, io).
+The application layer: may import everything below it (core, render, io) and the references of ``testing``.
 """
 
 from torchenv.demo.run import (
+    DEMO_MODES,
     MODES,
     DemoMode,
     add_demo_commands,
@@ -13,4 +14,5 @@ from torchenv.demo.run import (
     tonemap,
 )
 
-__all__ = ["MODES", "DemoMode", "tonemap", "demo_camera", "load_environment", "run_demo", "add_demo_commands"]
+__all__ = ["DEMO_MODES", "MODES", "DemoMode", "tonemap", "demo_camera", "load_environment", "run_demo",
+           "add_demo_commands"]

@@ -1,10 +1,11 @@
 """The deferred-shading demo (``torchenv demo``) and shading of saved G-buffers (``torchenv shade``).
 
-``torchenv demo`` bakes the embedded procedural cube map (6 x 1024^2), converts it to a 2048 x 1024 radial map
-at start-up as the original demo does, builds the pyramids once (pole-aware radial, box radial for the
+``torchenv demo`` bakes the embedded procedural cube map (6 x 1024^2), converts it to a 2048 x 1024 equirect map
+at start-up as the original demo does, builds the pyramids once (pole-aware equirect, box equirect for the
 textbook lookup, cube mip chain), rasterizes the horse from ``--views`` orbit views and shades every view in
-each mode of :data:`MODES`: cube vs radial; a constant level (no LOD), per-pixel and per-object LOD at mip
-biases 0, 2, 4 on the flat-shaded horse; the Orange Book's lookup vs ours; Fresnel over a base colour. It writes
+each mode of :data:`DEMO_MODES`: cube vs equirect (the mode ``radial``, named after ``source="radial"``); a
+constant level (no LOD), per-pixel and per-object LOD at mip biases 0, 2, 4 on the flat-shaded horse; the Orange
+Book's lookup vs ours; Fresnel over a base colour. It writes
 
 * ``frames/v{k}_{mode}.exr`` (linear) and ``.png`` (ACES tone-mapped, sRGB) for every view and mode;
 * ``gbuffer/v0_normal.exr`` and ``gbuffer/v0_mask.png`` (view 0, for ``torchenv shade``);
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import time
 from collections.abc import Callable
@@ -29,10 +29,12 @@ import torch
 from torch import Tensor
 
 from torchenv.core._checks import check_size
-from torchenv.core.procedural import default_cube_map
+from torchenv.render.raster import Camera, GBuffer, orbit_cameras
 from torchenv.render.shading import DeferredShading, ShadingEnvironment, reflection_lod
+from torchenv.testing.reference import psnr
 
 __all__ = [
+    "DEMO_MODES",
     "MODES",
     "DemoMode",
     "tonemap",
@@ -45,7 +47,7 @@ __all__ = [
 DEFAULT_OUT = "out/demo"
 DEFAULT_SIZE = 256
 DEFAULT_VIEWS = 4
-DEFAULT_ENV_SIZE = 1024  # cube face size; the radial map is (S, 2S)
+DEFAULT_ENV_SIZE = 1024  # cube face size; the equirect map is (S, 2S)
 BIASES = (0, 2, 4)
 # Orbit: the mesh is normalised to the unit ball, which spans ~95% of the frame height from here.
 ORBIT = dict(radius=2.9, elevation_deg=15.0, azimuth_deg=-60.0, fov_y_deg=40.0)
@@ -62,7 +64,7 @@ class DemoMode:
     options: dict = field(default_factory=dict)
 
 
-MODES: tuple[DemoMode, ...] = (
+DEMO_MODES: tuple[DemoMode, ...] = (
     DemoMode("radial", "radial map, no LOD", options=dict(source="radial")),
     DemoMode("cube", "cube map, no LOD", options=dict(source="cube")),
     DemoMode("orange_book", "Orange Book lookup\n(implicit derivative LOD)",
@@ -75,6 +77,8 @@ MODES: tuple[DemoMode, ...] = (
     *(DemoMode(f"flat_object_b{b}", f"flat: per-object LOD, bias {b}", True, dict(lod="object", bias=b))
       for b in BIASES),
 )
+# The public name before issue 10; ``torchenv.core.sampling.MODES`` are the samplers' filter modes.
+MODES = DEMO_MODES
 
 
 # --------------------------------------------------------------------------------------------- pieces
@@ -98,13 +102,15 @@ def load_environment(path: str | None, env_size: int = DEFAULT_ENV_SIZE, layout:
                      fix_nonfinite: bool = False) -> ShadingEnvironment:
     """The demo's environment: the embedded one (``path`` None or ``'@default'``) or a file ``torchenv.io`` reads.
 
-    The embedded cube map (face ``env_size``) is converted to a radial map of height ``env_size`` now; a file's
-    missing kind is converted when a mode needs it. Only 3 colour channels are used (1 or 2 channels: the
+    The embedded cube map (face ``env_size``) is converted to an equirect map of height ``env_size`` now; a
+    file's missing kind is converted when a mode needs it. Only 3 colour channels are used (1 or 2 channels: the
     first, as grey; 4: RGB without alpha). A file is checked for NaN/inf once, as it is read
-    (:func:`torchenv.io.read_env`): one inf texel would otherwise spread through the pyramids into whole frames.
+    (:func:`torchenv.io.load_env`): one inf texel would otherwise spread through the pyramids into whole frames.
     The embedded map is finite by construction.
 
     Args:
+        progress: called with the name of each stage as it starts: ``"bake cube map"`` and ``"cube -> radial"``
+            for the embedded map, ``"read environment"`` for a file.
         fix_nonfinite: replace a file's NaN/inf texels by the mean of their finite neighbours (a
             :class:`~torchenv.io.FixedNonFiniteWarning` says how many) instead of refusing it.
 
@@ -113,42 +119,39 @@ def load_environment(path: str | None, env_size: int = DEFAULT_ENV_SIZE, layout:
             ``fix_nonfinite``.
         ValueError: a file in a layout that cannot be told (the message lists the accepted aspects).
     """
-    from torchenv.core.conversion import cube_to_equirect
-
-    def step(what: str) -> None:
-        if progress:
-            progress(what)
-
-    if path in (None, "@default"):
-        step("bake cube map")
-        cube = default_cube_map(env_size)
-        step("cube -> radial")
-        return ShadingEnvironment(equirect=cube_to_equirect(cube, env_size), cube=cube)
     from torchenv import io
 
-    step("read environment")
-    kind, env = io.read_env(path, layout=layout, fix_nonfinite=fix_nonfinite)
-    ch = -3
-    c = env.shape[ch]
-    env = env.narrow(ch, 0, 3) if c >= 3 else env.narrow(ch, 0, 1).expand(*env.shape[:ch], 3, *env.shape[ch + 1:])
-    env = env.contiguous()
+    step = progress or (lambda what: None)
+    path = io.DEFAULT_ENV if path is None else path
+    embedded = path == io.DEFAULT_ENV
+    step("bake cube map" if embedded else "read environment")
+    kind, env = io.load_env(path, layout=layout, face_size=env_size, fix_nonfinite=fix_nonfinite)
+    if embedded:
+        from torchenv.core.conversion import cube_to_equirect
+
+        step("cube -> radial")
+        return ShadingEnvironment(equirect=cube_to_equirect(env, env_size), cube=env)
+    env = _three_channels(env)
     return ShadingEnvironment(equirect=env) if kind == "equirect" else ShadingEnvironment(cube=env)
 
 
-def demo_camera(views: int):
+def _three_channels(env: Tensor) -> Tensor:
+    """RGB of a map ``(..., C, h, w)``: its first 3 channels, or its first one as grey when ``C < 3``."""
+    ch = -3
+    if env.shape[ch] >= 3:
+        return env.narrow(ch, 0, 3).contiguous()
+    return env.narrow(ch, 0, 1).expand(*env.shape[:ch], 3, *env.shape[ch + 1:]).contiguous()
+
+
+def demo_camera(views: int) -> Camera:
     """The demo's ``views`` orbit cameras (:data:`ORBIT`, square images): view ``m`` at azimuth
     ``-60 + 360 m / views`` degrees from +Z (the horse's front) toward +X.
 
     View 0 is the same for any number of views: the horse's left flank from the front, 15 degrees up, where its
     reflections cross the Orange Book's seam (the -X half-plane).
     """
-    from torchenv.render.raster import Camera
-
-    az = torch.arange(views, dtype=torch.float64) * (2 * math.pi / views) + math.radians(ORBIT["azimuth_deg"])
-    el = math.radians(ORBIT["elevation_deg"])
-    eye = ORBIT["radius"] * torch.stack([az.sin() * math.cos(el), torch.full_like(az, math.sin(el)),
-                                         az.cos() * math.cos(el)], -1)
-    return Camera.look_at(eye.float(), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), ORBIT["fov_y_deg"])
+    return orbit_cameras(views, ORBIT["radius"], ORBIT["elevation_deg"], fov_y_deg=ORBIT["fov_y_deg"],
+                         azimuth_deg=ORBIT["azimuth_deg"])
 
 
 def _load_mesh(path: str | None):
@@ -159,28 +162,36 @@ def _load_mesh(path: str | None):
 
 def _outputs(out: Path, views: int) -> dict[str, Path]:
     files = {f"v{k}_{m.name}.{e}": out / "frames" / f"v{k}_{m.name}.{e}"
-             for k in range(views) for m in MODES for e in ("exr", "png")}
+             for k in range(views) for m in DEMO_MODES for e in ("exr", "png")}
     files.update({"normal": out / "gbuffer" / "v0_normal.exr", "mask": out / "gbuffer" / "v0_mask.png",
                   "sheet": out / "contact_sheet.png", "summary": out / "summary.json"})
     return files
 
 
-def _psnr(a: Tensor, b: Tensor, mask: Tensor | None = None) -> float | None:
-    """PSNR (dB, peak 1) of two tone-mapped images ``(B, C, h, w)``, over the ``(B, 1, h, w)`` mask if given.
-
-    ``None`` for an empty mask (the object is out of view), ``inf`` for equal images.
-    """
-    err = (a.double() - b.double()) ** 2
-    if mask is not None:
-        err = err[(mask > 0.5).expand_as(err)]
-    if not err.numel():
-        return None
-    mse = float(err.mean())
-    return math.inf if mse == 0 else 10 * math.log10(1 / mse)
-
-
 def _db(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.1f} dB"
+
+
+class _Progress:
+    """The demo's progress bar and its stage timings: seconds (to the ms) from the last lap, summed per name."""
+
+    ENV_STAGES = 2  # the bar counts two environment stages; a file has one
+
+    def __init__(self, steps: int, quiet: bool) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=steps, desc="demo", unit="step", disable=quiet, leave=not quiet)
+        self.times: dict[str, float] = {}
+        self.t = time.perf_counter()
+
+    def start(self, what: str) -> None:
+        self.bar.set_postfix_str(what)
+
+    def lap(self, name: str) -> None:
+        t = time.perf_counter()
+        self.times[name] = round(self.times.get(name, 0.0) + t - self.t, 3)
+        self.bar.update(1)
+        self.t = t
 
 
 # --------------------------------------------------------------------------------------------- demo
@@ -207,118 +218,153 @@ def run_demo(
         NonFiniteError: ``env`` has NaN/inf texels and ``fix_nonfinite`` is False (before any rendering).
         ValueError, OSError: a mesh or environment that does not load.
     """
-    from tqdm import tqdm
-
-    from torchenv import io
-    from torchenv.render.raster import rasterize
-
     t_start = time.perf_counter()
     for name, v in (("size", size), ("views", views), ("env_size", env_size)):
         check_size(v, name)
     out = Path(out)
     files = _outputs(out, views)
     if not overwrite:
-        existing = [str(p) for p in files.values() if os.path.lexists(p)]
-        if existing:
-            raise FileExistsError(f"refusing to overwrite {len(existing)} existing output(s) in {out} "
-                                  f"(e.g. {existing[0]}); pass --overwrite")
-    times: dict[str, float] = {}
-    bar = tqdm(total=5 + len(MODES) + 2, desc="demo", unit="step", disable=quiet, leave=not quiet)
+        _refuse_existing(files, out)
+    progress = _Progress(5 + len(DEMO_MODES) + 2, quiet)
+    shading_env = _prepare_environment(env, env_size, layout, fix_nonfinite, progress)
+    cam, rays, smooth, flat = _rasterize_views(mesh, views, size, progress)
+    frames = _shade_modes(shading_env, smooth, flat, rays, progress)
+    shown = _write_frames(files, frames, smooth, views, overwrite, progress)
+    stats = _contact_sheet_and_stats(files["sheet"], shading_env, shown, smooth, flat, rays, views, overwrite,
+                                     progress)
+    progress.times["total"] = round(time.perf_counter() - t_start, 3)
+    summary = {
+        "size": size, "views": views, "env": env or "@default", "mesh": mesh or "@horse",
+        "radial_map": list(shading_env.radial_map().shape[-2:]), "cube_face": shading_env.cube_map().shape[-1],
+        "modes": {m.name: m.label.replace("\n", " ") for m in DEMO_MODES},
+        "stats": stats, "seconds": progress.times,
+        "shade_view0": _shade_command(files, cam, env, env_size, fix_nonfinite),
+    }
+    _write_json(files["summary"], summary)
+    progress.bar.close()
+    return summary
 
-    def step(what: str) -> None:
-        bar.set_postfix_str(what)
 
-    def tick(name: str, t0: float) -> float:
-        t = time.perf_counter()
-        times[name] = round(times.get(name, 0.0) + t - t0, 3)
-        bar.update(1)
-        return t
+def _refuse_existing(files: dict[str, Path], out: Path) -> None:
+    existing = [str(p) for p in files.values() if os.path.lexists(p)]
+    if existing:
+        raise FileExistsError(f"refusing to overwrite {len(existing)} existing output(s) in {out} "
+                              f"(e.g. {existing[0]}); pass --overwrite")
 
-    # load_environment announces each of its stages; time each up to the next announcement.
-    t = time.perf_counter()
+
+def _prepare_environment(env: str | None, env_size: int, layout: str | None, fix_nonfinite: bool,
+                         progress: _Progress) -> ShadingEnvironment:
+    """The environment and all three pyramids, timed per stage of :func:`load_environment`."""
+    keys = {"bake cube map": "bake", "cube -> radial": "cube to radial"}  # stage -> its key in the summary
     stages: list[str] = []
-    keys = {"bake cube map": "bake", "cube -> radial": "cube to radial"}
 
-    def env_stage(what: str) -> None:
-        nonlocal t
+    def stage(what: str) -> None:  # each stage is timed up to the next one's announcement
         if stages:
-            t = tick(keys.get(stages[-1], stages[-1]), t)
+            progress.lap(keys.get(stages[-1], stages[-1]))
         stages.append(what)
-        step(what)
+        progress.start(what)
 
-    shading_env = load_environment(env, env_size, layout, env_stage, fix_nonfinite=fix_nonfinite)
-    t = tick(keys.get(stages[-1], stages[-1]), t)
-    bar.update(2 - len(stages))  # the bar counts two environment stages; a file has one
-    step("pyramids")
+    shading_env = load_environment(env, env_size, layout, stage, fix_nonfinite=fix_nonfinite)
+    progress.lap(keys.get(stages[-1], stages[-1]))
+    progress.bar.update(progress.ENV_STAGES - len(stages))
+    progress.start("pyramids")
     for kind in ("radial", "box", "cube"):
         shading_env.pyramid(kind)
-    t = tick("pyramids", t)
-    step("load mesh")
-    m = _load_mesh(mesh)
-    t = tick("mesh", t)
-    step("rasterize")
-    from torchenv.render.mesh import vertex_normals
+    progress.lap("pyramids")
+    return shading_env
 
+
+def _rasterize_views(mesh: str | None, views: int, size: int,
+                     progress: _Progress) -> tuple[Camera, Tensor, GBuffer, GBuffer]:
+    """The cameras, their view rays and the G-buffers of the smooth and the flat-shaded (per-face) mesh."""
+    from torchenv.render.mesh import vertex_normals
+    from torchenv.render.raster import rasterize
+
+    progress.start("load mesh")
+    m = _load_mesh(mesh)
+    progress.lap("mesh")
+    progress.start("rasterize")
     cam = demo_camera(views)
     rays = cam.rays(size, size)
     smooth = rasterize(m.vertices, m.faces, cam, size, size, vertex_normals(m))
     flat = rasterize(m.vertices, m.faces, cam, size, size)  # no vertex normals: per-face normals
-    t = tick("rasterize", t)
+    progress.lap("rasterize")
+    return cam, rays, smooth, flat
+
+
+def _shade_modes(shading_env: ShadingEnvironment, smooth: GBuffer, flat: GBuffer, rays: Tensor,
+                 progress: _Progress) -> dict[str, Tensor]:
+    """Every view in every mode of :data:`DEMO_MODES`, linear ``(views, 3, size, size)``."""
     frames: dict[str, Tensor] = {}
-    for mode in MODES:
-        step(mode.name)
+    for mode in DEMO_MODES:
+        progress.start(mode.name)
         g = flat if mode.flat else smooth
         with torch.no_grad():
             frames[mode.name] = DeferredShading(shading_env, **mode.options)(g.normal, g.mask, rays)
-        t = tick(f"shade {mode.name}", t)
-    times["shade"] = round(sum(v for k, v in times.items() if k.startswith("shade ")), 3)
-    step("write frames")
+        progress.lap(f"shade {mode.name}")
+    progress.times["shade"] = round(sum(v for k, v in progress.times.items() if k.startswith("shade ")), 3)
+    return frames
+
+
+def _write_frames(files: dict[str, Path], frames: dict[str, Tensor], smooth: GBuffer, views: int, overwrite: bool,
+                  progress: _Progress) -> dict[str, Tensor]:
+    """Write the frames (EXR linear, PNG tone-mapped) and view 0's G-buffer; returns the tone-mapped frames."""
+    from torchenv import io
+
+    progress.start("write frames")
     shown = {k: tonemap(v) for k, v in frames.items()}
-    write = dict(overwrite=overwrite)
     for sub in ("frames", "gbuffer"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
+        (files["summary"].parent / sub).mkdir(parents=True, exist_ok=True)
     for name, img in frames.items():
         for k in range(views):
-            io.write_image(files[f"v{k}_{name}.exr"], img[k], **write)
-            io.write_image(files[f"v{k}_{name}.png"], shown[name][k], srgb=True, **write)
-    io.write_image(files["normal"], smooth.normal[0], **write)
-    io.write_image(files["mask"], smooth.mask[0], **write)
-    t = tick("write frames", t)
-    step("contact sheet")
-    radial_h = shading_env.radial_map().shape[-2]
+            io.write_image(files[f"v{k}_{name}.exr"], img[k], overwrite=overwrite)
+            io.write_image(files[f"v{k}_{name}.png"], shown[name][k], srgb=True, overwrite=overwrite)
+    io.write_image(files["normal"], smooth.normal[0], overwrite=overwrite)
+    io.write_image(files["mask"], smooth.mask[0], overwrite=overwrite)
+    progress.lap("write frames")
+    return shown
+
+
+def _contact_sheet_and_stats(path: Path, shading_env: ShadingEnvironment, shown: dict[str, Tensor],
+                             smooth: GBuffer, flat: GBuffer, rays: Tensor, views: int, overwrite: bool,
+                             progress: _Progress) -> dict:
+    """The summary's statistics (PSNRs between modes, per-object levels), and the contact sheet showing them."""
+    progress.start("contact sheet")
+    equirect_h = shading_env.radial_map().shape[-2]
     lods = {
-        "orange_book": reflection_lod(smooth.normal, smooth.mask, rays, radial_h, "pixel", 0.0, "orange-book"),
-        "ours": reflection_lod(smooth.normal, smooth.mask, rays, radial_h, "pixel"),
-        "flat_pixel_b2": reflection_lod(flat.normal, flat.mask, rays, radial_h, "pixel", 2.0),
-        "flat_object_b2": reflection_lod(flat.normal, flat.mask, rays, radial_h, "object", 2.0),
+        "orange_book": reflection_lod(smooth.normal, smooth.mask, rays, equirect_h, "pixel", 0.0, "orange-book"),
+        "ours": reflection_lod(smooth.normal, smooth.mask, rays, equirect_h, "pixel"),
+        "flat_pixel_b2": reflection_lod(flat.normal, flat.mask, rays, equirect_h, "pixel", 2.0),
+        "flat_object_b2": reflection_lod(flat.normal, flat.mask, rays, equirect_h, "object", 2.0),
     }
     n_levels = len(shading_env.pyramid("radial"))
     stats = {
-        "psnr_cube_vs_radial_object": _psnr(shown["cube"], shown["radial"], smooth.mask),
-        "psnr_cube_vs_radial_frame": _psnr(shown["cube"], shown["radial"]),
-        "psnr_orange_book_vs_ours_object": _psnr(shown["orange_book"], shown["ours"], smooth.mask),
+        "psnr_cube_vs_radial_object": psnr(shown["cube"], shown["radial"], smooth.mask),
+        "psnr_cube_vs_radial_frame": psnr(shown["cube"], shown["radial"]),
+        "psnr_orange_book_vs_ours_object": psnr(shown["orange_book"], shown["ours"], smooth.mask),
         "object_level_bias0": [round(float(x), 3) for x in lods["flat_object_b2"] - 2.0],
         "levels": n_levels,
     }
-    _contact_sheet(files["sheet"], shown, lods, smooth, flat, n_levels, views, stats, overwrite)
-    t = tick("contact sheet", t)
+    _contact_sheet(path, shown, lods, smooth, flat, n_levels, views, stats, overwrite)
+    progress.lap("contact sheet")
+    return stats
+
+
+def _shade_command(files: dict[str, Path], cam: Camera, env: str | None, env_size: int,
+                   fix_nonfinite: bool) -> str:
+    """The ``torchenv shade`` command line that reproduces view 0 from the saved G-buffer."""
     eye = cam.eye[0].tolist()
-    times["total"] = round(time.perf_counter() - t_start, 3)
-    summary = {
-        "size": size, "views": views, "env": env or "@default", "mesh": mesh or "@horse",
-        "radial_map": list(shading_env.radial_map().shape[-2:]), "cube_face": shading_env.cube_map().shape[-1],
-        "modes": {m.name: m.label.replace("\n", " ") for m in MODES},
-        "stats": stats, "seconds": times,
-        "shade_view0": (f"torchenv shade --normals {files['normal']} --mask {files['mask']} --out OUT.exr "
-                        f"--eye {eye[0]:.6f} {eye[1]:.6f} {eye[2]:.6f} --fov {ORBIT['fov_y_deg']}"
-                        + ("" if env is None else f" --env {env}") + f" --env-size {env_size}"
-                        + (" --fix-nan" if fix_nonfinite and env is not None else "")),
-    }
-    tmp = files["summary"].with_name(f".summary.json.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, files["summary"])
-    bar.close()
-    return summary
+    return (f"torchenv shade --normals {files['normal']} --mask {files['mask']} --out OUT.exr "
+            f"--eye {eye[0]:.6f} {eye[1]:.6f} {eye[2]:.6f} --fov {ORBIT['fov_y_deg']}"
+            + ("" if env is None else f" --env {env}") + f" --env-size {env_size}"
+            + (" --fix-nan" if fix_nonfinite and env is not None else ""))
+
+
+def _write_json(path: Path, obj: dict) -> None:
+    """``obj`` as indented JSON, written atomically (a temporary file renamed over ``path``)."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
 
 
 def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, flat, n_levels: int, views: int,
@@ -463,7 +509,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                        args.overwrite, args.quiet, fix_nonfinite=args.fix_nan)
     if not args.quiet:
         s = summary["stats"]
-        print(f"wrote {args.out}/contact_sheet.png and {len(MODES) * args.views} frames (EXR + PNG) in "
+        print(f"wrote {args.out}/contact_sheet.png and {len(DEMO_MODES) * args.views} frames (EXR + PNG) in "
               f"{summary['seconds']['total']:.1f} s; cube vs radial {_db(s['psnr_cube_vs_radial_object'])} "
               f"on the horse, Orange Book vs ours {_db(s['psnr_orange_book_vs_ours_object'])}")
     return 0
@@ -482,7 +528,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     from torchenv.cli import add_fix_nan  # cli registers these commands, so import it only now
     p.add_argument("--env", help="environment file (equirect or cube layout; default: the embedded one)")
     p.add_argument("--env-size", type=int, default=DEFAULT_ENV_SIZE,
-                   help=f"face size of the embedded cube map (default {DEFAULT_ENV_SIZE}; radial map S x 2S)")
+                   help=f"face size of the embedded cube map (default {DEFAULT_ENV_SIZE}; equirect map S x 2S)")
     p.add_argument("--layout", help="cube layout of --env when its aspect cannot tell "
                    "(equirect, hcross, vcross, strip-h, strip-v, 3x2, faces)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")

@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from torchenv.core.geometry import normalize
+
 __all__ = [
     "Mesh",
     "load_mesh",
@@ -111,14 +113,10 @@ def _cross(v: Tensor, f: Tensor) -> Tensor:
     return torch.linalg.cross(p1 - p0, p2 - p0)
 
 
-def _safe_normalize(x: Tensor) -> Tensor:
-    n = x.norm(dim=-1, keepdim=True)
-    return torch.where(n > 0, x / n.clamp_min(torch.finfo(x.dtype).tiny), torch.zeros_like(x))
-
-
 def face_normals(mesh: Mesh) -> Tensor:
     """Unit outward normals ``(F, 3)`` (right-hand rule on the face order); zero for zero-area faces."""
-    return _safe_normalize(_cross(mesh.vertices, mesh.faces))
+    c = _cross(mesh.vertices, mesh.faces)
+    return normalize(c)[0].to(c.dtype)
 
 
 def vertex_normals(mesh: Mesh) -> Tensor:
@@ -129,7 +127,7 @@ def vertex_normals(mesh: Mesh) -> Tensor:
     c = _cross(mesh.vertices, mesh.faces)  # length = 2 * area: area weighting for free
     acc = torch.zeros_like(mesh.vertices)
     acc.index_add_(0, mesh.faces.reshape(-1), c.repeat_interleave(3, dim=0))
-    return _safe_normalize(acc)
+    return normalize(acc)[0].to(acc.dtype)
 
 
 def flat_shaded(mesh: Mesh) -> Mesh:

@@ -44,9 +44,9 @@ import torch
 from torch import Tensor, nn
 
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
-from torchenv.core.geometry import components, unit_planes, uv_to_dir
+from torchenv.core.geometry import components, normalize, uv_to_dir
 from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
-from torchenv.core.sampling import cube_sample, radial_sample
+from torchenv.core.sampling import PreparedTexture, _as_levels, cube_sample, prepare_texture, radial_sample
 
 __all__ = [
     "SOURCES",
@@ -74,16 +74,6 @@ Pyramid = Tensor | list[Tensor] | tuple[Tensor, ...]
 
 
 # --------------------------------------------------------------------------------------------- pieces
-
-
-def _unit(x: Tensor) -> tuple[Tensor, Tensor]:
-    """Unit vectors ``(..., 3)`` and the ``(...)`` mask of valid ones; zero or non-finite vectors give 0.
-
-    :func:`torchenv.core.geometry.unit_planes` (any scale, finite gradients), with 0 rather than +Y for bad input.
-    """
-    (px, py, pz), ok = unit_planes(x)
-    u = torch.stack([px, py, pz], -1)
-    return torch.where(ok.unsqueeze(-1), u, torch.zeros_like(u)), ok
 
 
 def _check_material(bias: object, f0: object, base_color: object) -> tuple[float, float, tuple[float, ...] | None]:
@@ -264,15 +254,6 @@ def env_tex_height(levels: Sequence[Tensor], source: str) -> float:
 # --------------------------------------------------------------------------------------------- checks
 
 
-def _as_levels(env: Pyramid, source: str) -> list[Tensor]:
-    levels = list(env) if isinstance(env, list | tuple) else [env]
-    if not levels:
-        raise ValueError("environment pyramid is an empty list")
-    check = check_cube if source == "cube" else check_equirect
-    what = "cube map" if source == "cube" else "radial map (B, C, H, 2H)"
-    return [check(t, f"environment level {k} ({what})") for k, t in enumerate(levels)]
-
-
 def _gbuffer(normal: Tensor, mask: Tensor, rays: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Checked ``(n (B, h, w, 3) unit or 0, mask (B, h, w) in [0, 1], v (B, h, w, 3) unit or 0)``."""
     check_float(normal, "normal")
@@ -294,24 +275,26 @@ def _gbuffer(normal: Tensor, mask: Tensor, rays: Tensor) -> tuple[Tensor, Tensor
         raise ValueError(f"normal, mask and rays must be on one device, got {normal.device}, {mask.device}, "
                          f"{rays.device}")
     dt = compute_dtype(normal)
-    n, _ = _unit(normal.to(dt).permute(0, 2, 3, 1))
-    v, _ = _unit(rays.to(dt).expand(b, -1, -1, -1))
+    n, _ = normalize(normal.to(dt).permute(0, 2, 3, 1))
+    v, _ = normalize(rays.to(dt).expand(b, -1, -1, -1))
     m = mask.to(dt)
     m = torch.where(torch.isfinite(m), m, torch.zeros_like(m)).clamp(0, 1)[:, 0].expand(b, -1, -1)
     return n, m, v
 
 
-def _lookup(levels: list[Tensor], source: str, dirs: Tensor, mode: str, lod) -> Tensor:
-    """Sample ``levels`` along ``dirs (B, h, w, 3)``; a single map (batch 1) serves every view."""
+def _lookup(tex: list[Tensor] | PreparedTexture, source: str, dirs: Tensor, mode: str, lod) -> Tensor:
+    """Sample ``tex`` (levels, or their prepared texture) along ``dirs (B, h, w, 3)``; a single map (batch 1)
+    serves every view."""
     fn = cube_sample if source == "cube" else radial_sample
     b, h, w, _ = dirs.shape
+    levels = tex.levels if isinstance(tex, PreparedTexture) else tex
     if levels[0].shape[0] == 1 and b > 1:
         # Stack the views as rows of one image: the samplers broadcast directions, not textures.
         if isinstance(lod, Tensor):
             lod = (lod.reshape(-1, 1, 1) if lod.dim() <= 1 else lod).expand(b, h, w).reshape(1, b * h, w)
-        out = fn(levels, dirs.reshape(1, b * h, w, 3), mode, lod)
+        out = fn(tex, dirs.reshape(1, b * h, w, 3), mode, lod)
         return out.view(out.shape[1], b, h, w).transpose(0, 1)
-    return fn(levels, dirs, mode, lod)
+    return fn(tex, dirs, mode, lod)
 
 
 # --------------------------------------------------------------------------------------------- shading
@@ -364,7 +347,7 @@ def shade(
     normal: Tensor,
     mask: Tensor,
     rays: Tensor,
-    env: Pyramid,
+    env: Pyramid | PreparedTexture,
     source: str = "radial",
     lod: str = "none",
     bias: float = 0.0,
@@ -384,7 +367,10 @@ def shade(
         env: the environment pyramid for ``source``, finest first: radial levels ``(1 or B, C, H, 2H)``
             (e.g. :func:`~torchenv.core.mip.pole_aware_pyramid`) or cube levels ``(1 or B, 6, C, S, S)``
             (:func:`~torchenv.core.mip.cube_mip_chain`); a single map is a one-level pyramid. A batch of 1 serves
-            all ``B`` views.
+            all ``B`` views. Or its :class:`~torchenv.core.sampling.PreparedTexture` (``kind="equirect"`` for
+            ``source="radial"``, ``"cube"`` for ``"cube"``): then no frame pads or packs the pyramid again (as
+            :class:`ShadingEnvironment` does for :class:`DeferredShading`), with the same image. Prepare it in
+            the compute dtype of the normals; one of another dtype is converted (and packed) at every call.
         source: ``"radial"`` or ``"cube"``.
         lod: ``"none"``, ``"bias"``, ``"pixel"`` or ``"object"`` (module docstring).
         bias: mip bias in levels (``lod`` other than ``"none"``).
@@ -412,19 +398,32 @@ def shade(
     if lookup == "orange-book" and source != "radial":
         raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
     bias, f0, base_color = _check_material(bias, f0, base_color)
-    levels = _as_levels(env, source)
+    kind = "cube" if source == "cube" else "equirect"
+    if isinstance(env, PreparedTexture):
+        if env.kind != kind:
+            raise ValueError(f"source={source!r} reads a prepared {kind!r} texture, got a {env.kind!r} one")
+        levels = list(env.levels)
+    else:
+        levels = _as_levels(env, check_cube if source == "cube" else check_equirect, "environment")
     n, m, v = _gbuffer(normal, mask, rays)
     b = n.shape[0]
     if levels[0].shape[0] not in (1, b):
         raise ValueError(f"environment batch {levels[0].shape[0]} does not match the G-buffer batch {b} (or 1)")
     if levels[0].device != n.device:
         raise ValueError(f"environment is on {levels[0].device} but the G-buffer on {n.device}")
-    levels = [t.to(n.dtype) for t in levels]
+    if not isinstance(env, PreparedTexture):
+        levels = [t.to(n.dtype) for t in levels]
+        tex, tex0 = levels, levels[:1]  # the samplers pad (and pack) them at each lookup
+    else:
+        if env.dtype != n.dtype:  # lookups in the G-buffer's dtype, as for a pyramid (packed again: slow)
+            env = prepare_texture([t.to(n.dtype) for t in levels], kind)
+            levels = list(env.levels)
+        tex = tex0 = env  # one atlas for both lookups: the background reads its level-0 block
     r = reflect(v, n)
     level = _level(r, m > 0.5, env_tex_height(levels, source), lod, float(bias), lookup)
     mode = "bilinear" if level is None else "linear-mipmap-linear"
     dirs = orange_book_dir(r) if lookup == "orange-book" else r
-    surface = _lookup(levels, source, dirs, mode, level)
+    surface = _lookup(tex, source, dirs, mode, level)
     if fresnel:
         c = levels[0].shape[-3]
         base = torch.full((c,), 0.5) if base_color is None else torch.tensor(base_color)
@@ -436,7 +435,7 @@ def shade(
     mm = m.unsqueeze(1)
     out = surface * mm
     if background:
-        out = out + _lookup(levels[:1], source, v, "bilinear", None) * (1 - mm)
+        out = out + _lookup(tex0, source, v, "bilinear", None) * (1 - mm)
     return out
 
 
@@ -444,7 +443,7 @@ def shade(
 
 
 class ShadingEnvironment:
-    """An environment and the pyramids the shading modes read, each made once on first use and kept.
+    """An environment and the pyramids the shading modes read, each made (and prepared) once on first use and kept.
 
     Give an equirect map, a cube map, or both; the missing one is converted (cube -> radial at height ``S``,
     the original demo's 2048 x 1024 from 6 x 1024^2; radial -> cube at face size ``H / 2``).
@@ -453,10 +452,18 @@ class ShadingEnvironment:
     * ``box``: :func:`~torchenv.core.mip.naive_pyramid` (``glGenerateMipmap``'s box chain, for the Orange Book);
     * ``cube``: :func:`~torchenv.core.mip.cube_mip_chain` of the cube map.
 
+    :meth:`prepared` gives each pyramid as a :class:`~torchenv.core.sampling.PreparedTexture` (padded and packed
+    into its atlas once): what :class:`DeferredShading` shades with, so a stream of frames packs nothing. Both
+    are made under ``torch.no_grad()``: the environment is a constant of the shading (to train a map, call
+    :func:`shade` with a pyramid, or a texture prepared in each step). Two threads asking for the same pyramid
+    at once may both make it; either result is kept, both are equal.
+
     Example:
         >>> env = ShadingEnvironment(cube=torch.rand(1, 6, 3, 8, 8))
         >>> [t.shape[-1] for t in env.pyramid("radial")]
         [16, 8, 4, 2]
+        >>> env.prepared("radial").layout[:2]
+        ((0, 0, 16, 8), (18, 0, 8, 4))
     """
 
     def __init__(self, equirect: Tensor | None = None, cube: Tensor | None = None) -> None:
@@ -465,6 +472,7 @@ class ShadingEnvironment:
         self.equirect = None if equirect is None else check_equirect(equirect, "equirect")
         self.cube = None if cube is None else check_cube(cube, "cube")
         self._pyramids: dict[str, list[Tensor]] = {}
+        self._prepared: dict[tuple[str, torch.dtype], PreparedTexture] = {}
 
     def radial_map(self) -> Tensor:
         if self.equirect is None:
@@ -493,7 +501,22 @@ class ShadingEnvironment:
                 self._pyramids[kind] = make()
         return self._pyramids[kind]
 
+    def prepared(self, kind: str, dtype: torch.dtype | None = None) -> PreparedTexture:
+        """The ``"radial"``, ``"box"`` or ``"cube"`` pyramid prepared for lookups (made on first use, kept).
+
+        ``dtype``: that of the lookups, the compute dtype of the G-buffer (default: the pyramid's).
+        """
+        levels = self.pyramid(kind)
+        dtype = compute_dtype(levels[0]) if dtype is None else dtype
+        prepared = self._prepared.get((kind, dtype))
+        if prepared is None:
+            with torch.no_grad():
+                prepared = prepare_texture([t.to(dtype) for t in levels], "cube" if kind == "cube" else "equirect")
+            self._prepared[(kind, dtype)] = prepared
+        return prepared
+
     def to(self, device: torch.device | str) -> ShadingEnvironment:
+        """The environment on ``device``: maps and pyramids moved; prepared textures are made again on use."""
         out = ShadingEnvironment(None if self.equirect is None else self.equirect.to(device),
                                  None if self.cube is None else self.cube.to(device))
         out._pyramids = {k: [t.to(device) for t in v] for k, v in self._pyramids.items()}
@@ -501,10 +524,12 @@ class ShadingEnvironment:
 
 
 class DeferredShading(nn.Module):
-    """Module form of :func:`shade` that holds the environment and its pyramid (built once).
+    """Module form of :func:`shade` that holds the environment and its prepared pyramid (built and packed once).
 
-    ``forward(normal (B, 3, h, w), mask (B, 1, h, w), rays (B, h, w, 3) or a Camera) -> (B, C, h, w)``.
-    The pyramid is a plain attribute (a list), not a buffer: for another device, pass
+    ``forward(normal (B, 3, h, w), mask (B, 1, h, w), rays (B, h, w, 3) or a Camera) -> (B, C, h, w)``, equal
+    to :func:`shade` with the pyramid. The pyramid (``pyramid``, a list) and its
+    :class:`~torchenv.core.sampling.PreparedTexture` (``prepared``, from
+    :meth:`ShadingEnvironment.prepared`) are plain attributes, not buffers: for another device, pass
     ``ShadingEnvironment.to(device)`` to :meth:`set_environment`.
 
     Args:
@@ -547,19 +572,23 @@ class DeferredShading(nn.Module):
         self.set_environment(env)
 
     def set_environment(self, env: ShadingEnvironment | Tensor) -> DeferredShading:
-        """Use another environment (builds its pyramid now)."""
+        """Use another environment (builds and prepares its pyramid now)."""
         if isinstance(env, Tensor):
             env = ShadingEnvironment(cube=env) if env.dim() == 5 else ShadingEnvironment(equirect=env)
         if not isinstance(env, ShadingEnvironment):
             raise TypeError(f"env must be a ShadingEnvironment or a map tensor, got {type(env).__name__}")
         self.env = env
-        kind = "cube" if self.source == "cube" else ("box" if self.lookup == "orange-book" else "radial")
-        self.pyramid = env.pyramid(kind)
+        self._kind = "cube" if self.source == "cube" else ("box" if self.lookup == "orange-book" else "radial")
+        self.pyramid = env.pyramid(self._kind)
+        self.prepared = env.prepared(self._kind)
         return self
 
     def forward(self, normal: Tensor, mask: Tensor, rays) -> Tensor:
         rays = _as_rays(rays, normal)
-        return shade(normal, mask, rays, self.pyramid, self.source, self.lod, self.bias, self.lookup,
+        env = self.prepared
+        if isinstance(normal, Tensor) and compute_dtype(normal) != env.dtype:  # e.g. float64 G-buffers
+            env = self.env.prepared(self._kind, compute_dtype(normal))
+        return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup,
                      self.fresnel, self.f0, self.base_color, self.background)
 
     def extra_repr(self) -> str:

@@ -4,18 +4,21 @@
 * point truth: evaluate them at texel-centre directions (``geometry.equirect_dirs`` / ``cube_dirs``);
 * area truth: :func:`equirect_area_truth` / :func:`cube_area_truth`, the solid-angle-weighted mean over each
   texel's footprint by dense stratified supersampling;
-* :func:`psnr` over optional bands (row masks) and the band masks used in the benchmark.
+* :func:`psnr` over optional bands (row masks) and the band masks used in the benchmark;
+* :func:`brute_force_level`: a level of the pole-aware pyramid by direct summation over the sphere.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torch import Tensor
 
+from torchenv.core._checks import check_equirect
 from torchenv.core.geometry import cube_to_dir, equirect_dirs, equirect_texel_solid_angle, uv_to_dir
+from torchenv.core.mip import level_kappa
 
 __all__ = [
     "smooth_env",
@@ -24,6 +27,7 @@ __all__ = [
     "cube_area_truth",
     "psnr",
     "equirect_bands",
+    "brute_force_level",
     "radial_bilinear_reference",
     "cube_bilinear_reference",
 ]
@@ -114,13 +118,30 @@ def equirect_bands(height: int, band_deg: float = 30.0) -> dict[str, Tensor]:
     }
 
 
-def psnr(a: Tensor, b: Tensor, mask: Tensor | None = None, peak: float = 1.0) -> float:
-    """PSNR in dB of ``a`` against ``b`` (``(..., H, W)``), over the ``(H, W)`` mask if given."""
+def psnr(a: Tensor, b: Tensor, mask: Tensor | None = None, peak: float = 1.0) -> float | None:
+    """PSNR in dB of ``a`` against ``b``, ``10 log10(peak^2 / MSE)``, over the ``mask`` if given.
+
+    Args:
+        a, b: ``(..., H, W)`` images (compared in float64).
+        mask: where to compare, broadcast to ``a``: ``(H, W)``, or ``(B, 1, H, W)`` for ``(B, C, H, W)`` images;
+            bool, or floating with ``> 0.5`` inside (a rasterizer's coverage).
+        peak: the largest value (1 for tone-mapped images).
+
+    Returns:
+        ``inf`` for equal images; ``None`` when the mask selects nothing (an object out of view).
+
+    Example:
+        >>> a = torch.zeros(1, 3, 2, 2, dtype=torch.float64)
+        >>> psnr(a, a + 0.1), psnr(a, a), psnr(a, a + 0.1, torch.zeros(1, 1, 2, 2))
+        (20.0, inf, None)
+    """
     err = (a.double() - b.double()) ** 2
     if mask is not None:
-        err = err[..., mask]
-    mse = err.mean().item()
-    return float("inf") if mse == 0 else 10 * math.log10(peak * peak / mse)
+        err = err[(mask if mask.dtype == torch.bool else mask > 0.5).expand_as(err)]
+    if not err.numel():
+        return None
+    mse = float(err.mean())
+    return math.inf if mse == 0 else 10 * math.log10(peak * peak / mse)
 
 
 def radial_bilinear_reference(tex: Tensor, dirs: Tensor) -> Tensor:
@@ -241,7 +262,50 @@ def cube_bilinear_reference(cube: Tensor, dirs: Tensor) -> Tensor:
     return out
 
 
-# ---- isotropy of a filtered disc (mip pyramids) and an exact sphere G-buffer (shading)
+# ---- mip pyramids: the exact level, the isotropy of a filtered disc; an exact sphere G-buffer (shading)
+
+
+def brute_force_level(
+    equi: Tensor, k: int, sigma: float = 0.5, rows: Sequence[int] | None = None, chunk: int = 1 << 22
+) -> Tensor:
+    """Reference (float64, slow by design): level ``k`` of :func:`~torchenv.core.mip.pole_aware_pyramid` by direct
+    summation.
+
+    For every level-``k`` texel centre ``c`` and every level-0 texel ``d`` (its centre direction and solid
+    angle ``omega``): ``sum_d exp(kappa_k (c . d - 1)) omega(d) L_0(d) / sum_d exp(kappa_k (c . d - 1))
+    omega(d)``: ``O(N_k N_0)``, for small maps (tests and the benchmark).
+
+    Args:
+        equi: ``(B, C, H, 2H)``; ``H`` divisible by ``2^k``.
+        k: level, ``>= 0`` (0 returns the map in float64).
+        sigma: as in :func:`~torchenv.core.mip.pole_aware_pyramid`.
+        rows: only these output rows (all by default), for bigger maps.
+        chunk: kernel entries evaluated at a time.
+
+    Returns:
+        ``(B, C, H / 2^k, 2H / 2^k)`` float64 (``(B, C, len(rows), 2H / 2^k)`` with ``rows``).
+    """
+    equi = check_equirect(equi, "equi").double()
+    b, c, height, width = equi.shape
+    if k < 0 or height % (2**k):
+        raise ValueError(f"level {k} needs H divisible by 2^{k}, got H = {height}")
+    hk = height // 2**k
+    rows = list(range(hk)) if rows is None else list(rows)
+    if k == 0:
+        return equi[:, :, rows]
+    kappa = level_kappa(height, k, sigma)
+    src = equirect_dirs(height, equi.device, torch.float64).reshape(-1, 3)
+    omega = equirect_texel_solid_angle(height, equi.device).view(-1, 1).expand(height, width).reshape(-1)
+    dst = equirect_dirs(hk, equi.device, torch.float64)[rows].reshape(-1, 3)
+    vals = equi.reshape(b * c, -1).T  # (N0, B C)
+    step = max(1, chunk // src.shape[0])
+    out = []
+    for s in range(0, dst.shape[0], step):
+        d = dst[s : s + step]
+        # c . d - 1 in float64: its rounding (~1e-16) is far below the kernel's scale 1 / kappa
+        wgt = torch.exp(kappa * (d @ src.T - 1.0)) * omega
+        out.append((wgt @ vals) / wgt.sum(-1, keepdim=True))
+    return torch.cat(out).T.reshape(b, c, len(rows), 2 * hk)
 
 
 def disc_maps(height: int, lat_deg: float, radius: float, lons: list[float], ss: int = 4):

@@ -1,0 +1,184 @@
+"""The precomputed tables the kernels read: their layouts (bilinear taps, sparse rows), and a registry.
+
+The geometry (which source texels an output texel reads, and with what weights) is made in
+:mod:`torchenv.core.conversion`; this module lays it out for the kernels as memory offsets in one map, in
+int32 with float32 weights, and checks that every offset lies inside the maps it addresses.
+
+Tables are fetched by name and sizes (:func:`register`, :func:`get`): the conversions' taps and rows, the
+rotations' output directions. A kernel operator takes the name and the sizes, not the tables, so a compiled
+or exported graph holds the operator and no constants (megabytes of taps, a grid of directions recomputed on
+every call); the tables are made on first use by the eager code of the layer that registered them, cached as
+any other constant (``torchenv.clear_caches()`` frees them).
+
+May import: torch only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, fields
+
+import torch
+from torch import Tensor
+
+__all__ = ["TapTable", "RowTable", "Table", "tap_table", "row_table", "cube_offsets", "register", "get"]
+
+_INT32 = 2**31
+
+
+def cube_offsets(ids: Tensor, size: int, channels: int) -> Tensor:
+    """Offsets in a ``(6, C, S, S)`` cube map (channel 0) of its texel ids ``f S^2 + i S + j``."""
+    s2 = size * size
+    return (ids // s2) * (channels * s2) + ids % s2
+
+
+def _map_elements(shape: tuple[int, ...]) -> int:
+    n = 1
+    for s in shape:
+        n *= s
+    return n
+
+
+def _limits(src_shape: tuple[int, ...], src_cs: int, out_shape: tuple[int, ...], out_cs: int,
+            channels: int) -> tuple[int, int]:
+    """Bounds of channel-0 offsets in a source and an output map: every channel's offset stays inside."""
+    n_src, n_out = _map_elements(src_shape), _map_elements(out_shape)
+    if n_src >= _INT32 or n_out >= _INT32:
+        raise ValueError(f"maps of {n_src} / {n_out} elements are beyond the kernels' int32 offsets")
+    return n_src - (channels - 1) * src_cs, n_out - (channels - 1) * out_cs
+
+
+def _check_offsets(what: str, offsets: Tensor, limit: int) -> None:
+    if offsets.numel() and (int(offsets.min()) < 0 or int(offsets.max()) >= limit):
+        raise ValueError(f"{what} offsets span [{int(offsets.min())}, {int(offsets.max())}], outside a map of "
+                         f"{limit} elements")
+
+
+@dataclass(frozen=True)
+class _Table:
+    """What every table addresses: ``channels`` in one source map of ``src_shape`` and one output map of
+    ``out_shape``, channel ``c`` at ``c`` times ``src_channel_stride`` / ``out_channel_stride`` from channel 0."""
+
+    channels: int
+    src_shape: tuple[int, ...]
+    src_channel_stride: int
+    out_shape: tuple[int, ...]
+    out_channel_stride: int
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of its tensors."""
+        parts = (getattr(self, f.name) for f in fields(self))
+        return sum(t.numel() * t.element_size() for t in parts if isinstance(t, Tensor))
+
+
+@dataclass(frozen=True)
+class TapTable(_Table):
+    """Bilinear taps of every output texel (``te_taps_f32`` then ``te_gather_f32``).
+
+    Texel ``p`` with ``base[p] >= 0`` mixes the source offsets ``base[p] + {0, 1, row, row + 1}`` with weights
+    ``fx[p], fy[p]`` into output offset ``pos[p]`` (``p`` where ``pos`` is ``None``); the others (``base = -1``:
+    their taps cross a cube-face edge, the seam or a pole) are the rows of ``pix, off, w``: output offset
+    ``pix[g]`` is ``sum_k w[g, k] src[off[g, k]]``. Offsets are those of channel 0 of one map (:class:`_Table`).
+    """
+
+    base: Tensor
+    fx: Tensor
+    fy: Tensor
+    pos: Tensor | None
+    pix: Tensor
+    off: Tensor
+    w: Tensor
+    row: int
+
+
+def tap_table(fast: Tensor, base: Tensor, fx: Tensor, fy: Tensor, off: Tensor, w: Tensor, *, row: int,
+              channels: int, src_shape: tuple[int, ...], src_channel_stride: int, out_shape: tuple[int, ...],
+              out_channel_stride: int, pos: Tensor | None = None) -> TapTable:
+    """Lay out the taps of ``N`` output texels.
+
+    Args:
+        fast: ``(N,)`` bool, whether the texel's four taps are ``base + {0, 1, row, row + 1}``.
+        base, fx, fy: ``(N,)`` top-left source offset and weights (read where ``fast``).
+        off, w: ``(M, K)`` source offsets and weights of the ``M`` texels that are not ``fast``, in order.
+        row: the source offset of the next row (a channel plane's width).
+        channels: of the source and of the output.
+        src_shape, out_shape: one source and one output map (channels included), which every offset must fit.
+        src_channel_stride, out_channel_stride: the offset of channel 1 in a source and an output map.
+        pos: ``(N,)`` output offsets of the texels, or ``None`` for ``0 .. N - 1``.
+    """
+    src_limit, out_limit = _limits(src_shape, src_channel_stride, out_shape, out_channel_stride, channels)
+    out_pos = pos if pos is not None else torch.arange(fast.shape[0])
+    general = torch.nonzero(~fast).squeeze(1)
+    base = torch.where(fast, base, -1)
+    _check_offsets("tap", base[fast], src_limit - row - 1)  # all four taps inside the map
+    _check_offsets("general tap", off, src_limit)
+    _check_offsets("output", out_pos, out_limit)
+    i32 = torch.int32
+    return TapTable(channels, tuple(src_shape), src_channel_stride, tuple(out_shape), out_channel_stride,
+                    base=base.to(i32).contiguous(), fx=torch.where(fast, fx, 0).float().contiguous(),
+                    fy=torch.where(fast, fy, 0).float().contiguous(),
+                    pos=pos.to(i32).contiguous() if pos is not None else None,
+                    pix=out_pos[general].to(i32).contiguous(), off=off.to(i32).contiguous(), w=w.float().contiguous(),
+                    row=row)
+
+
+@dataclass(frozen=True)
+class RowTable(_Table):
+    """Sparse rows in CSR (``te_csr_f32``): output offset ``pos[r]`` is ``sum_k w[k] src[col[k]]`` over
+    ``k`` in ``[rowptr[r], rowptr[r + 1])``. ``rowptr`` is int64, ``col`` (source offsets) and ``pos`` int32;
+    offsets as in :class:`TapTable`."""
+
+    rowptr: Tensor
+    col: Tensor
+    w: Tensor
+    pos: Tensor
+
+
+def row_table(rowptr: Tensor, col: Tensor, w: Tensor, pos: Tensor, *, channels: int, src_shape: tuple[int, ...],
+              src_channel_stride: int, out_shape: tuple[int, ...], out_channel_stride: int) -> RowTable:
+    """Lay out a CSR matrix (``rowptr, col`` source offsets, ``w``; row ``r`` goes to output offset ``pos[r]``)
+    with its rows sorted by their first source offset.
+
+    Sorted, the rows sweep the source once, in memory order: each source texel is fetched while its neighbours
+    are still in cache (the sum is memory-bound).
+    """
+    src_limit, out_limit = _limits(src_shape, src_channel_stride, out_shape, out_channel_stride, channels)
+    _check_offsets("column", col, src_limit)
+    _check_offsets("output", pos, out_limit)
+    nnz = col.numel()
+    order = torch.argsort(col[rowptr[:-1].clamp(max=max(nnz - 1, 0))], stable=True)
+    counts = rowptr.diff()[order]
+    new_ptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+    # entry k of sorted row r is entry k - new_ptr[r] of row order[r]
+    sel = torch.repeat_interleave(rowptr[:-1][order] - new_ptr[:-1], counts) + torch.arange(nnz)
+    return RowTable(channels, tuple(src_shape), src_channel_stride, tuple(out_shape), out_channel_stride,
+                    rowptr=new_ptr.contiguous(), col=col[sel].to(torch.int32).contiguous(),
+                    w=w[sel].float().contiguous(), pos=pos[order].to(torch.int32).contiguous())
+
+
+# --------------------------------------------------------------------------------------------- registry
+
+Table = TapTable | RowTable | Tensor
+_SOURCES: dict[str, Callable[..., Table]] = {}
+
+
+def register(name: str) -> Callable[[Callable[..., Table]], Callable[..., Table]]:
+    """Decorator: ``fn(*key)`` makes (or returns its cached) table ``name`` of the sizes ``key``."""
+
+    def decorate(fn: Callable[..., Table]) -> Callable[..., Table]:
+        if _SOURCES.get(name, fn) is not fn:
+            raise ValueError(f"a table {name!r} is registered already")
+        _SOURCES[name] = fn
+        return fn
+
+    return decorate
+
+
+def get(name: str, key: list[int] | tuple[int, ...]) -> Table:
+    """The table ``name`` of the sizes ``key`` (made by the function :func:`register`\\ ed under ``name``)."""
+    try:
+        source = _SOURCES[name]
+    except KeyError:
+        raise KeyError(f"no table {name!r}; registered: {sorted(_SOURCES)}") from None
+    return source(*key)
