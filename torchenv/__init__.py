@@ -47,6 +47,19 @@ _LAZY = {
     "NonFiniteError": "torchenv.core.finite",
     "DeferredShading": "torchenv.render.shading",
     "shade": "torchenv.render.shading",
+    "sh_project": "torchenv.light",
+    "sh_eval": "torchenv.light",
+    "DiffuseIrradiance": "torchenv.light",
+    "diffuse_irradiance": "torchenv.light",
+    "brdf_lut": "torchenv.light",
+    "brdf_lut_sample": "torchenv.light",
+    "EnvironmentSampler": "torchenv.light",
+    "spherical_pad": "torchenv.nn",
+    "SphericalPad": "torchenv.nn",
+    "cube_pad": "torchenv.nn",
+    "CubePad": "torchenv.nn",
+    "SphericalConv2d": "torchenv.nn",
+    "spherical_conv2d": "torchenv.nn",
 }
 # Modules by their short names (``torchenv.mip``, ``torchenv.native``, ...), as before the subpackages.
 _SUBMODULES = {
@@ -69,6 +82,8 @@ _SUBMODULES = {
     "core": "torchenv.core",
     "render": "torchenv.render",
     "testing": "torchenv.testing",
+    "light": "torchenv.light",
+    "nn": "torchenv.nn",
 }
 
 __all__ = [
