@@ -16,7 +16,7 @@ Writes ``docs/bench_mip.json`` and the speed-versus-accuracy chart ``docs/bench_
 * Speed: the full pyramid of a 2048x4096 RGB float32 map against the avg-pool chain (interleaved rounds;
   ratios are the median of the per-round ratios, which load coming and going on a shared machine disturbs
   least; also on 1 thread);
-  trilinear ``RadialSample`` (the module, which keeps the packed pyramid) of 1920x1080 directions of a
+  trilinear ``RadialSample`` into a prepared texture (the packed pyramid, made once) of 1920x1080 directions of a
   90-degree view into a 1024x2048 pyramid with a per-pixel level, against one bare bilinear ``F.grid_sample``
   of the same output; the function form (which packs the pyramid on every call) and the parts beside it.
 """
@@ -46,7 +46,7 @@ import torchenv.core.mip as mip  # noqa: E402
 from torchenv.core.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
 from torchenv.core.lod import pixel_lod  # noqa: E402
 from torchenv.core.mip import naive_pyramid, pole_aware_pyramid, sin_weighted_pyramid  # noqa: E402
-from torchenv.core.sampling import RadialSample, _equirect_atlas, radial_sample  # noqa: E402
+from torchenv.core.sampling import RadialSample, _equirect_atlas, prepare_texture, radial_sample  # noqa: E402
 from torchenv.testing import reference  # noqa: E402
 from torchenv.testing.reference import caps_env, disc_maps, pinhole_dirs, psnr, second_moment, smooth_env  # noqa: E402
 
@@ -215,12 +215,13 @@ def trilinear_speed(height: int, h: int, w: int, repeat: int) -> dict:
     lon, colat = dir_to_lonlat(dirs)
     # The same lookups into the bare level-0 texture: align_corners=False coordinates of (u, v).
     grid = torch.stack([lon / math.pi - 1, colat * (2 / math.pi) - 1], -1).contiguous()
-    trilinear = RadialSample("linear-mipmap-linear")  # keeps the packed pyramid atlas between calls
+    trilinear = RadialSample("linear-mipmap-linear")
+    prepared = prepare_texture(pyr)  # the packed pyramid atlas, made once and held by the caller
     fns = {
         "bare_grid_sample": lambda: F.grid_sample(tex, grid, mode="bilinear", padding_mode="border",
                                                   align_corners=False),
-        "trilinear_per_pixel_lod": lambda: trilinear(pyr, dirs, lod),
-        "trilinear_scalar_lod": lambda: trilinear(pyr, dirs, 2.5),
+        "trilinear_per_pixel_lod": lambda: trilinear(prepared, dirs, lod),
+        "trilinear_scalar_lod": lambda: trilinear(prepared, dirs, 2.5),
         "trilinear_function_per_pixel": lambda: radial_sample(pyr, dirs, "linear-mipmap-linear", lod),
         "bilinear_radial_sample": lambda: radial_sample(tex, dirs, "bilinear"),
         "pixel_lod": lambda: pixel_lod(dirs, height),
