@@ -100,8 +100,8 @@ def test_threads_do_not_change_results():
 
 @pytest.mark.parametrize("mode", ["bilinear", "area"])
 def test_one_row_and_one_texel_sources(mode):
-    # A 1x2 equirect map (one row: no texel has a row below) and 1x1 faces: every tap crosses an edge, so the
-    # taps kernel skips all texels and the general gather writes them.
+    # A 1x2 equirect map (one row: no texel has a row below) and 1x1 faces: every tap crosses an edge, so there
+    # are no neighbour taps (whose blind reads could leave the map) and the general gather writes every texel.
     g = torch.Generator().manual_seed(9)
     equi, cube = torch.rand(2, 1, 1, 2, generator=g), torch.rand(2, 6, 1, 1, 1, generator=g)
     fn = native.library().te_gather_f32 if mode == "bilinear" else native.library().te_csr_f32

@@ -152,7 +152,10 @@ def test_tables_refuse_offsets_outside_the_maps():
     layout = dict(row=2, channels=1, src_shape=(1, 2, 2), src_channel_stride=4, out_shape=(1, 1, 2),
                   out_channel_stride=2)
     t = tables.tap_table(fast, base, f, f, torch.tensor([[0, 3]]), torch.ones(1, 2), **layout)
-    assert t.base.tolist() == [0, -1] and t.pix.tolist() == [1]  # the general texel is skipped by te_taps
+    assert t.base.tolist() == [0, 0] and t.pix.tolist() == [1]  # the general texel: written again by te_gather
+    none = tables.tap_table(~fast & fast, base, f, f, torch.zeros(2, 2, dtype=torch.long), torch.ones(2, 2),
+                            **layout)
+    assert none.base.numel() == 0 and none.pix.tolist() == [0, 1]  # no neighbour taps: no texel read blindly
     with pytest.raises(ValueError, match="tap offsets"):  # base 1 would read texel 1 + row + 1 = 4 of 4
         tables.tap_table(fast, torch.tensor([1, 0]), f, f, torch.tensor([[0, 3]]), torch.ones(1, 2), **layout)
     with pytest.raises(ValueError, match="general tap offsets"):

@@ -252,8 +252,8 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
 
 /* Bilinear taps precomputed per output pixel (the conversions): out[b, c, pos[p]] is the bilinear mix with
  * weights (fx[p], fy[p]) of the texels base[p] + {0, 1, row, row + 1} of channel plane c (stride cs) of map b
- * (stride tbs). pos NULL means pos[p] = p. A negative base marks a pixel whose taps are not neighbours: it is
- * skipped here (te_gather_f32 writes it), so no texel outside the map is ever read. */
+ * (stride tbs). pos NULL means pos[p] = p. Pixels whose taps are not neighbours get base 0 and are written
+ * again by te_gather_f32 after this (tables.py: the texels 0, 1, row and row + 1 they read are inside the map). */
 static void taps_range(const float *tex, int64_t tbs, int channels, int64_t cs, int64_t row, const int32_t *base,
                  const float *fx, const float *fy, const int32_t *pos, float *out, int64_t obs, int64_t ocs,
                  int64_t n, int64_t q0, int64_t q1) {
@@ -267,7 +267,6 @@ static void taps_range(const float *tex, int64_t tbs, int channels, int64_t cs, 
             const float *tc = t + c * cs;
             float *oc = o + c * ocs;
             for (int64_t p = p0; p < p0 + len; p++) {
-                if (base[p] < 0) continue;
                 const float *s = tc + base[p];
                 float top = (1.0f - fx[p]) * s[0] + fx[p] * s[1];
                 float bot = (1.0f - fx[p]) * s[row] + fx[p] * s[row + 1];

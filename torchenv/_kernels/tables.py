@@ -76,10 +76,11 @@ class _Table:
 class TapTable(_Table):
     """Bilinear taps of every output texel (``te_taps_f32`` then ``te_gather_f32``).
 
-    Texel ``p`` with ``base[p] >= 0`` mixes the source offsets ``base[p] + {0, 1, row, row + 1}`` with weights
-    ``fx[p], fy[p]`` into output offset ``pos[p]`` (``p`` where ``pos`` is ``None``); the others (``base = -1``:
-    their taps cross a cube-face edge, the seam or a pole) are the rows of ``pix, off, w``: output offset
-    ``pix[g]`` is ``sum_k w[g, k] src[off[g, k]]``. Offsets are those of channel 0 of one map (:class:`_Table`).
+    Texel ``p`` mixes the source offsets ``base[p] + {0, 1, row, row + 1}`` with weights ``fx[p], fy[p]`` into
+    output offset ``pos[p]`` (``p`` where ``pos`` is ``None``); then the texels whose taps are not neighbours
+    (they cross a cube-face edge, the seam or a pole), the rows of ``pix, off, w``, are written again: output
+    offset ``pix[g]`` is ``sum_k w[g, k] src[off[g, k]]``. Offsets are those of channel 0 of one map
+    (:class:`_Table`).
     """
 
     base: Tensor
@@ -110,15 +111,19 @@ def tap_table(fast: Tensor, base: Tensor, fx: Tensor, fy: Tensor, off: Tensor, w
     src_limit, out_limit = _limits(src_shape, src_channel_stride, out_shape, out_channel_stride, channels)
     out_pos = pos if pos is not None else torch.arange(fast.shape[0])
     general = torch.nonzero(~fast).squeeze(1)
-    base = torch.where(fast, base, -1)
-    _check_offsets("tap", base[fast], src_limit - row - 1)  # all four taps inside the map
+    # The other texels take the neighbour taps of texel 0 too (no test in the kernel's loop), written again by
+    # their general taps. Where no texel has four neighbour taps (a map of one row or of one texel) those reads
+    # might leave the map: then there are no neighbour taps at all.
+    keep = slice(None) if bool(fast.any()) else slice(0)
+    base = torch.where(fast, base, 0)[keep]
+    _check_offsets("tap", base, src_limit - row - 1)  # all four taps inside the map
     _check_offsets("general tap", off, src_limit)
     _check_offsets("output", out_pos, out_limit)
     i32 = torch.int32
     return TapTable(channels, tuple(src_shape), src_channel_stride, tuple(out_shape), out_channel_stride,
-                    base=base.to(i32).contiguous(), fx=torch.where(fast, fx, 0).float().contiguous(),
-                    fy=torch.where(fast, fy, 0).float().contiguous(),
-                    pos=pos.to(i32).contiguous() if pos is not None else None,
+                    base=base.to(i32).contiguous(), fx=torch.where(fast, fx, 0)[keep].float().contiguous(),
+                    fy=torch.where(fast, fy, 0)[keep].float().contiguous(),
+                    pos=pos[keep].to(i32).contiguous() if pos is not None else None,
                     pix=out_pos[general].to(i32).contiguous(), off=off.to(i32).contiguous(), w=w.float().contiguous(),
                     row=row)
 
