@@ -39,32 +39,13 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_mip import interleaved_times, median, paired_ratio  # noqa: E402
+
 from torchenv.core.geometry import dir_to_lonlat, equirect_dirs  # noqa: E402
 from torchenv.light import DiffuseIrradiance, irradiance_sh, sh_eval, sh_project  # noqa: E402
 from torchenv.testing.reference import equirect_area_truth, pinhole_dirs  # noqa: E402
 
 # ------------------------------------------------------------------------------------------------ timing
-
-
-def interleaved(fns: dict, rounds: int) -> dict[str, list[float]]:
-    """Seconds of each function per round, run in turn (load that comes and goes hits all alike)."""
-    for f in fns.values():
-        f()
-    times = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, f in fns.items():
-            t = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t)
-    return times
-
-
-def median(v: list[float]) -> float:
-    return float(np.median(v))
-
-
-def ratio(times: dict[str, list[float]], a: str, b: str) -> float:
-    return median([x / y for x, y in zip(times[a], times[b], strict=True)])
 
 
 def bare_grid(dirs: torch.Tensor) -> torch.Tensor:
@@ -105,11 +86,11 @@ def speed(args) -> dict:
     fns = {"bare_grid_sample": bare(tex, grid)}
     for order in (2, 4, 8):
         fns[f"sh_project_order{order}"] = lambda order=order: sh_project(tex, order)
-    t = interleaved(fns, args.rounds)
+    t = interleaved_times(fns, args.rounds)
     out["sh_project"] = {
         "map": [1, 3, h, 2 * h], "grid_sample_points": [h, 2 * h],
         "median_s": {k: median(v) for k, v in t.items()},
-        "ratio_to_bare": {k: ratio(t, k, "bare_grid_sample") for k in fns if k != "bare_grid_sample"},
+        "ratio_to_bare": {k: paired_ratio(t, k, "bare_grid_sample") for k in fns if k != "bare_grid_sample"},
     }
     # DiffuseIrradiance of a 1920 x 1080 normal buffer vs grid_sample of the map at the normals.
     bh, bw = (270, 480) if args.quick else (1080, 1920)
@@ -123,11 +104,11 @@ def speed(args) -> dict:
             fns[f"irradiance_order{order}"] = lambda layer=layer, env=env: layer(env, normals)
         coeffs = irradiance_sh(env, 2)
         fns["sh_eval_order2_only"] = lambda coeffs=coeffs: sh_eval(coeffs, normals)
-        t = interleaved(fns, args.rounds)
+        t = interleaved_times(fns, args.rounds)
         out[f"irradiance_map{mh}"] = {
             "map": [1, 3, mh, 2 * mh], "normals": [1, bh, bw, 3],
             "median_s": {k: median(v) for k, v in t.items()},
-            "ratio_to_bare": {k: ratio(t, k, "bare_grid_sample") for k in fns if k != "bare_grid_sample"},
+            "ratio_to_bare": {k: paired_ratio(t, k, "bare_grid_sample") for k in fns if k != "bare_grid_sample"},
         }
     return out
 

@@ -16,7 +16,6 @@ import argparse
 import json
 import platform
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -25,28 +24,11 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench_mip import interleaved_times, median, paired_ratio  # noqa: E402
+
 from torchenv.nn import cube_pad, spherical_pad  # noqa: E402
 
 TARGET = 1.5
-
-
-def interleaved_times(fns: dict, repeat: int) -> dict[str, list[float]]:
-    """Seconds of each function over ``repeat`` rounds, run in turn after one warm-up call each."""
-    for f in fns.values():
-        f()
-    times = {k: [] for k in fns}
-    for _ in range(repeat):
-        for k, f in fns.items():
-            t = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t)
-    return times
-
-
-def median(v: list[float]) -> float:
-    v = sorted(v)
-    n = len(v)
-    return v[n // 2] if n % 2 else 0.5 * (v[n // 2 - 1] + v[n // 2])
 
 
 def summary(times: dict[str, list[float]], ours: str, theirs: str) -> dict:
@@ -54,7 +36,7 @@ def summary(times: dict[str, list[float]], ours: str, theirs: str) -> dict:
         f"{ours}_ms": round(1e3 * median(times[ours]), 2),
         f"{theirs}_ms": round(1e3 * median(times[theirs]), 2),
         "ratio_of_medians": round(median(times[ours]) / median(times[theirs]), 3),
-        "median_paired_ratio": round(median([a / b for a, b in zip(times[ours], times[theirs], strict=True)]), 3),
+        "median_paired_ratio": round(paired_ratio(times, ours, theirs), 3),
     }
 
 
