@@ -481,6 +481,14 @@ def _level_count(height: int, levels: int | None) -> int:
     return levels
 
 
+def _filtered_levels(tex: Tensor, height: int, levels: int | None, name: str, why: str) -> int:
+    """The checked level count; a map that will be filtered (more than level 0) must be finite (policy: finite)."""
+    n = _level_count(height, levels)
+    if n > 1:
+        check_finite(tex, name, why)
+    return n
+
+
 def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0.5) -> list[Tensor]:
     r"""Mip pyramid of an equirect map in which every level is an isotropic filter of constant angular size.
 
@@ -514,9 +522,7 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
     equi = check_equirect(equi, "equi")
     if not (isinstance(sigma, int | float) and 0.05 <= sigma <= 8):
         raise ValueError(f"sigma must be a number in [0.05, 8] (level-k texels), got {sigma!r}")
-    n = _level_count(equi.shape[-2], levels)
-    if n > 1:
-        check_finite(equi, "equi", "the pyramid's filters would spread them")
+    n = _filtered_levels(equi, equi.shape[-2], levels, "equi", "the pyramid's filters would spread them")
     b, c = equi.shape[:2]
     height = int(equi.shape[-2])  # a Python int under jit tracing too: it sizes the tables
     if b == 0:  # an empty batch: empty levels
@@ -567,9 +573,7 @@ def naive_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor]:
         tensor([[[[1., 1.]]]])
     """
     equi = check_equirect(equi, "equi")
-    n = _level_count(equi.shape[-2], levels)
-    if n > 1:
-        check_finite(equi, "equi", "every coarser level would average them in")
+    n = _filtered_levels(equi, equi.shape[-2], levels, "equi", "every coarser level would average them in")
     x = equi.to(compute_dtype(equi))
     out = [equi]
     for _ in range(1, n):
@@ -590,9 +594,7 @@ def sin_weighted_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor
         torch.Size([1, 1, 2, 4])
     """
     equi = check_equirect(equi, "equi")
-    n = _level_count(equi.shape[-2], levels)
-    if n > 1:
-        check_finite(equi, "equi", "every coarser level would average them in")
+    n = _filtered_levels(equi, equi.shape[-2], levels, "equi", "every coarser level would average them in")
     x = equi.to(compute_dtype(equi))
     out = [equi]
     for _ in range(1, n):
@@ -641,9 +643,7 @@ def cube_mip_chain(cube: Tensor, levels: int | None = None) -> list[Tensor]:
         [8, 4, 2, 1]
     """
     cube = check_cube(cube, "cube")
-    n = _level_count(cube.shape[-1], levels)
-    if n > 1:
-        check_finite(cube, "cube", "every coarser level would average them in")
+    n = _filtered_levels(cube, cube.shape[-1], levels, "cube", "every coarser level would average them in")
     b, _, c, s, _ = cube.shape
     x = cube.to(compute_dtype(cube)).reshape(b * 6, c, s, s)
     out = [cube]
