@@ -212,9 +212,10 @@ def test_huge_sizes_are_refused_up_front_with_the_estimate(call):
 
 
 def test_huge_raster_is_refused_up_front():
+    from torchenv.render.mesh import make_sphere
     from torchenv.render.raster import orbit_cameras, rasterize
 
-    mesh = torchenv.render.mesh.make_sphere(1)
+    mesh = make_sphere(1)
     cam = orbit_cameras(1)
     with pytest.raises(ValueError, match="needs about"):
         rasterize(mesh.vertices, mesh.faces, cam, 10**6, 10**6)
