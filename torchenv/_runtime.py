@@ -79,8 +79,9 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
       tracer nobody detected) is returned, never stored;
     * under ``torch.export`` (and so ``torch.onnx.export``) the value is built afresh outside the tracer
       (:func:`_outside_export`): real tensors, which enter the exported program as constants;
-    * while another graph is captured (``capturing()``: ``torch.compile``, jit tracing) it is built afresh,
-      in the graph;
+    * under ``torch.compile`` it is computed when the graph is traced and enters it as a constant
+      (``torch.compiler.assume_constant_result``); while another graph is captured (``capturing()``: jit
+      tracing, a module's own switch) it is built afresh, in the graph;
 
     and nothing is stored while a graph is captured (the tracer's tensors must not outlive it). The cache is
     registered for :func:`clear_caches`; the wrapper has ``cache_info()`` and ``cache_clear()``.
@@ -95,10 +96,14 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
         lock = threading.Lock()
         stats = [0, 0]  # hits, misses
 
+        # Under torch.compile the value is computed when the graph is traced and enters it as a constant, as
+        # an eager call would build it: index tables made with data-dependent ops (``nonzero``) cannot be traced.
+        traced_constant = torch.compiler.assume_constant_result(functools.wraps(fn)(lambda *a: fn(*a)))
+
         @functools.wraps(fn)
         def wrapper(*args):
-            if torch.compiler.is_dynamo_compiling():  # torch.compile (or a strict export): traced in the graph
-                return fn(*args)
+            if torch.compiler.is_dynamo_compiling():  # torch.compile (or a strict export)
+                return traced_constant(*args)
             if torch.compiler.is_exporting():
                 # On the builder's own thread (nested cached calls) build directly; else step out first.
                 return fn(*args) if getattr(_builder, "active", False) else _outside_export(fn, args)

@@ -18,7 +18,6 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torchenv._kernels import native as _native
 from torchenv.augment import (
     EquirectRotation,
     RandomEnvironmentLighting,
@@ -29,12 +28,7 @@ from torchenv.augment import (
     rotation_from_angles,
 )
 from torchenv.render.shading import shade
-
-# Open in issue 10, without the kernels only (TORCHENV_NATIVE=0).
-_OPEN_ON_TORCH_PATH = pytest.mark.xfail(not _native.available(), strict=False, reason=(
-    "torch path (TORCHENV_NATIVE=0): batched and per-item lookups differ in the last bit; open in issue 1"
-    "0"
-))
+from torchenv.testing import assert_same_lookup
 
 F64 = torch.float64
 VIEW = (3, 4)  # perspective view size
@@ -254,13 +248,12 @@ def test_non_contiguous_inputs_give_the_same_result(name):
     assert torch.equal(layer.reference(module, *strided), layer.reference(module, *inputs))
 
 
-@_OPEN_ON_TORCH_PATH
 @pytest.mark.parametrize("name", LAYERS)
 def test_module_equals_function_and_replays_its_draw(name):
     layer = LAYERS[name]
     inputs = layer.inputs(4, C, 8, _gen(5))
     module, out = _first_call(layer, inputs)
-    assert torch.equal(out, layer.reference(module, *inputs))
+    assert_same_lookup(out, layer.reference(module, *inputs))  # the reference looks up item by item
     assert torch.equal(layer.run(module, *inputs, params=layer.params(module)), out)
     assert torch.equal(_first_call(layer, inputs)[1], out)  # the same seed draws the same
 

@@ -21,11 +21,7 @@ from torchenv.augment import EquirectRotation, RandomEquirectRotation, rotation_
 from torchenv.core.conversion import CubeToEquirect
 from torchenv.core.sampling import RadialSample
 
-# Open in issue 10, without the kernels only (TORCHENV_NATIVE=0).
-_OPEN_ON_TORCH_PATH = pytest.mark.xfail(not _native.available(), strict=False, reason=(
-    "the torch path graph-breaks under fullgraph compile (get_num_threads, /proc/meminfo); open in issue "
-    "10"
-))
+_NEEDS_KERNELS = pytest.mark.skipif(not _native.available(), reason="the CPU kernels are off or cannot be built")
 
 
 def _gen(seed: int = 0) -> torch.Generator:
@@ -69,7 +65,6 @@ def _fresh_compiler():
     torch.compiler.reset()
 
 
-@_OPEN_ON_TORCH_PATH
 @pytest.mark.parametrize("name", CASES)
 def test_compiles_to_one_graph_and_equals_eager(name):
     make, inputs = CASES[name]
@@ -81,7 +76,7 @@ def test_compiles_to_one_graph_and_equals_eager(name):
     torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
 
 
-@_OPEN_ON_TORCH_PATH
+@_NEEDS_KERNELS
 @pytest.mark.parametrize("name", CASES)
 def test_the_compiled_graph_calls_the_torchenv_kernel(name):
     make, inputs = CASES[name]

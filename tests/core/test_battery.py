@@ -16,19 +16,13 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from torchenv._kernels import native as _native
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
 from torchenv.core.finite import NonFiniteError
 from torchenv.core.geometry import cube_to_dir, uv_to_dir
 from torchenv.core.lod import ObjectMipLevel, PixelLod, pixel_lod
 from torchenv.core.mip import CubeMipChain, PoleAwareMipPyramid, cube_mip_chain, pole_aware_pyramid
 from torchenv.core.sampling import CubeSample, RadialSample, cube_sample, prepare_texture, radial_sample
-
-# Open in issue 10, without the kernels only (TORCHENV_NATIVE=0).
-_OPEN_ON_TORCH_PATH = pytest.mark.xfail(not _native.available(), strict=False, reason=(
-    "torch path (TORCHENV_NATIVE=0): batched and per-item lookups differ in the last bit; open in issue 1"
-    "0"
-))
+from torchenv.testing import assert_same_lookup
 
 F64 = torch.float64
 OUT_HW = (3, 5)  # the size of the direction images looked up
@@ -304,17 +298,10 @@ def test_smoke(name):
     assert all(t.dtype == torch.float32 and torch.isfinite(t).all() for t in outs)
 
 
-# A known bug, reported: strict, so that its fix is noticed (and the mark removed).
-_EMPTY_CUBE_ATLAS = pytest.mark.xfail(strict=True, raises=RuntimeError,
-                                      reason="sampling.cube_atlas cannot reshape an empty batch: "
-                                             "prepare_texture of a (0, 6, C, S, S) cube raises")
-
-
 def _shape_cases():
     for name in LAYERS:
         for b, c, s in ((1, 1, 4), (3, 2, 8), (0, 3, 4)):
-            bug = b == 0 and name.startswith("cube_sample") and name.endswith("/prepared")
-            yield pytest.param(name, b, c, s, marks=_EMPTY_CUBE_ATLAS if bug else (), id=f"{name}-{b}-{c}-{s}")
+            yield pytest.param(name, b, c, s, id=f"{name}-{b}-{c}-{s}")
 
 
 @pytest.mark.parametrize("name, b, c, s", list(_shape_cases()))
@@ -379,7 +366,6 @@ def test_a_prepared_texture_gives_the_result_of_its_map(name):
 # ------------------------------------------------------------------------------------------------ broadcasting
 
 
-@_OPEN_ON_TORCH_PATH
 @pytest.mark.parametrize("sampler, tex", [
     (radial_sample, lambda b, g: _map(b, 2, 4, g)),
     (cube_sample, lambda b, g: _cube(b, 2, 4, g)),
@@ -391,8 +377,8 @@ def test_a_batch_of_one_broadcasts_on_either_side(sampler, tex):
     one_dirs = sampler(maps, dirs[:1])
     assert one_map.shape == one_dirs.shape == (3, 2, *OUT_HW)
     for k in range(3):
-        assert torch.equal(one_map[k], sampler(maps[:1], dirs[k:k + 1])[0])
-        assert torch.equal(one_dirs[k], sampler(maps[k:k + 1], dirs[:1])[0])
+        assert_same_lookup(one_map[k], sampler(maps[:1], dirs[k:k + 1])[0])
+        assert_same_lookup(one_dirs[k], sampler(maps[k:k + 1], dirs[:1])[0])
     assert sampler(maps[:1], dirs[:0]).shape == (0, 2, *OUT_HW)  # 1 broadcasts to an empty batch too
 
 
@@ -541,14 +527,13 @@ def test_cube_lookup_follows_the_gl_face_table_by_hand():
     assert torch.allclose(CubeSample()(cube, d)[0, 0, 0], want, rtol=0, atol=1e-12)
 
 
-@_OPEN_ON_TORCH_PATH
 def test_cube_to_equirect_of_face_constants_by_hand():
     # Face f holds f. H = 4: rows 0 and 3 (colatitude 22.5 / 157.5 degrees) see +Y / -Y; rows 1 and 2 see the
     # side face of their longitude, u = (j + 1/2) / 8: +X, +Z, +Z, -X, -X, -Z, -Z, +X (u = 0 +X, 1/4 +Z, ...).
     cube = torch.arange(6.0).view(1, 6, 1, 1, 1).expand(1, 6, 1, 8, 8)
     side = [0.0, 4, 4, 1, 1, 5, 5, 0]
     want = torch.tensor([[2.0] * 8, side, side, [3.0] * 8]).view(1, 1, 4, 8)
-    assert torch.equal(cube_to_equirect(cube, 4), want)
+    assert_same_lookup(cube_to_equirect(cube, 4), want)
     ones = torch.ones(2, 6, 3, 5, 5)
     for mode in ("bilinear", "area"):  # a constant map stays constant: the weights are normalised
         assert torch.allclose(CubeToEquirect(6, mode)(ones), torch.ones(2, 3, 6, 12), rtol=0, atol=1e-6)

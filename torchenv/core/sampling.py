@@ -165,7 +165,7 @@ def cube_atlas(cube: Tensor) -> Tensor:
     edge_pos, edge_src, corner_pos, corner_src, members = _cube_atlas_border(s, c, cube.device)
     # One strided copy for the interior; the (few) border texels are then copied from it in place, so no
     # other copy of the cube is made (huge conversions stay within their memory budget).
-    atlas = F.pad(cube.transpose(1, 2), (1, 1, 1, 1)).reshape(b, -1)
+    atlas = F.pad(cube.transpose(1, 2), (1, 1, 1, 1)).reshape(b, c * 6 * (s + 2) ** 2)
     corners = atlas.index_select(1, members).view(b, c * 8, 3).mean(-1)
     atlas.index_copy_(1, edge_pos, atlas.index_select(1, edge_src))
     atlas.index_copy_(1, corner_pos, corners.index_select(1, corner_src))
@@ -294,12 +294,15 @@ def grid_sample_parallel(tex: Tensor, grid: Tensor, mode: str) -> Tensor:
     """
     b, h, w, _ = grid.shape
     c = tex.shape[1]
-    k = torch.get_num_threads() if tex.device.type == "cpu" else 1
 
     def gs(t: Tensor, g: Tensor) -> Tensor:
         return F.grid_sample(t, g, mode=mode, padding_mode="border", align_corners=False)
 
-    if capturing_graph() or b >= k or h * w < 65536:
+    # Under capture the thread count is not a graph constant (torch.compile would break the graph on it).
+    if capturing_graph():
+        return gs(tex, grid)
+    k = torch.get_num_threads() if tex.device.type == "cpu" else 1
+    if b >= k or h * w < 65536:
         return gs(tex, grid)
     if b == 1 and c % k == 0 and tex.is_contiguous():  # channels share out evenly: no copy of the output
         return gs(tex.view(c, 1, *tex.shape[2:]), grid.expand(c, -1, -1, -1)).view(1, c, h, w)
@@ -579,7 +582,7 @@ def radial_sample(
         levels, atlas = tex._read(mode)
         atlas_fn, out_dtype = (lambda: atlas), tex.dtype
     dirs = check_dirs(dirs, levels[0].shape[0], levels[0].device)
-    return _radial(levels, atlas_fn, dirs, mode, lod, bias, out_dtype)
+    return _radial(levels, atlas_fn, dirs, mode, lod, bias, out_dtype, cached=isinstance(tex, PreparedTexture))
 
 
 def _radial(levels: list[Tensor], atlas_fn: Callable[[], _Atlas], dirs: Tensor, mode: str, lod: Lod, bias: float,
