@@ -14,7 +14,16 @@ import torch
 from torchenv import io
 from torchenv.cli import main
 from torchenv.core.procedural import default_cube_map
-from torchenv.demo.run import DEMO_MODES, MODES, ORBIT, demo_camera, load_environment, tonemap
+from torchenv.demo.run import (
+    DEMO_MODES,
+    MODES,
+    MONTE_CARLO,
+    ORBIT,
+    ROUGHNESS_SWEEP,
+    demo_camera,
+    load_environment,
+    tonemap,
+)
 
 SMALL = ["--size", "64", "--views", "2", "--env-size", "128"]
 
@@ -28,7 +37,10 @@ def demo_dir(tmp_path_factory) -> Path:
 
 def test_demo_writes_frames_sheet_and_summary(demo_dir: Path):
     frames = sorted((demo_dir / "frames").iterdir())
-    assert len(frames) == len(DEMO_MODES) * 2 * 2  # every mode, both views, EXR + PNG
+    # every mode, both views, EXR + PNG; and view 0's Monte-Carlo reference
+    assert len(frames) == len(DEMO_MODES) * 2 * 2 + 2
+    mc = io.read_image(demo_dir / "frames" / f"v0_{MONTE_CARLO}.exr")
+    assert mc.shape == (3, 64, 64) and torch.isfinite(mc).all()
     for m in DEMO_MODES:
         exr = io.read_image(demo_dir / "frames" / f"v1_{m.name}.exr")
         png = io.read_image(demo_dir / "frames" / f"v1_{m.name}.png")
@@ -67,6 +79,14 @@ def test_demo_modes_differ_as_documented(demo_dir: Path):
             assert torch.allclose(frame(m.name)[:, ~mask], bg, atol=1e-6), m.name
     # ... and on it the textbook lookup reads other texels than ours.
     assert (frame("orange_book") - frame("ours"))[:, mask].abs().mean() > 0.01
+    # A rougher gold horse reflects a blurrier environment: its detail falls along the sweep.
+    gold = [detail(f"gold_r{round(r * 100)}") for r in ROUGHNESS_SWEEP]
+    assert all(a > b for a, b in zip(gold[:-1], gold[1:], strict=True)), gold
+    # The Monte-Carlo frame estimates the same integral as the split-sum one (the split-sum's approximation and
+    # the order-2 irradiance make the difference), with the same background.
+    assert torch.equal(frame(MONTE_CARLO)[:, ~mask], frame("plastic")[:, ~mask])
+    summary = json.loads((demo_dir / "summary.json").read_text())
+    assert summary["stats"]["psnr_monte_carlo_vs_split_sum_object"] > 20
 
 
 def test_demo_refuses_to_overwrite(demo_dir: Path, capsys):

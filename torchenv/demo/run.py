@@ -5,9 +5,12 @@ at start-up as the original demo does, builds the pyramids once (pole-aware equi
 textbook lookup, cube mip chain), rasterizes the horse from ``--views`` orbit views and shades every view in
 each mode of :data:`DEMO_MODES`: cube vs equirect (the mode ``radial``, named after ``source="radial"``); a
 constant level (no LOD), per-pixel and per-object LOD at mip biases 0, 2, 4 on the flat-shaded horse; the Orange
-Book's lookup vs ours; Fresnel over a base colour. It writes
+Book's lookup vs ours; Fresnel over a base colour; image-based PBR (split-sum: SH irradiance, GGX-prefiltered
+specular, the BRDF table) of a gold horse at roughness 0, 0.25, 0.5, 0.75 and 1 and of a plastic one, whose view 0
+is also rendered by brute-force Monte-Carlo with the environment's importance sampler. It writes
 
 * ``frames/v{k}_{mode}.exr`` (linear) and ``.png`` (ACES tone-mapped, sRGB) for every view and mode;
+* ``frames/v0_plastic_monte_carlo.exr`` / ``.png``: the Monte-Carlo reference of view 0's plastic frame;
 * ``gbuffer/v0_normal.exr`` and ``gbuffer/v0_mask.png`` (view 0, for ``torchenv shade``);
 * ``contact_sheet.png``: the modes of view 0 side by side with labels, level-of-detail maps and all views;
 * ``summary.json``: timings, PSNRs between modes, the per-object levels, and the ``shade`` command of view 0.
@@ -52,6 +55,15 @@ BIASES = (0, 2, 4)
 # Orbit: the mesh is normalised to the unit ball, which spans ~95% of the frame height from here.
 ORBIT = dict(radius=2.9, elevation_deg=15.0, azimuth_deg=-60.0, fov_y_deg=40.0)
 FRESNEL = dict(fresnel=True, f0=0.08, base_color=(0.30, 0.06, 0.04))
+# PBR materials: gold (a metal: its albedo is its F0) and a blue dielectric plastic (F0 = 0.04).
+GOLD = (1.0, 0.766, 0.336)
+PLASTIC = dict(albedo=(0.10, 0.25, 0.65), roughness=0.35, metallic=0.0)
+ROUGHNESS_SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
+# The stored roughness levels of the demo's prefiltered specular: the sweep's values and the plastic's, so that
+# no frame interpolates between levels.
+PBR_LEVELS = tuple(sorted({*ROUGHNESS_SWEEP, PLASTIC["roughness"]}))
+MONTE_CARLO = "plastic_monte_carlo"  # the frame's name
+MONTE_CARLO_SAMPLES = 2048  # directions per frame: the difference is then the split-sum's, not the noise
 
 
 @dataclass(frozen=True)
@@ -62,6 +74,7 @@ class DemoMode:
     label: str
     flat: bool = False
     options: dict = field(default_factory=dict)
+    material: dict | None = None  # albedo (per channel), roughness, metallic: PBR shading (split-sum)
 
 
 DEMO_MODES: tuple[DemoMode, ...] = (
@@ -76,6 +89,10 @@ DEMO_MODES: tuple[DemoMode, ...] = (
       for b in BIASES),
     *(DemoMode(f"flat_object_b{b}", f"flat: per-object LOD, bias {b}", True, dict(lod="object", bias=b))
       for b in BIASES),
+    *(DemoMode(f"gold_r{round(r * 100)}", f"gold, roughness {r:g}", material=dict(albedo=GOLD, roughness=r,
+                                                                                metallic=1.0))
+      for r in ROUGHNESS_SWEEP),
+    DemoMode("plastic", f"plastic, roughness {PLASTIC['roughness']:g}\n(split-sum)", material=PLASTIC),
 )
 # The public name before issue 10; ``torchenv.core.sampling.MODES`` are the samplers' filter modes.
 MODES = DEMO_MODES
@@ -165,6 +182,7 @@ def _outputs(out: Path, views: int) -> dict[str, Path]:
              for k in range(views) for m in DEMO_MODES for e in ("exr", "png")}
     files.update({"normal": out / "gbuffer" / "v0_normal.exr", "mask": out / "gbuffer" / "v0_mask.png",
                   "sheet": out / "contact_sheet.png", "summary": out / "summary.json"})
+    files.update({f"v0_{MONTE_CARLO}.{e}": out / "frames" / f"v0_{MONTE_CARLO}.{e}" for e in ("exr", "png")})
     return files
 
 
@@ -225,10 +243,13 @@ def run_demo(
     files = _outputs(out, views)
     if not overwrite:
         _refuse_existing(files, out)
-    progress = _Progress(5 + len(DEMO_MODES) + 2, quiet)
+    progress = _Progress(5 + len(DEMO_MODES) + 3, quiet)
     shading_env = _prepare_environment(env, env_size, layout, fix_nonfinite, progress)
     cam, rays, smooth, flat = _rasterize_views(mesh, views, size, progress)
     frames = _shade_modes(shading_env, smooth, flat, rays, progress)
+    # over the split-sum frame's background (the same lookup), so that the two differ on the horse only
+    mc = _monte_carlo_frame(shading_env, smooth, rays, progress)
+    frames[MONTE_CARLO] = mc + frames["plastic"][:1] * (smooth.mask[:1] <= 0.5)
     shown = _write_frames(files, frames, smooth, views, overwrite, progress)
     stats = _contact_sheet_and_stats(files["sheet"], shading_env, shown, smooth, flat, rays, views, overwrite,
                                      progress)
@@ -300,10 +321,39 @@ def _shade_modes(shading_env: ShadingEnvironment, smooth: GBuffer, flat: GBuffer
         progress.start(mode.name)
         g = flat if mode.flat else smooth
         with torch.no_grad():
-            frames[mode.name] = DeferredShading(shading_env, **mode.options)(g.normal, g.mask, rays)
+            if mode.material is None:
+                frames[mode.name] = DeferredShading(shading_env, **mode.options)(g.normal, g.mask, rays)
+            else:
+                layer = DeferredShading(shading_env, roughness_levels=PBR_LEVELS, **mode.options)
+                frames[mode.name] = layer(g.normal, g.mask, rays, **_material_buffers(mode.material, g))
         progress.lap(f"shade {mode.name}")
     progress.times["shade"] = round(sum(v for k, v in progress.times.items() if k.startswith("shade ")), 3)
     return frames
+
+
+def _material_buffers(material: dict, g: GBuffer) -> dict[str, Tensor | float]:
+    """The material of a :class:`DemoMode` as the shading's buffers: albedo ``(B, 3, h, w)``, numbers."""
+    albedo = torch.tensor(material["albedo"], dtype=g.normal.dtype).view(1, 3, 1, 1)
+    return dict(albedo=albedo.expand(g.normal.shape[0], 3, *g.normal.shape[-2:]), roughness=material["roughness"],
+                metallic=material["metallic"])
+
+
+def _monte_carlo_frame(shading_env: ShadingEnvironment, smooth: GBuffer, rays: Tensor,
+                       progress: _Progress) -> Tensor:
+    """View 0's plastic horse by brute-force Monte-Carlo over the equirect map (``(1, 3, size, size)``)."""
+    from torchenv.light import EnvironmentSampler, monte_carlo_shade
+
+    progress.start("monte carlo")
+    equi = shading_env.radial_map()
+    m = PLASTIC
+    normal, mask = smooth.normal[:1], smooth.mask[:1]
+    albedo = torch.tensor(m["albedo"], dtype=normal.dtype).view(1, 3, 1, 1).expand(1, 3, *normal.shape[-2:])
+    with torch.no_grad():
+        frame = monte_carlo_shade(EnvironmentSampler(equi), equi, normal, mask, rays[:1], albedo=albedo,
+                                  roughness=m["roughness"], metallic=m["metallic"], samples=MONTE_CARLO_SAMPLES,
+                                  generator=torch.Generator().manual_seed(0))
+    progress.lap("monte carlo")
+    return frame
 
 
 def _write_frames(files: dict[str, Path], frames: dict[str, Tensor], smooth: GBuffer, views: int, overwrite: bool,
@@ -316,7 +366,7 @@ def _write_frames(files: dict[str, Path], frames: dict[str, Tensor], smooth: GBu
     for sub in ("frames", "gbuffer"):
         (files["summary"].parent / sub).mkdir(parents=True, exist_ok=True)
     for name, img in frames.items():
-        for k in range(views):
+        for k in range(img.shape[0]):  # every view; view 0 only of the Monte-Carlo frame
             io.write_image(files[f"v{k}_{name}.exr"], img[k], overwrite=overwrite)
             io.write_image(files[f"v{k}_{name}.png"], shown[name][k], srgb=True, overwrite=overwrite)
     io.write_image(files["normal"], smooth.normal[0], overwrite=overwrite)
@@ -342,6 +392,8 @@ def _contact_sheet_and_stats(path: Path, shading_env: ShadingEnvironment, shown:
         "psnr_cube_vs_radial_object": psnr(shown["cube"], shown["radial"], smooth.mask),
         "psnr_cube_vs_radial_frame": psnr(shown["cube"], shown["radial"]),
         "psnr_orange_book_vs_ours_object": psnr(shown["orange_book"], shown["ours"], smooth.mask),
+        "psnr_monte_carlo_vs_split_sum_object": psnr(shown[MONTE_CARLO], shown["plastic"][:1], smooth.mask[:1]),
+        "monte_carlo_samples": MONTE_CARLO_SAMPLES,
         "object_level_bias0": [round(float(x), 3) for x in lods["flat_object_b2"] - 2.0],
         "levels": n_levels,
     }
@@ -391,6 +443,7 @@ def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, fla
         return rgba
 
     diff = ((shown["cube"][0] - shown["radial"][0]).abs() * 4).clamp(0, 1).permute(1, 2, 0).numpy()
+    mc_diff = ((shown[MONTE_CARLO][0] - shown["plastic"][0]).abs() * 4).clamp(0, 1).permute(1, 2, 0).numpy()
     grid = [
         [(img(shown["radial"][0]), "radial map (2:1), no LOD"),
          (img(shown["cube"][0]), "cube map, no LOD"),
@@ -408,9 +461,15 @@ def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, fla
         [*[(img(shown[f"flat_object_b{b}"][0]), f"flat, per-object LOD, bias {b}") for b in BIASES],
          (lod_map(lods["flat_object_b2"], flat.mask),
           f"per-object level, bias 2: {float(torch.as_tensor(lods['flat_object_b2'])[0]):.2f}\n(one number)")],
-        [(img(shown["ours"][k]), f"view {k}: ours") for k in range(min(views, 4))],
+        [(img(shown[f"gold_r{round(r * 100)}"][0]), f"PBR gold, roughness {r:g}\n(split-sum)")
+         for r in ROUGHNESS_SWEEP],
+        [(img(shown["plastic"][0]), f"PBR plastic, roughness {PLASTIC['roughness']:g}\n(split-sum)"),
+         (img(shown[MONTE_CARLO][0]), f"the same by Monte-Carlo\n({MONTE_CARLO_SAMPLES} importance samples)"),
+         (mc_diff, "|Monte-Carlo - split-sum| x4\nPSNR "
+                   f"{_db(stats['psnr_monte_carlo_vs_split_sum_object'])} on the horse")],
+        [(img(shown["ours"][k]), f"view {k}: ours") for k in range(min(views, 5))],
     ]
-    cols = 4
+    cols = 5
     fig = Figure(figsize=(cols * 2.6, len(grid) * 2.9), dpi=100)
     canvas = FigureCanvasAgg(fig)
     axes = fig.subplots(len(grid), cols, squeeze=False)
@@ -422,7 +481,7 @@ def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, fla
                 ax.imshow(row[c][0], interpolation="nearest")
                 ax.set_title(row[c][1], fontsize=8)
     fig.suptitle("torchenv deferred-shading demo: a mirror horse, cube vs radial, levels of detail "
-                 f"(levels 0..{n_levels - 1}, colour map magma)", fontsize=10)
+                 f"(levels 0..{n_levels - 1}, colour map magma), image-based PBR", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.98))
     canvas.draw()
     rgba = np.asarray(canvas.buffer_rgba())[..., :3].astype(np.float32) / 255.0

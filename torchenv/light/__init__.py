@@ -5,8 +5,12 @@ sampling of environment maps.
   equirect maps (``sh_project``) and evaluation along directions (``sh_eval``);
 * ``irradiance``: ``DiffuseIrradiance`` / ``diffuse_irradiance``, the cosine convolution of a map through SH or
   by exact summation over the texels;
+* ``specular``: ``SpecularPrefilter`` / ``specular_prefilter``, the GGX-prefiltered specular levels
+  (``PrefilteredSpecular``, caller-held) and their lookup ``specular_sample`` at any roughness;
 * ``brdf``: the split-sum GGX table ``brdf_lut`` and its lookup ``brdf_lut_sample``;
-* ``sampler``: ``EnvironmentSampler``, importance sampling of a map by luminance times solid angle.
+* ``sampler``: ``EnvironmentSampler``, importance sampling of a map by luminance times solid angle;
+* ``montecarlo``: ``monte_carlo_shade``, brute-force Monte-Carlo shading with the sampler (the reference of the
+  split-sum shading).
 
 May import: ``torchenv.core`` (and below: ``torchenv._runtime``, ``torchenv._kernels``). Not the renderer, the
 augmentations or the application.
@@ -20,8 +24,17 @@ from torchenv.light.irradiance import (
     irradiance_sh,
     sh_window,
 )
+from torchenv.light.montecarlo import monte_carlo_shade
 from torchenv.light.sampler import REC709_LUMINANCE, EnvironmentSampler, luminance
 from torchenv.light.sh import sh_basis, sh_count, sh_eval, sh_index, sh_project
+from torchenv.light.specular import (
+    DEFAULT_ROUGHNESS,
+    PrefilteredSpecular,
+    SpecularPrefilter,
+    SpecularSample,
+    specular_prefilter,
+    specular_sample,
+)
 
 __all__ = [
     "sh_basis",
@@ -41,4 +54,11 @@ __all__ = [
     "EnvironmentSampler",
     "luminance",
     "REC709_LUMINANCE",
+    "monte_carlo_shade",
+    "DEFAULT_ROUGHNESS",
+    "PrefilteredSpecular",
+    "SpecularPrefilter",
+    "SpecularSample",
+    "specular_prefilter",
+    "specular_sample",
 ]

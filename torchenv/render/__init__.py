@@ -1,4 +1,5 @@
-"""Rendering: meshes, a z-buffer rasterizer to G-buffers, and deferred shading with an environment.
+"""Rendering: meshes, a z-buffer rasterizer to G-buffers, and deferred shading with an environment (the mirror,
+and image-based PBR: split-sum specular plus SH diffuse).
 
-May import: ``torchenv.core`` (and below). Not the augmentations or the application.
+May import: ``torchenv.core`` and ``torchenv.light`` (and below). Not the augmentations or the application.
 """

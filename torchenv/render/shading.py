@@ -29,6 +29,12 @@ artefact the per-object level avoids.
 Book", Rost and Kessenich, 3Dlabs' ``envmap.frag``), see :func:`orange_book_coords`, with the hardware's
 derivative-based level of detail for ``lod="pixel"`` (:func:`derivative_lod`).
 
+**PBR** (image-based, split sum): with material buffers ``albedo``, ``roughness``, ``metallic``, :func:`shade` /
+:class:`DeferredShading` give ``albedo (1 - metallic) E(N) + P_roughness(R) (F0 A + B)``,
+``F0 = lerp(0.04, albedo, metallic)``, from an :class:`ImageLighting` (SH irradiance, GGX prefiltered specular
+levels, split-sum table) made once per environment (:meth:`ShadingEnvironment.lighting`); see :func:`shade`.
+Without material buffers the mirror above is computed exactly as before.
+
 Bad input: normals that are not unit are normalised; zero or non-finite normals give ``N = 0``, so ``R = V``
 and ``F = 1``: the pixel shows the environment behind it (as if the surface were not there), never NaN.
 Zero or non-finite view rays look up the +Y pole (see :mod:`torchenv.core.geometry`). G-buffer parts whose sizes
@@ -43,10 +49,21 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
+from torchenv._runtime import capturing_graph
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
 from torchenv.core.geometry import components, normalize, uv_to_dir
 from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
 from torchenv.core.sampling import PreparedTexture, _as_levels, cube_sample, prepare_texture, radial_sample
+from torchenv.light.brdf import brdf_lut
+from torchenv.light.irradiance import irradiance_sh
+from torchenv.light.sh import sh_eval
+from torchenv.light.specular import (
+    DEFAULT_ROUGHNESS,
+    PrefilteredSpecular,
+    check_unit_range,
+    specular_prefilter,
+    specular_sample,
+)
 
 __all__ = [
     "SOURCES",
@@ -64,6 +81,10 @@ __all__ = [
     "ShadingEnvironment",
     "DeferredShading",
     "ShadePyramid",
+    "ImageLighting",
+    "image_lighting",
+    "ShadePbr",
+    "DIELECTRIC_F0",
 ]
 
 SOURCES = ("radial", "cube")
@@ -71,6 +92,7 @@ LODS = ("none", "bias", "pixel", "object")
 LOOKUPS = ("ours", "orange-book")
 
 Pyramid = Tensor | list[Tensor] | tuple[Tensor, ...]
+DIELECTRIC_F0 = 0.04  # reflectance at normal incidence of dielectrics (metallic = 0)
 
 
 # --------------------------------------------------------------------------------------------- pieces
@@ -356,8 +378,23 @@ def shade(
     f0: float = 0.04,
     base_color: Sequence[float] | Tensor | None = None,
     background: bool = True,
+    *,
+    albedo: Tensor | float | None = None,
+    roughness: Tensor | float | None = None,
+    metallic: Tensor | float | None = None,
+    lighting: ImageLighting | None = None,
 ) -> Tensor:
-    r"""Deferred mirror shading of a G-buffer with an environment map (see the module docstring for the math).
+    r"""Deferred shading of a G-buffer with an environment map: a mirror, or PBR with material buffers.
+
+    Without material buffers: the mirror of the module docstring (unchanged). With any of ``albedo``,
+    ``roughness``, ``metallic``: image-based PBR (split sum, see :class:`ImageLighting`)::
+
+        out = albedo (1 - metallic) E(N) + P_roughness(R) (F0 A + B),   F0 = lerp(0.04, albedo, metallic)
+
+    with ``E`` the SH diffuse irradiance, ``P`` the GGX prefiltered specular and ``(A, B)`` the split-sum
+    table at ``(|N . V|, roughness)``; a missing buffer takes the mirror's value (albedo 1, roughness 0,
+    metallic 1). Back-facing normals are flipped toward the eye (they shade like front-facing ones, as for the
+    mirror); zero or non-finite normals show the environment behind them (``E(V)``), as for the mirror.
 
     Args:
         normal: ``(B, 3, h, w)`` world-space normals (normalised here; zero/non-finite ones give ``R = V``).
@@ -381,9 +418,21 @@ def shade(
         f0: reflectance at normal incidence for ``fresnel``.
         base_color: ``C`` values (default 0.5 grey) for ``fresnel``.
         background: look the background up along ``V`` (level 0); else 0 outside the mask.
+        albedo: ``(B, C or 1, h, w)`` base colour in ``[0, 1]`` (or a number), a batch of 1 broadcasts.
+        roughness: ``(B, 1, h, w)`` perceptual roughness in ``[0, 1]`` (or a number).
+        metallic: ``(B, 1, h, w)`` in ``[0, 1]`` (or a number).
+        lighting: the :class:`ImageLighting` of the environment (made once, e.g.
+            :meth:`ShadingEnvironment.lighting`); ``None`` with material buffers: made here from ``env``'s level 0
+            (an equirect map; differentiable with respect to it, costly per call). With materials, ``source``
+            must be ``"radial"``, ``lod`` ``"none"``, ``lookup`` ``"ours"`` and ``fresnel`` off (the roughness
+            selects the prefiltered level; Fresnel is in the split sum).
 
     Returns:
         ``(B, C, h, w)`` linear radiance in the compute dtype of the normals (float32 for half types).
+
+    Raises:
+        ValueError: material buffers of the wrong shape, or (eagerly) with values outside ``[0, 1]`` or NaN;
+            in an exported graph, where values cannot be checked, NaN reads as 0 and the rest is clamped.
 
     Example:
         >>> from torchenv.core.mip import pole_aware_pyramid
@@ -398,6 +447,11 @@ def shade(
     if lookup == "orange-book" and source != "radial":
         raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
     bias, f0, base_color = _check_material(bias, f0, base_color)
+    if albedo is not None or roughness is not None or metallic is not None:
+        return _shade_pbr(normal, mask, rays, env, source, lod, lookup, fresnel, base_color, background,
+                          albedo, roughness, metallic, lighting)
+    if lighting is not None:
+        raise ValueError("lighting is used with material buffers (albedo, roughness, metallic); none was given")
     kind = "cube" if source == "cube" else "equirect"
     if isinstance(env, PreparedTexture):
         if env.kind != kind:
@@ -439,6 +493,165 @@ def shade(
     return out
 
 
+# --------------------------------------------------------------------------------------------- PBR
+
+
+class ImageLighting:
+    r"""What PBR shading reads of an environment, made once and held by the caller (immutable).
+
+    * ``irradiance``: ``(B, C, K)`` SH coefficients of the diffuse irradiance ``E``
+      (:func:`~torchenv.light.irradiance.irradiance_sh`), evaluated with :func:`~torchenv.light.sh.sh_eval`;
+    * ``specular``: the GGX prefiltered levels (:class:`~torchenv.light.specular.PrefilteredSpecular`);
+    * ``lut``: the split-sum table ``(2, S, S)`` (:func:`~torchenv.light.brdf.brdf_lut`).
+
+    Make it with :func:`image_lighting` (or :meth:`ShadingEnvironment.lighting`, which keeps it), or from parts
+    read back from a bake.
+
+    Example:
+        >>> lit = image_lighting(torch.rand(1, 3, 16, 32), lut_size=16)
+        >>> lit.irradiance.shape, lit.specular.roughness[:2], lit.lut.shape
+        (torch.Size([1, 3, 9]), (0.0, 0.2), torch.Size([2, 16, 16]))
+    """
+
+    __slots__ = ("irradiance", "specular", "lut")
+
+    irradiance: Tensor
+    specular: PrefilteredSpecular
+    lut: Tensor
+
+    def __init__(self, irradiance: Tensor, specular: PrefilteredSpecular, lut: Tensor) -> None:
+        check_float(irradiance, "irradiance")
+        if irradiance.dim() != 3:
+            raise ValueError(f"irradiance must be (B, C, K) SH coefficients, got shape {tuple(irradiance.shape)}")
+        if not isinstance(specular, PrefilteredSpecular):
+            raise TypeError(f"specular must be a PrefilteredSpecular, got {type(specular).__name__}")
+        check_float(lut, "lut")
+        if lut.dim() != 3 or lut.shape[0] != 2:
+            raise ValueError(f"lut must be (2, H, W) (A and B), got shape {tuple(lut.shape)}")
+        if irradiance.shape[1] != specular.channels:
+            raise ValueError(f"irradiance has {irradiance.shape[1]} channels, the specular levels "
+                             f"{specular.channels}")
+        for name, value in (("irradiance", irradiance), ("specular", specular), ("lut", lut)):
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name: str, value: object) -> None:
+        raise AttributeError("an ImageLighting is immutable: make a new one instead")
+
+    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> ImageLighting:
+        return ImageLighting(self.irradiance.to(device=device, dtype=dtype), self.specular.to(device, dtype),
+                             self.lut.to(device=device, dtype=dtype))
+
+    def __repr__(self) -> str:
+        return (f"ImageLighting(irradiance={tuple(self.irradiance.shape)}, specular={self.specular!r}, "
+                f"lut={tuple(self.lut.shape)})")
+
+
+def image_lighting(equi: Tensor, order: int = 2, roughness: Sequence[float] = DEFAULT_ROUGHNESS,
+                   lut_size: int = 64, window: str | None = None) -> ImageLighting:
+    """The :class:`ImageLighting` of an equirect map: SH irradiance of ``order``, the prefiltered specular
+    levels of ``roughness`` (defaults of :func:`~torchenv.light.specular.specular_prefilter`) and the
+    split-sum table of ``lut_size``, in the map's compute dtype. Differentiable with respect to ``equi``."""
+    equi = check_equirect(equi, "equi")
+    dt = compute_dtype(equi)
+    return ImageLighting(irradiance_sh(equi, order, window).to(dt), specular_prefilter(equi.to(dt), roughness),
+                         brdf_lut(lut_size, device=equi.device, dtype=dt))
+
+
+def _material(x: object, name: str, channels: tuple[int, ...], b: int, h: int, w: int, like: Tensor) -> Tensor:
+    """A checked material buffer ``(B or 1, c, h, w)`` in ``[0, 1]`` (numbers become a 1 x 1 x 1 x 1 tensor)."""
+    if x is None:
+        return torch.ones(1, 1, 1, 1, dtype=like.dtype, device=like.device)
+    if not isinstance(x, Tensor):
+        return torch.full((1, 1, 1, 1), check_number(x, name, 0.0, 1.0), dtype=like.dtype, device=like.device)
+    check_float(x, name)
+    want = "C or 1" if len(channels) > 1 else "1"
+    if x.dim() != 4 or x.shape[0] not in (1, b) or x.shape[1] not in channels or tuple(x.shape[2:]) != (h, w):
+        raise ValueError(f"{name} must be (B, {want}, h, w) = ({b}, {'/'.join(map(str, channels))}, {h}, {w}) "
+                         f"like the normals, got {tuple(x.shape)}")
+    if x.device != like.device:
+        raise ValueError(f"{name} is on {x.device} but the G-buffer on {like.device}")
+    x = x.to(like.dtype)
+    if capturing_graph():  # no data-dependent checks in a graph: NaN reads as 0, the rest clamps
+        return torch.where(torch.isnan(x), torch.zeros_like(x), x).clamp(0, 1)
+    check_unit_range(x, name)
+    return x
+
+
+def _lut_lookup(lut: Tensor, nv: Tensor, rough: Tensor) -> tuple[Tensor, Tensor]:
+    """``(A, B)`` ``(B, 1, h, w)`` of the split-sum table at ``nv``, ``rough`` ``(B, h, w)`` (finite, in ``[0, 1]``).
+
+    The lookup of :func:`~torchenv.light.brdf.brdf_lut_sample` (bilinear, clamp-to-edge at the texel centres:
+    rows roughness, columns n.v) as one ``grid_sample`` with border padding, which clamps to the same centres;
+    equal to it up to rounding (``tests/render/test_pbr.py``), in one pass instead of gathers per tap.
+    """
+    b = nv.shape[0]
+    grid = torch.stack([nv * 2 - 1, rough * 2 - 1], -1)  # x: columns (n.v), y: rows (roughness)
+    tab = lut.unsqueeze(0).expand(b, -1, -1, -1)
+    ab = torch.nn.functional.grid_sample(tab, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return ab[:, :1], ab[:, 1:]
+
+
+def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fresnel: bool, base_color,
+               background: bool, albedo, roughness, metallic, lighting: ImageLighting | None) -> Tensor:
+    """The PBR branch of :func:`shade` (its docstring: the model)."""
+    if source != "radial" or lod != "none" or lookup != "ours" or fresnel or base_color is not None:
+        raise ValueError("material buffers shade with the prefiltered specular levels: they need source='radial', "
+                         "lod='none', lookup='ours', fresnel=False and no base_color (the roughness selects the "
+                         f"level; Fresnel is in the split sum), got source={source!r}, lod={lod!r}, "
+                         f"lookup={lookup!r}, fresnel={fresnel}")
+    if isinstance(env, PreparedTexture):
+        if env.kind != "equirect":
+            raise ValueError(f"source='radial' reads a prepared 'equirect' texture, got a {env.kind!r} one")
+        levels = list(env.levels)
+    else:
+        levels = _as_levels(env, check_equirect, "environment")
+    n, m, v = _gbuffer(normal, mask, rays)
+    b, h, w, _ = n.shape
+    if levels[0].shape[0] not in (1, b):
+        raise ValueError(f"environment batch {levels[0].shape[0]} does not match the G-buffer batch {b} (or 1)")
+    if levels[0].device != n.device:
+        raise ValueError(f"environment is on {levels[0].device} but the G-buffer on {n.device}")
+    if lighting is None:
+        lighting = image_lighting(levels[0].to(n.dtype))
+    elif not isinstance(lighting, ImageLighting):
+        raise TypeError(f"lighting must be an ImageLighting, got {type(lighting).__name__}")
+    if lighting.irradiance.device != n.device:
+        raise ValueError(f"lighting is on {lighting.irradiance.device} but the G-buffer on {n.device}")
+    c = lighting.specular.channels
+    if lighting.specular.batch not in (1, b) or lighting.irradiance.shape[0] not in (1, b):
+        raise ValueError(f"lighting batch {lighting.specular.batch} does not match the G-buffer batch {b} (or 1)")
+    alb = _material(albedo, "albedo", (1, c), b, h, w, n)
+    rough = _material(roughness, "roughness", (1,), b, h, w, n)
+    rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
+    metal = _material(metallic, "metallic", (1,), b, h, w, n)
+    valid = (n != 0).any(-1)
+    cos_nv = (v * n).sum(-1)
+    # Back-facing normals shade like front-facing ones: flip them toward the eye (R is unchanged by the flip).
+    nf = torch.where((cos_nv > 0).unsqueeze(-1), -n, n)
+    nv = cos_nv.abs()
+    r = reflect(v, n)
+    spec_dtype = lighting.specular.dtype
+    rough_map = rough.expand(b, 1, h, w)[:, 0]
+    pref = lighting.specular if spec_dtype == n.dtype else lighting.specular.to(dtype=n.dtype)
+    spec = specular_sample(pref, r, rough_map)  # (B, C, h, w)
+    a_term, b_term = _lut_lookup(lighting.lut.to(n.dtype), nv, rough_map)
+    irr = sh_eval(lighting.irradiance.to(n.dtype), nf)
+    f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
+    surface = torch.addcmul(spec * torch.addcmul(b_term, f0, a_term), alb * (1 - metal), irr)
+    mm = m.unsqueeze(1)
+    # The background reads level 0: the prepared atlas when it has the G-buffer's dtype, else the map.
+    tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
+    behind = None
+    if background or capturing_graph() or not bool(valid.all()):
+        behind = _lookup(tex0, "radial", v, "bilinear", None)
+        # Zero or non-finite normals: see-through (the environment behind), as for the mirror.
+        surface = torch.where(valid.unsqueeze(1), surface, behind)
+    out = surface * mm
+    if background:
+        out = out + behind * (1 - mm)
+    return out
+
+
 # --------------------------------------------------------------------------------------------- modules
 
 
@@ -473,6 +686,7 @@ class ShadingEnvironment:
         self.cube = None if cube is None else check_cube(cube, "cube")
         self._pyramids: dict[str, list[Tensor]] = {}
         self._prepared: dict[tuple[str, torch.dtype], PreparedTexture] = {}
+        self._lighting: dict[tuple, ImageLighting] = {}
 
     def radial_map(self) -> Tensor:
         if self.equirect is None:
@@ -515,11 +729,27 @@ class ShadingEnvironment:
             self._prepared[(kind, dtype)] = prepared
         return prepared
 
+    def lighting(self, order: int = 2, roughness: Sequence[float] = DEFAULT_ROUGHNESS, lut_size: int = 64,
+                 window: str | None = None, dtype: torch.dtype | None = None) -> ImageLighting:
+        """The :class:`ImageLighting` of the radial map for PBR shading (made on first use under
+        ``torch.no_grad()``, kept): SH irradiance of ``order``, the prefiltered specular levels of ``roughness``
+        and the split-sum table of ``lut_size``, in ``dtype`` (default: the map's compute dtype)."""
+        equi = self.radial_map()
+        dtype = compute_dtype(equi) if dtype is None else dtype
+        key = (order, tuple(roughness), lut_size, window, dtype)
+        lit = self._lighting.get(key)
+        if lit is None:
+            with torch.no_grad():
+                lit = image_lighting(equi.to(dtype), order, roughness, lut_size, window)
+            self._lighting[key] = lit
+        return lit
+
     def to(self, device: torch.device | str) -> ShadingEnvironment:
         """The environment on ``device``: maps and pyramids moved; prepared textures are made again on use."""
         out = ShadingEnvironment(None if self.equirect is None else self.equirect.to(device),
                                  None if self.cube is None else self.cube.to(device))
         out._pyramids = {k: [t.to(device) for t in v] for k, v in self._pyramids.items()}
+        out._lighting = {k: v.to(device) for k, v in self._lighting.items()}
         return out
 
 
@@ -538,6 +768,9 @@ class DeferredShading(nn.Module):
         source, lod, bias, lookup, fresnel, f0, base_color, background: as in :func:`shade`. The pyramid is
             the pole-aware one for ``source="radial"``, the box chain for ``lookup="orange-book"`` and the
             cube mip chain for ``source="cube"``.
+        sh_order, roughness_levels, lut_size: the :meth:`ShadingEnvironment.lighting` of PBR shading, made on
+            the first forward with material buffers (``forward(..., albedo=, roughness=, metallic=)``) and
+            kept by the environment.
 
     Example:
         >>> from torchenv.render.raster import orbit_cameras, rasterize
@@ -559,8 +792,19 @@ class DeferredShading(nn.Module):
         f0: float = 0.04,
         base_color: Sequence[float] | None = None,
         background: bool = True,
+        sh_order: int = 2,
+        roughness_levels: Sequence[float] = DEFAULT_ROUGHNESS,
+        lut_size: int = 64,
     ) -> None:
         super().__init__()
+        from torchenv.light.sh import check_order
+        from torchenv.light.specular import check_roughness_values
+
+        self.sh_order = check_order(sh_order)
+        self.roughness_levels = check_roughness_values(roughness_levels)
+        if isinstance(lut_size, bool) or not isinstance(lut_size, int) or lut_size < 1:
+            raise ValueError(f"lut_size must be an int >= 1, got {lut_size!r}")
+        self.lut_size = lut_size
         self.source = check_choice(source, SOURCES, "source")
         self.lod = check_choice(lod, LODS, "lod")
         self.lookup = check_choice(lookup, LOOKUPS, "lookup")
@@ -583,13 +827,20 @@ class DeferredShading(nn.Module):
         self.prepared = env.prepared(self._kind)
         return self
 
-    def forward(self, normal: Tensor, mask: Tensor, rays) -> Tensor:
+    def forward(self, normal: Tensor, mask: Tensor, rays, albedo: Tensor | float | None = None,
+                roughness: Tensor | float | None = None, metallic: Tensor | float | None = None) -> Tensor:
         rays = _as_rays(rays, normal)
         env = self.prepared
         if isinstance(normal, Tensor) and compute_dtype(normal) != env.dtype:  # e.g. float64 G-buffers
             env = self.env.prepared(self._kind, compute_dtype(normal))
-        return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup,
-                     self.fresnel, self.f0, self.base_color, self.background)
+        if albedo is None and roughness is None and metallic is None:
+            return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup,
+                         self.fresnel, self.f0, self.base_color, self.background)
+        dt = compute_dtype(normal) if isinstance(normal, Tensor) else None
+        lit = self.env.lighting(self.sh_order, self.roughness_levels, self.lut_size, dtype=dt)
+        return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup, self.fresnel,
+                     self.f0, self.base_color, self.background, albedo=albedo, roughness=roughness,
+                     metallic=metallic, lighting=lit)
 
     def extra_repr(self) -> str:
         return (f"source={self.source!r}, lod={self.lod!r}, bias={self.bias}, lookup={self.lookup!r}, "
@@ -614,3 +865,38 @@ class ShadePyramid(nn.Module):
 
     def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, levels: list[Tensor]) -> Tensor:
         return shade(normal, mask, rays, levels, **self.opts)
+
+
+class ShadePbr(nn.Module):
+    """PBR :func:`shade` with the lighting as inputs, for export:
+    ``forward(normal, mask, rays, albedo, roughness, metallic, irradiance, levels, lut)``.
+
+    ``irradiance`` ``(B, C, K)`` SH coefficients, ``levels`` the prefiltered specular levels of
+    ``roughness_levels`` (a list; the first value must be 0: that level, the map itself, is also the
+    background), ``lut`` the split-sum table. ``torchenv.export.export_onnx(ShadePbr(), args, path)`` gives a
+    graph with inputs ``normal, mask, rays, albedo, roughness, metallic, irradiance, levels_0, ..., lut``.
+
+    Example:
+        >>> lit = image_lighting(torch.rand(1, 3, 16, 32), lut_size=16)
+        >>> n = torch.nn.functional.normalize(torch.randn(1, 3, 4, 4), dim=1)
+        >>> g = (n, torch.ones(1, 1, 4, 4), torch.randn(1, 4, 4, 3), torch.rand(1, 3, 4, 4), torch.rand(1, 1, 4, 4),
+        ...      torch.rand(1, 1, 4, 4))
+        >>> ShadePbr()(*g, lit.irradiance, list(lit.specular.levels), lit.lut).shape
+        torch.Size([1, 3, 4, 4])
+    """
+
+    def __init__(self, roughness_levels: Sequence[float] = DEFAULT_ROUGHNESS, background: bool = True) -> None:
+        super().__init__()
+        from torchenv.light.specular import check_roughness_values
+
+        self.roughness_levels = check_roughness_values(roughness_levels)
+        if self.roughness_levels[0] != 0:
+            raise ValueError(f"ShadePbr reads the background from the roughness-0 level: roughness_levels must "
+                             f"start at 0, got {self.roughness_levels}")
+        self.background = bool(background)
+
+    def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, albedo: Tensor, roughness: Tensor,
+                metallic: Tensor, irradiance: Tensor, levels: list[Tensor], lut: Tensor) -> Tensor:
+        lit = ImageLighting(irradiance, PrefilteredSpecular(self.roughness_levels, tuple(levels)), lut)
+        return shade(normal, mask, rays, levels[0], background=self.background, albedo=albedo,
+                     roughness=roughness, metallic=metallic, lighting=lit)

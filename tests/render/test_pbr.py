@@ -1,0 +1,267 @@
+"""PBR deferred shading (split-sum image-based lighting) against exact references.
+
+* the mirror output is unchanged without material buffers (pinned to the bare lookups);
+* roughness 0, metallic 1, albedo 1 reproduces the mirror (up to the table's ``A + B`` at roughness ~0);
+* a constant environment ``L = c`` has ``E = c`` and ``P_r = c`` exactly, so the image is
+  ``c (albedo (1 - metallic) + F0 A + B)`` with ``(A, B)`` from the float64 quadrature ``brdf_integral``;
+* each term against its own layer (SH irradiance, prefiltered specular, the split-sum table);
+* gradients (float64 gradcheck) with respect to the map and the material buffers; bad materials; ONNX.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from torchenv.core.sampling import radial_sample
+from torchenv.light import brdf_integral, brdf_lut, brdf_lut_sample, diffuse_irradiance
+from torchenv.light.specular import specular_sample
+from torchenv.render.shading import (
+    DeferredShading,
+    ImageLighting,
+    ShadePbr,
+    ShadingEnvironment,
+    _lut_lookup,
+    image_lighting,
+    reflect,
+    shade,
+)
+
+F64 = torch.float64
+
+
+def _gbuffer(b: int, h: int, w: int, seed: int, dtype=torch.float32):
+    gen = torch.Generator().manual_seed(seed)
+    n = F.normalize(torch.randn(b, 3, h, w, generator=gen, dtype=dtype), dim=1)
+    rays = F.normalize(torch.randn(b, h, w, 3, generator=gen, dtype=dtype), dim=-1)
+    mask = (torch.rand(b, 1, h, w, generator=gen, dtype=dtype) > 0.2).to(dtype)
+    return n, mask, rays
+
+
+def _materials(b: int, h: int, w: int, seed: int, dtype=torch.float32):
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(b, 3, h, w, generator=gen, dtype=dtype), torch.rand(b, 1, h, w, generator=gen, dtype=dtype),
+            torch.rand(b, 1, h, w, generator=gen, dtype=dtype))
+
+
+def _map(h: int = 16, seed: int = 0, dtype=torch.float32) -> torch.Tensor:
+    return torch.rand(1, 3, h, 2 * h, generator=torch.Generator().manual_seed(seed), dtype=dtype) + 0.1
+
+
+# --------------------------------------------------------------------------------------------- the mirror
+
+
+def test_mirror_unchanged_without_materials() -> None:
+    equi = _map()
+    n, m, v = _gbuffer(2, 6, 7, 1)
+    got = shade(n, m, v, equi)
+    r = reflect(v, n.permute(0, 2, 3, 1))
+    want = radial_sample(equi, r) * m + radial_sample(equi, v) * (1 - m)
+    assert torch.allclose(got, want, atol=1e-6)  # (bit-for-bit against the pre-PBR code: checked at the change)
+    module = DeferredShading(equi)
+    assert torch.equal(module(n, m, v), shade(n, m, v, module.prepared))
+
+
+def test_explicit_mirror_materials_match_mirror() -> None:
+    equi = _map(32)
+    n, m, v = _gbuffer(2, 8, 9, 2)
+    mirror = shade(n, m, v, equi)
+    lit = image_lighting(equi)
+    pbr = shade(n, m, v, equi, albedo=torch.ones(2, 3, 8, 9), roughness=torch.zeros(2, 1, 8, 9),
+                metallic=torch.ones(2, 1, 8, 9), lighting=lit)
+    # A + B of the table's first row (roughness 1/128) is within 0.8% of 1, within 0.1% for n.v > 0.1.
+    assert torch.allclose(pbr, mirror, rtol=8e-3, atol=0)
+    nv = (v * n.permute(0, 2, 3, 1)).sum(-1).abs().unsqueeze(1).expand_as(pbr)
+    assert torch.allclose(pbr[nv > 0.1], mirror[nv > 0.1], rtol=1e-3, atol=0)
+    # Scalars and the defaults of missing buffers (albedo 1, roughness 0, metallic 1) give the same image.
+    assert torch.allclose(shade(n, m, v, equi, roughness=0.0, lighting=lit), pbr, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------- exact values
+
+
+def test_constant_environment_closed_form() -> None:
+    c = 1.7
+    equi = torch.full((1, 3, 16, 32), c, dtype=F64)
+    n, m, v = _gbuffer(2, 5, 6, 3, F64)
+    alb, rough, metal = _materials(2, 5, 6, 4, F64)
+    got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, background=False)
+    nv = (v * n.permute(0, 2, 3, 1)).sum(-1).abs().clamp(1e-9, 1)
+    f0 = 0.04 + (alb - 0.04) * metal
+    # E = c and P_r = c exactly: with the table's own (A, B) the image is exact to rounding.
+    a, b = brdf_lut_sample(brdf_lut(64, dtype=F64), nv, rough[:, 0])
+    want = c * (alb * (1 - metal) + f0 * a.unsqueeze(1) + b.unsqueeze(1)) * m
+    assert torch.allclose(got, want, atol=1e-12)
+    # Against the float64 quadrature of (A, B): the 64^2 table's bilinear interpolation error (measured: below
+    # 7e-3 for n.v >= 1/64; grazing n.v reads the first column, clamped).
+    a, b = brdf_integral(nv, rough[:, 0])
+    want = c * (alb * (1 - metal) + f0 * a.unsqueeze(1) + b.unsqueeze(1)) * m
+    sel = (nv >= 1 / 64).unsqueeze(1).expand_as(got)
+    assert float((got - want)[sel].abs().max()) <= 7e-3 * c
+
+
+def test_terms_against_their_layers() -> None:
+    """The composition: diffuse from the SH irradiance at the normal flipped to the eye, specular from the
+    prefiltered levels along R, the table at (|N . V|, roughness)."""
+    equi = _map(16, 5, F64)
+    n, m, v = _gbuffer(1, 4, 5, 6, F64)
+    alb, rough, metal = _materials(1, 4, 5, 7, F64)
+    lit = image_lighting(equi)
+    got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, lighting=lit, background=False)
+    nn_ = n.permute(0, 2, 3, 1)
+    cos = (v * nn_).sum(-1, keepdim=True)
+    nf = torch.where(cos > 0, -nn_, nn_)
+    irr = diffuse_irradiance(equi, nf)
+    spec = specular_sample(lit.specular, reflect(v, nn_), rough[:, 0])
+    a, b = brdf_lut_sample(lit.lut, cos[..., 0].abs(), rough[:, 0])
+    f0 = 0.04 + (alb - 0.04) * metal
+    want = (alb * (1 - metal) * irr + spec * (f0 * a.unsqueeze(1) + b.unsqueeze(1))) * m
+    assert torch.allclose(got, want, atol=1e-10)
+
+
+def test_lut_lookup_equals_brdf_lut_sample() -> None:
+    lut = brdf_lut(16, dtype=F64)
+    gen = torch.Generator().manual_seed(8)
+    nv = torch.cat([torch.rand(1, 5, 7, generator=gen, dtype=F64), torch.tensor([0.0, 1.0, 1e-9, 0.5, 1 / 32, 0.999,
+                                                                                  0.03]).view(1, 1, 7).to(F64)], 1)
+    r = torch.cat([torch.rand(1, 5, 7, generator=gen, dtype=F64), torch.tensor([1.0, 0.0, 0.5, 1e-9, 1 / 32, 0.97,
+                                                                                 0.0]).view(1, 1, 7).to(F64)], 1)
+    a, b = _lut_lookup(lut, nv, r)
+    a0, b0 = brdf_lut_sample(lut, nv, r)
+    assert torch.allclose(a[:, 0], a0, atol=1e-12) and torch.allclose(b[:, 0], b0, atol=1e-12)
+
+
+def test_back_facing_and_zero_normals() -> None:
+    equi = _map(16, 9)
+    n, m, v = _gbuffer(1, 4, 4, 10)
+    mats = _materials(1, 4, 4, 11)
+    lit = image_lighting(equi)
+    front = shade(n, m, v, equi, *(), albedo=mats[0], roughness=mats[1], metallic=mats[2], lighting=lit)
+    back = shade(-n, m, v, equi, albedo=mats[0], roughness=mats[1], metallic=mats[2], lighting=lit)
+    assert torch.allclose(front, back, atol=1e-6)
+    zero = torch.zeros_like(n)
+    zero[0, :, 0, 0] = float("nan")
+    out = shade(zero, torch.ones_like(m), v, equi, albedo=mats[0], roughness=mats[1], metallic=mats[2],
+                lighting=lit)
+    assert torch.allclose(out, radial_sample(equi, v), atol=1e-6)  # see-through: the environment behind
+
+
+def test_deferred_shading_module_and_environment() -> None:
+    equi = _map(16, 12)
+    env = ShadingEnvironment(equirect=equi)
+    module = DeferredShading(env)
+    n, m, v = _gbuffer(2, 5, 5, 13)
+    alb, rough, metal = _materials(2, 5, 5, 14)
+    got = module(n, m, v, albedo=alb, roughness=rough, metallic=metal)
+    lit = env.lighting()
+    assert env.lighting() is lit  # made once, kept
+    assert torch.allclose(got, shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, lighting=lit),
+                          atol=1e-6)
+    # A batch of 1 material broadcasts over the views.
+    one = module(n, m, v, albedo=alb[:1], roughness=rough[:1], metallic=metal[:1])
+    both = module(n, m, v, albedo=alb[:1].expand(2, -1, -1, -1), roughness=rough[:1].expand(2, -1, -1, -1),
+                  metallic=metal[:1].expand(2, -1, -1, -1))
+    assert torch.allclose(one, both, atol=1e-6)
+    assert torch.isfinite(got).all()
+
+
+# --------------------------------------------------------------------------------------------- gradients
+
+
+def test_gradcheck_materials_and_map() -> None:
+    n, m, v = _gbuffer(1, 2, 3, 15, F64)
+    alb, rough, metal = _materials(1, 2, 3, 16, F64)
+    rough = rough * 0.9 + 0.05
+    equi = _map(2, 17, F64)
+    lit = image_lighting(equi, lut_size=16)
+
+    def f_mat(a, r, mt):
+        return shade(n, m, v, equi, albedo=a, roughness=r, metallic=mt, lighting=lit)
+
+    assert torch.autograd.gradcheck(f_mat, tuple(t.clone().requires_grad_() for t in (alb, rough, metal)))
+
+    def f_map(e):  # the lighting made from the map inside: SH, prefilter, background
+        return shade(n, m, v, e, albedo=alb, roughness=rough, metallic=metal)
+
+    assert torch.autograd.gradcheck(f_map, (equi.clone().requires_grad_(),))
+
+
+# --------------------------------------------------------------------------------------------- bad input
+
+
+def test_material_validation() -> None:
+    equi = _map(8)
+    n, m, v = _gbuffer(2, 3, 4, 18)
+    lit = image_lighting(equi, lut_size=8)
+    ok = torch.rand(2, 1, 3, 4)
+    for name, bad, match in (
+        ("albedo", torch.rand(2, 2, 3, 4), "albedo must be"),
+        ("albedo", torch.rand(2, 3, 4, 3), "albedo must be"),
+        ("roughness", torch.rand(2, 3, 3, 4), "roughness must be"),
+        ("metallic", torch.rand(3, 1, 3, 4), "metallic must be"),
+        ("roughness", torch.full((2, 1, 3, 4), 1.5), r"\[0, 1\]"),
+        ("metallic", torch.full((2, 1, 3, 4), -0.1), r"\[0, 1\]"),
+        ("albedo", torch.full((2, 3, 3, 4), float("nan")), "NaN"),
+        ("roughness", torch.full((2, 1, 3, 4), float("nan")), "NaN"),
+        ("metallic", 2.0, r"\[0(\.0)?, 1(\.0)?\]"),
+        ("roughness", float("nan"), "finite"),
+    ):
+        kw = {"albedo": torch.rand(2, 3, 3, 4), "roughness": ok, "metallic": ok, name: bad}
+        with pytest.raises(ValueError, match=match):
+            shade(n, m, v, equi, lighting=lit, **kw)
+    with pytest.raises(ValueError, match="material buffers"):
+        shade(n, m, v, equi, lighting=lit)
+    with pytest.raises(ValueError, match="lod='none'"):
+        shade(n, m, v, equi, lod="pixel", roughness=ok, lighting=lit)
+    with pytest.raises(TypeError):
+        ImageLighting(lit.irradiance, "levels", lit.lut)  # type: ignore[arg-type]
+
+
+def test_no_nan_from_extreme_g_buffers() -> None:
+    equi = _map(8)
+    n = torch.tensor([[0.0, 0.0, 0.0], [float("inf"), 0, 0], [1e-30, 0, 0], [0, 1, 0]]).T.reshape(1, 3, 2, 2)
+    v = torch.tensor([[0.0, 1, 0], [0, 0, 0], [float("nan"), 0, 1], [0, -1, 0]]).reshape(1, 2, 2, 3)
+    out = shade(n, torch.ones(1, 1, 2, 2), v, equi, albedo=0.5, roughness=0.5, metallic=0.5)
+    assert torch.isfinite(out).all()
+
+
+# --------------------------------------------------------------------------------------------- ONNX
+
+
+def test_onnx_pbr(tmp_path) -> None:
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from torchenv.export import export_onnx, run_onnx
+
+    equi = _map(8, 19)
+    levels = (0.0, 0.5, 1.0)
+    lit = image_lighting(equi, roughness=levels, lut_size=16)
+    # Normals at the poles and on the seam (both zeros), looked at along -N, plus random ones.
+    edges = torch.tensor([(0, 1, 0), (0, -1, 0), (-1, 0, 0.0), (-1, 0, -0.0), (1, 0, 0), (0, 0, 1)])
+    n, m, v = _gbuffer(1, 4, 6, 20)
+    n = n.clone()
+    n[0, :, 0, :] = edges.T
+    v = v.clone()
+    v[0, 0] = -edges + torch.tensor([0.0, 0.0, 1e-3])  # R close to N: the poles and the seam
+    m[:] = 1
+    alb, rough, metal = _materials(1, 4, 6, 21)
+    module = ShadePbr(levels)
+    args = (n, m, v, alb, rough, metal, lit.irradiance, list(lit.specular.levels), lit.lut)
+    path = export_onnx(module, args, tmp_path / "pbr.onnx")
+    flat = [t for x in args for t in (x if isinstance(x, list) else [x])]
+    got = run_onnx(path, *flat)[0]
+    with torch.no_grad():
+        want = module(*args).numpy()
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
+    # Other materials through the same graph.
+    alb2, rough2, metal2 = _materials(1, 4, 6, 22)
+    args2 = (n, m, v, alb2, rough2, metal2, lit.irradiance, list(lit.specular.levels), lit.lut)
+    flat2 = [t for x in args2 for t in (x if isinstance(x, list) else [x])]
+    with torch.no_grad():
+        np.testing.assert_allclose(run_onnx(path, *flat2)[0], module(*args2).numpy(), rtol=0, atol=1e-4)
+    assert math.isfinite(float(np.abs(got).max()))
