@@ -1,4 +1,7 @@
-"""Command line: ``torchenv convert``, ``torchenv demo``, ``torchenv shade``.
+"""Command line: ``torchenv convert``, ``torchenv bake``, ``torchenv demo``, ``torchenv shade``.
+
+``convert`` and ``bake`` of a directory are batch jobs (:mod:`torchenv.batch`): planned whole first, then run with
+``--engine local`` (default) or ``--engine ray`` (Ray Data, on this machine or a cluster: ``--address``).
 
 Exit status: 0 success, 1 when some inputs failed or any other error (the summary or a one-line message names
 it; never a traceback), 2 for bad usage (nothing is written), 130 when interrupted.
@@ -131,28 +134,104 @@ def _check_plan(jobs: list[_Job]) -> None:
             written[key] = (job.src, f)
 
 
-def _convert_one(job: _Job, args: argparse.Namespace) -> str:
+def _task(job: _Job, args: argparse.Namespace, overwrite: bool) -> dict:
+    """The JSON-able task of one planned input (what :func:`convert_task` needs, and nothing of ``args``)."""
+    return {"src": job.src, "dst": str(job.dst), "layout": args.layout, "out_layout": _out_layout(job.dst, args),
+            "to": args.to, "height": args.height, "face_size": args.face_size, "mode": args.mode,
+            "fix_nan": args.fix_nan, "overwrite": overwrite}
+
+
+def convert_task(task: dict) -> dict:
+    """Convert one input of ``torchenv convert`` (a task of :func:`_task`): the job's pure per-file function.
+
+    Reads ``task['src']`` and writes its outputs atomically (all or nothing), so that running it again, as Ray
+    does for a task whose worker died, finds either no output or a complete one. Returns ``{'message': ...}``.
+    """
     from torchenv import io
     from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
 
-    kind, env = io.load_env(job.src, layout=args.layout, face_size=args.face_size or DEFAULT_FACE,
-                            fix_nonfinite=args.fix_nan)
-    to = args.to or _other_kind(kind)
-    dst = job.dst
+    height, face_size = task["height"], task["face_size"]
+    kind, env = io.load_env(task["src"], layout=task["layout"], face_size=face_size or DEFAULT_FACE,
+                            fix_nonfinite=task["fix_nan"])
+    to = task["to"] or _other_kind(kind)
+    dst = task["dst"]
     if to == "equirect":
         if kind == "cube":
-            env = cube_to_equirect(env, args.height or env.shape[-1], args.mode)
-        elif args.height and args.height != env.shape[-2]:  # planned from the header; kept in case it changed
+            env = cube_to_equirect(env, height or env.shape[-1], task["mode"])
+        elif height and height != env.shape[-2]:  # planned from the header; kept in case it changed
             raise ValueError("the input is already an equirect map (resizing is not a conversion): use --to cube")
-        io.write_equirect(dst, env, overwrite=args.overwrite)
-        return f"{kind} -> equirect {tuple(env.shape[-2:])}"
+        io.write_equirect(dst, env, overwrite=task["overwrite"])
+        return {"message": f"{kind} -> equirect {tuple(env.shape[-2:])} -> {dst}"}
     if kind == "equirect":
-        env = equirect_to_cube(env, args.face_size or env.shape[-2], args.mode)
-    elif args.face_size and args.face_size != env.shape[-1]:
+        env = equirect_to_cube(env, face_size or env.shape[-2], task["mode"])
+    elif face_size and face_size != env.shape[-1]:
         raise ValueError("the input is already a cube map (resampling is not a conversion): use --to equirect")
-    layout = _out_layout(dst, args)
-    io.write_cube(dst, env, layout=layout, overwrite=args.overwrite)
-    return f"{kind} -> cube {env.shape[-1]}^2 ({layout})"
+    layout = task["out_layout"]
+    io.write_cube(dst, env, layout=layout, overwrite=task["overwrite"])
+    return {"message": f"{kind} -> cube {env.shape[-1]}^2 ({layout}) -> {dst}"}
+
+
+def _incomplete(job: _Job, args: argparse.Namespace) -> str | None:
+    """Why the outputs of ``job`` are not complete (None when they are): for ``--resume``.
+
+    Complete: every planned output file exists, has the planned size and kind, and its last scanline reads
+    (outputs are published whole, so this catches only what another program wrote, or a face set whose writer
+    was killed between faces).
+    """
+    import OpenImageIO as oiio
+
+    if job.to is None or job.size is None:
+        return "the input is unreadable"
+    size = (args.height if job.to == "equirect" else args.face_size) or job.size
+    layout = "equirect" if job.to == "equirect" else _out_layout(job.dst, args)
+    for f in job.outputs:
+        if not os.path.isfile(f):
+            return f"{f} is missing"
+        inp = oiio.ImageInput.open(f)
+        if inp is None:
+            return f"{f} is unreadable"
+        try:
+            spec = inp.spec()
+            shape = (spec.width, spec.height)
+            last = inp.read_scanlines(0, 0, spec.height - 1, spec.height, 0, 0, spec.nchannels)
+        finally:
+            inp.close()
+        if layout == "faces":
+            want = (size, size)
+        elif layout == "equirect":
+            want = (2 * size, size)
+        else:
+            cols, rows = _LAYOUT_GRID[layout]
+            want = (cols * size, rows * size)
+        if shape != want:
+            return f"{f} is {shape[0]}x{shape[1]}, not the planned {want[0]}x{want[1]}"
+        if last is None:
+            return f"{f} is truncated"
+    return None
+
+
+_LAYOUT_GRID = {"hcross": (4, 3), "vcross": (3, 4), "strip-h": (6, 1), "strip-v": (1, 6), "3x2": (3, 2)}
+
+
+def _check_report(report: str, jobs: list[_Job]) -> None:
+    """Refuse a --report file that is an input or an output of the plan (it is replaced when written)."""
+    ids = set(_file_ids(report))
+    for job in jobs:
+        for f in job.reads + job.outputs:
+            if ids & set(_file_ids(f)):
+                what = "the input" if f in job.reads else "an output"
+                whose = "" if f == job.src else f" (of {job.src})"
+                raise UsageError(f"--report {report} is {what} {f}{whose}; choose another report file")
+
+
+def _check_dirs(input_dir: str, out: Path) -> None:
+    """Refuse an output directory inside the input directory: a later run over the input would take outputs
+    for inputs (the same directory is allowed: the plan refuses any output that is an input)."""
+    src = Path(os.path.realpath(input_dir))
+    dst = Path(os.path.realpath(out))
+    if dst != src and src in dst.parents:
+        raise UsageError(f"output directory {out} is inside the input directory {input_dir}: outputs there would "
+                         "be taken for inputs by the next run over it; choose a directory outside it")
 
 
 def _inputs(src: str) -> list[str]:
@@ -160,16 +239,28 @@ def _inputs(src: str) -> list[str]:
     if src == DEFAULT_ENV or not p.is_dir():
         return [src]
     files = sorted(
-        str(f) for f in p.iterdir() if f.suffix.lower() in _IMAGE_EXTS and not f.name.startswith(".")
+        str(f) for f in p.iterdir()
+        if f.suffix.lower() in _IMAGE_EXTS and not f.name.startswith(".") and not f.is_dir()
     )
     if not files:
         raise UsageError(f"no images ({', '.join(sorted(_IMAGE_EXTS))}) in directory {src}")
     return files
 
 
-def cmd_convert(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+@dataclass
+class ConvertPlan:
+    """The whole job of ``torchenv convert``: a task per input to do, and the inputs ``--resume`` skips."""
 
+    tasks: list[dict]  # for convert_task, one per input to do
+    names: list[str]  # the input of each task
+    skipped: list[str]  # inputs whose outputs are complete (--resume)
+    out_dir: Path | None  # the output directory to make, for a directory input
+
+
+def plan_convert(args: argparse.Namespace) -> ConvertPlan:
+    """Plan ``torchenv convert`` from its parsed arguments, refusing bad usage (:class:`UsageError`) before any
+    work: a size option that would be ignored, an output that is an input, two inputs with one output, an
+    output directory inside the input directory, a --report file that is an input or output. Writes nothing."""
     from torchenv.io import CUBE_LAYOUTS
 
     if args.layout is not None and args.layout not in (*CUBE_LAYOUTS, "equirect"):
@@ -189,37 +280,123 @@ def cmd_convert(args: argparse.Namespace) -> int:
     for job in jobs:
         _check_sizes(job, args)
     _check_plan(jobs)
+    if getattr(args, "report", None):
+        _check_report(args.report, jobs)
+    if Path(args.input).is_dir():
+        _check_dirs(args.input, out)
+    plan = ConvertPlan([], [], [], out if many else None)
+    for job in jobs:
+        if getattr(args, "resume", False) and _incomplete(job, args) is None:
+            plan.skipped.append(job.src)
+            continue
+        # --resume replaces what an earlier run left incomplete (planned outputs, never inputs: see the plan)
+        replace = args.overwrite or (getattr(args, "resume", False) and any(map(os.path.lexists, job.outputs)))
+        plan.tasks.append(_task(job, args, replace))
+        plan.names.append(job.src)
+    return plan
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    from torchenv import batch
+
+    try:
+        batch.check_engine(args)  # Ray installed, the cluster answering: before any work
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    plan = plan_convert(args)
+    if plan.out_dir is not None:
+        plan.out_dir.mkdir(parents=True, exist_ok=True)
+    code, _ = batch.run_job("convert", plan.tasks, convert_task, args, names=plan.names, verb="converted",
+                            many=plan.out_dir is not None, skipped=plan.skipped)
+    return code
+
+
+# --------------------------------------------------------------------------------------------- bake
+
+
+def bake_task(task: dict) -> dict:
+    """Bake one input of ``torchenv bake`` (a task of :func:`plan_bake`): the job's pure per-file function.
+
+    :func:`torchenv.bake.bake` writes the EXRs as one all-or-nothing set and ``sh.json`` last, so a rerun (Ray
+    retrying a task whose worker died) finds either no ``sh.json`` or a complete bake.
+    """
+    from torchenv import io
+    from torchenv.bake import bake
+
+    _, env = io.load_env(task["src"], layout=task["layout"], face_size=task["face_size"],
+                         fix_nonfinite=task["fix_nan"])
+    paths = bake(env, task["dst"], order=task["order"], roughness=task["roughness"], lut_size=task["lut_size"],
+                 window=task["window"], progress=task["progress"], overwrite=task["overwrite"])
+    return {"message": f"{len(paths)} files -> {task['dst']}"}
+
+
+def plan_bake(args: argparse.Namespace) -> ConvertPlan:
+    """Plan ``torchenv bake``: one output directory per input (``OUT_DIR/<stem>/`` for a directory of inputs).
+
+    Refused before any work (:class:`UsageError`): two inputs with one stem, an output directory inside the input
+    directory, existing outputs without ``--overwrite`` (``--resume`` skips complete bakes: ``sh.json``, written
+    last, and every EXR present), bad settings."""
+    from torchenv.bake import bake_paths
+    from torchenv.light.specular import check_roughness_values
+
+    if args.order < 0:
+        raise UsageError(f"--order must be >= 0, got {args.order}")
+    try:
+        roughness = check_roughness_values(args.roughness)
+    except ValueError as e:
+        raise UsageError(f"--roughness: {e}") from None
+    inputs = _inputs(args.input)
+    out = Path(args.output)
+    many = Path(args.input).is_dir()
     if many:
-        out.mkdir(parents=True, exist_ok=True)
-    failed: list[tuple[str, str]] = []
-    for job in tqdm(jobs, desc="convert", unit="map", disable=not many or args.quiet):
-        try:
-            what = _convert_one(job, args)
-            if not args.quiet:
-                tqdm.write(f"{job.src}: {what} -> {job.dst}")
-        except Exception as e:  # one bad input does not stop the others; KeyboardInterrupt does
-            failed.append((job.src, _one_line(e)))
-            tqdm.write(f"torchenv convert: error: {job.src}: {_one_line(e)}", file=sys.stderr)
-    if many:  # one input: its error line says it all
-        print(
-            f"converted {len(inputs) - len(failed)} of {len(inputs)}"
-            + ("; failed: " + ", ".join(s for s, _ in failed) if failed else ""),
-            file=sys.stderr if failed else sys.stdout,
-        )
-    return 1 if failed else 0
+        _check_dirs(args.input, out)
+    dests: dict[str, str] = {}
+    plan = ConvertPlan([], [], [], out if many else None)
+    for src in inputs:
+        dst = out / Path(src).stem if many else out
+        key = os.path.realpath(dst)
+        if key in dests:
+            raise UsageError(f"inputs {dests[key]} and {src} would both bake into {dst}; rename one")
+        dests[key] = src
+        files = list(bake_paths(dst, roughness).values())
+        if getattr(args, "resume", False) and all(map(os.path.exists, files)):
+            plan.skipped.append(src)
+            continue
+        existing = [str(f) for f in files if os.path.lexists(f)]
+        if existing and not (args.overwrite or getattr(args, "resume", False)):
+            raise UsageError(f"refusing to overwrite {existing[0]} (and {len(existing) - 1} more) baked from {src}; "
+                             "pass --overwrite (or --resume to skip complete bakes)")
+        plan.tasks.append({"src": src, "dst": str(dst), "layout": args.layout, "face_size": DEFAULT_FACE,
+                           "fix_nan": args.fix_nan, "order": args.order, "roughness": list(roughness),
+                           "lut_size": args.lut_size, "window": args.window, "overwrite": bool(existing),
+                           "progress": not many and not args.quiet and args.engine == "local"})
+        plan.names.append(src)
+    return plan
+
+
+def cmd_bake(args: argparse.Namespace) -> int:
+    from torchenv import batch
+
+    try:
+        batch.check_engine(args)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    plan = plan_bake(args)
+    if plan.out_dir is not None:
+        plan.out_dir.mkdir(parents=True, exist_ok=True)
+    code, _ = batch.run_job("bake", plan.tasks, bake_task, args, names=plan.names, verb="baked",
+                            many=plan.out_dir is not None, skipped=plan.skipped)
+    return code
 
 
 # --------------------------------------------------------------------------------------------- main
 
 
 def _one_line(e: BaseException) -> str:
-    """The message of ``e`` on one line; the type is named where the message alone would not say what failed."""
-    msg = " ".join(str(e).split())
-    if isinstance(e, MemoryError):
-        return "out of memory" + (f": {msg}" if msg else "")
-    if isinstance(e, (UsageError, OSError, ValueError, TypeError)) and msg:
-        return msg
-    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+    """The message of ``e`` on one line (:func:`torchenv.batch.one_line`)."""
+    from torchenv.batch import one_line
+
+    return one_line(e)
 
 
 @contextlib.contextmanager
@@ -291,7 +468,26 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_fix_nan(c)
     c.add_argument("--quiet", action="store_true")
+    from torchenv.batch import add_engine_options
+
+    add_engine_options(c)
     c.set_defaults(func=cmd_convert)
+
+    b = sub.add_parser("bake", help="bake the image-based lighting of environment maps: SH coefficients (JSON), "
+                                     "GGX prefiltered specular levels (EXR), the split-sum BRDF table (EXR)")
+    b.add_argument("input", help=f"an environment map (equirect or cube), a directory of them, or {DEFAULT_ENV}")
+    b.add_argument("output", help="output directory (one subdirectory per input when the input is a directory)")
+    b.add_argument("--order", type=int, default=2, help="SH order of sh.json (default 2)")
+    b.add_argument("--roughness", type=float, nargs="+", default=[0.0, 0.2, 0.4, 0.6, 0.8, 1.0], metavar="R",
+                   help="stored roughness levels, increasing in [0, 1] (default 0 0.2 0.4 0.6 0.8 1)")
+    b.add_argument("--lut-size", type=int, default=64, help="texels per side of the BRDF table (default 64)")
+    b.add_argument("--window", choices=("hanning", "lanczos"), help="SH window of the irradiance (default none)")
+    b.add_argument("--layout", help="input layout when the aspect ratio or the name cannot tell")
+    b.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    add_fix_nan(b)
+    b.add_argument("--quiet", action="store_true")
+    add_engine_options(b)
+    b.set_defaults(func=cmd_bake)
 
     try:
         from torchenv.demo import add_demo_commands
@@ -315,7 +511,7 @@ def add_fix_nan(p: argparse.ArgumentParser) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("height", "face_size", "size", "views", "env_size"):
+    for name in ("height", "face_size", "size", "views", "env_size", "num_cpus", "lut_size"):
         v = getattr(args, name, None)
         if v is not None and v < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {v}")

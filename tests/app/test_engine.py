@@ -1,0 +1,297 @@
+"""Issue 13, batch jobs without starting Ray: the engine interface, the local engine, --resume, and bad input
+(refused before any work, or failing only its own task). The Ray runs are in test_ray.py."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchenv import batch, io
+from torchenv.cli import main
+
+
+def _equi(h=8, seed=0):
+    return torch.rand(1, 3, h, 2 * h, generator=torch.Generator().manual_seed(seed)) + 0.5
+
+
+def _run(capsys, *args: str) -> tuple[int, str, str]:
+    code = main(list(args))
+    got = capsys.readouterr()
+    return code, got.out, got.err
+
+
+def _error_line(err: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def _snapshot(d: Path) -> dict[str, tuple[bytes, int, int]]:
+    return {str(p.relative_to(d)): (p.read_bytes(), p.stat().st_ino, p.stat().st_mtime_ns)
+            for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture
+def maps(tmp_path: Path) -> Path:
+    d = tmp_path / "in"
+    d.mkdir()
+    for i in range(3):
+        io.write_equirect(d / f"e{i}.exr", _equi(8, i))
+    return d
+
+
+# --------------------------------------------------------------------------------------------- the engine
+
+
+def _double(task: dict) -> dict:
+    if task["x"] < 0:
+        raise ValueError(f"negative x\n  {task['x']}")
+    return {"y": 2 * task["x"]}
+
+
+def test_run_tasks_local_gives_one_result_per_task_in_order_and_a_failure_stays_its_own():
+    seen = []
+    got = batch.run_tasks([{"x": 1}, {"x": -1}, {"x": 3}], _double, on_result=seen.append)
+    assert [(r.index, r.ok, r.record, r.error) for r in got] == [
+        (0, True, {"y": 2}, ""), (1, False, {}, "negative x -1"), (2, True, {"y": 6}, "")]
+    assert seen == got and {r.node for r in got} == {"local"} and {r.pid for r in got} == {os.getpid()}
+    assert batch.run_tasks([], _double) == []
+
+
+def _path_result(task: dict) -> dict:
+    return {"out": Path(task["x"])}
+
+
+def test_tasks_and_results_must_be_json_on_either_engine():
+    with pytest.raises(TypeError, match="not JSON serializable"):
+        batch.run_tasks([{"x": Path("a")}], _double)  # refused before any task runs
+    (got,) = batch.run_tasks([{"x": "a"}], _path_result)
+    assert not got.ok and "Path is not JSON serializable" in got.error
+
+
+def test_run_tasks_refuses_unknown_engines_and_ray_options_on_the_local_engine():
+    with pytest.raises(ValueError, match="unknown engine 'spark'; use one of local, ray"):
+        batch.run_tasks([], _double, engine="spark")
+    with pytest.raises(ValueError, match="options of the ray engine"):
+        batch.run_tasks([], _double, address="auto")
+    with pytest.raises(ValueError, match="num_cpus must be >= 1, got 0"):
+        batch.run_tasks([], _double, engine="ray", num_cpus=0)
+
+
+def test_an_interrupt_stops_the_local_engine():
+    def interrupted(task: dict) -> dict:
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        batch.run_tasks([{"x": 1}], interrupted)
+
+
+@pytest.mark.parametrize("address, words", [
+    ("head", "is not auto, host:port or ray://host:port"),
+    ("ray://head:99999", "is not auto, host:port or ray://host:port"),
+    ("http://head:6379", "is not auto, host:port or ray://host:port"),
+])
+def test_parse_address_refuses_malformed_addresses(address: str, words: str):
+    with pytest.raises(batch.EngineError, match=words):
+        batch.parse_address(address)
+    assert batch.parse_address("[::1]:6379") == ("", "::1", 6379)
+
+
+# --------------------------------------------------------------------------------------------- convert, local
+
+
+def test_local_engine_is_the_default_and_converts_a_directory(maps: Path, tmp_path: Path, capsys):
+    before = _snapshot(maps)
+    code, out, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"))
+    assert code == 0 and "converted 3 of 3" in out and err.count("->") == 0
+    assert out.count("equirect -> cube 8^2 (hcross) -> ") == 3
+    assert sorted(os.listdir(tmp_path / "out")) == ["e0.exr", "e1.exr", "e2.exr"]
+    from torchenv.core.conversion import equirect_to_cube
+
+    got = io.read_cube(tmp_path / "out" / "e1.exr")
+    assert torch.equal(got, equirect_to_cube(io.read_equirect(maps / "e1.exr"), 8))
+    assert _snapshot(maps) == before
+
+
+def test_resume_skips_complete_outputs_and_redoes_missing_and_incomplete_ones(maps: Path, tmp_path: Path, capsys):
+    out = tmp_path / "out"
+    io.write_cube(maps / "f.exr", torch.rand(1, 6, 3, 4, 4) + 0.1)  # a cube input: its outputs are equirect
+    assert main(["convert", str(maps), str(out), "--quiet", "--out-layout", "faces"]) == 0
+    assert len(os.listdir(out)) == 3 * 6 + 1
+    kept = _snapshot(out)
+    (out / "e0_px.exr").unlink()  # a face set whose writer was killed between two faces
+    data = (out / "e1_nz.exr").read_bytes()
+    (out / "e1_nz.exr").write_bytes(data[: len(data) // 2])  # truncated by another program
+    io.write_equirect(out / "f.exr", _equi(2), overwrite=True)  # another size than planned (4 high)
+    code, out_text, _ = _run(capsys, "convert", str(maps), str(out), "--out-layout", "faces", "--resume")
+    assert code == 0 and "converted 4 of 4 (1 already complete)" in out_text
+    assert "e2.exr" not in out_text.replace("converted", "")  # skipped: its outputs are complete
+    now = _snapshot(out)
+    assert all(now[f] == kept[f] for f in kept if f.startswith("e2_"))  # not even rewritten
+    fresh = tmp_path / "fresh"
+    assert main(["convert", str(maps), str(fresh), "--quiet", "--out-layout", "faces"]) == 0
+    for name in ("e0_{face}.exr", "e1_{face}.exr"):
+        assert torch.equal(io.read_cube(out / name), io.read_cube(fresh / name))
+    assert torch.equal(io.read_equirect(out / "f.exr"), io.read_equirect(fresh / "f.exr"))
+    assert sorted(os.listdir(out)) == sorted(os.listdir(fresh))  # no temporary files
+    # Without --resume an existing output is refused, as before; with it all is complete now.
+    assert main(["convert", str(maps), str(out), "--out-layout", "faces", "--quiet"]) == 1
+    code, out_text, _ = _run(capsys, "convert", str(maps), str(out), "--out-layout", "faces", "--resume")
+    assert code == 0 and "converted 4 of 4 (4 already complete)" in out_text
+
+
+def test_report_names_every_input_its_status_and_where_it_ran(maps: Path, tmp_path: Path, capsys):
+    import json
+
+    (maps / "bad.exr").write_bytes(b"x")
+    report = tmp_path / "report.json"
+    report.write_text("old")  # replaced
+    assert _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--quiet", "--report", str(report))[0] == 1
+    got = json.loads(report.read_text())
+    assert (got["command"], got["engine"], got["total"], got["failed"]) == ("convert", "local", 4, 1)
+    assert [t["input"] for t in got["tasks"]] == [str(maps / f) for f in ("bad.exr", "e0.exr", "e1.exr", "e2.exr")]
+    assert [t["ok"] for t in got["tasks"]] == [False, True, True, True] and "cannot open" in got["tasks"][0]["error"]
+    assert {t["node"] for t in got["tasks"]} == {"local"} and all(t["seconds"] > 0 for t in got["tasks"])
+    assert [f for f in os.listdir(tmp_path) if ".tmp-" in f] == []
+    before = _snapshot(maps)
+    for bad in (maps / "e1.exr", tmp_path / "out2" / "e0.exr"):
+        code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out2"), "--report", str(bad))
+        assert code == 2 and f"--report {bad} is " in _error_line(err)
+    assert _snapshot(maps) == before and not (tmp_path / "out2").exists()
+
+
+# --------------------------------------------------------------------------------------------- bad input
+
+
+def test_unreadable_files_fail_only_their_own_task(maps: Path, tmp_path: Path, capsys):
+    (maps / "garbage.exr").write_bytes(b"not an image at all")
+    (maps / "empty.png").write_bytes(b"")
+    (maps / "wide.exr").unlink(missing_ok=True)
+    io.write_image(maps / "wide.exr", torch.rand(3, 5, 7))  # neither 2:1 nor a cube layout
+    (maps / "sub.exr").mkdir()  # a directory named like an image is not an input
+    before = _snapshot(maps)
+    code, out, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--quiet")
+    summary = err.strip().splitlines()[-1]
+    assert code == 1 and summary.startswith("converted 3 of 6; failed: ")
+    for name in ("empty.png", "garbage.exr", "wide.exr"):
+        assert str(maps / name) in summary
+        assert sum(f"error: {maps / name}: " in line for line in err.splitlines()) == 1
+    assert "sub.exr" not in err and "Traceback" not in err
+    assert sorted(os.listdir(tmp_path / "out")) == ["e0.exr", "e1.exr", "e2.exr"]
+    assert _snapshot(maps) == before
+
+
+def test_an_empty_directory_is_refused(tmp_path: Path, capsys):
+    (tmp_path / "in").mkdir()
+    (tmp_path / "in" / "notes.txt").write_text("no maps here")
+    for engine in ("local", "ray"):
+        code, _, err = _run(capsys, "convert", str(tmp_path / "in"), str(tmp_path / "out"), "--engine", engine)
+        assert code == 2 and "no images (" in _error_line(err) and str(tmp_path / "in") in err
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_output_directory_inside_the_input_directory_is_refused(maps: Path, capsys):
+    before = _snapshot(maps)
+    for out in (maps / "cubes", maps / "a" / "b"):
+        code, _, err = _run(capsys, "convert", str(maps), str(out), "--engine", "ray")
+        line = _error_line(err)
+        assert code == 2 and f"output directory {out} is inside the input directory {maps}" in line
+        assert not out.exists()
+    (maps.parent / "link").symlink_to(maps, target_is_directory=True)  # seen through links too
+    code, _, err = _run(capsys, "convert", str(maps), str(maps.parent / "link" / "cubes"))
+    assert code == 2 and "is inside the input directory" in _error_line(err)
+    assert _snapshot(maps) == before
+
+
+def test_two_inputs_with_one_output_name_are_refused_before_ray_starts(maps: Path, tmp_path: Path, capsys):
+    io.write_equirect(maps / "e0.hdr", _equi(8, 7))
+    start = time.perf_counter()
+    code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--engine", "ray")
+    line = _error_line(err)
+    assert code == 2 and str(maps / "e0.exr") in line and str(maps / "e0.hdr") in line
+    assert str(tmp_path / "out" / "e0.exr") in line and not (tmp_path / "out").exists()
+    assert time.perf_counter() - start < 30  # planned and refused, no cluster started (that takes seconds)
+
+
+def test_ray_options_need_the_ray_engine(maps: Path, tmp_path: Path, capsys):
+    for extra in (["--address", "auto"], ["--num-cpus", "2"]):
+        code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), *extra)
+        assert code == 2 and f"{extra[0]} is an option of --engine ray" in _error_line(err)
+    with pytest.raises(SystemExit):
+        main(["convert", str(maps), str(tmp_path / "out"), "--engine", "ray", "--num-cpus", "0"])
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_missing_ray_is_a_clear_error_naming_the_extra(maps: Path, tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
+    code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--engine", "ray")
+    line = _error_line(err)
+    assert code == 1 and "--engine ray needs Ray Data" in line and 'pip install -e ".[ray]"' in line
+    assert not (tmp_path / "out").exists()
+    assert main(["convert", str(maps), str(tmp_path / "out"), "--quiet"]) == 0  # the local engine needs no Ray
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_an_unreachable_address_is_a_clear_error_in_bounded_time(maps: Path, tmp_path: Path, capsys, monkeypatch):
+    monkeypatch.setattr(batch, "CONNECT_TIMEOUT_S", 0.5)
+    port = _free_port()  # nothing listens there: refused at once
+    silent = socket.socket()  # accepts connections, never answers: ray.init would wait forever
+    silent.bind(("127.0.0.1", 0))
+    silent.listen(8)
+    try:
+        for address, words in [
+            (f"127.0.0.1:{port}", f"cannot reach a Ray cluster at 127.0.0.1:{port}: "),
+            (f"ray://127.0.0.1:{port}", "cannot reach a Ray cluster at ray://127.0.0.1:"),
+            (f"127.0.0.1:{silent.getsockname()[1]}", "did not answer within 0.5 s"),
+            ("nonsense", "is not auto, host:port or ray://host:port"),
+        ]:
+            start = time.perf_counter()
+            code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--engine", "ray",
+                                "--address", address)
+            assert code == 1 and words in _error_line(err), (address, err)
+            assert time.perf_counter() - start < 20, address  # mostly importing Ray
+    finally:
+        silent.close()
+    assert not (tmp_path / "out").exists()
+
+
+def test_address_auto_without_a_running_cluster_is_a_clear_error(maps: Path, tmp_path: Path, capsys,
+                                                                  monkeypatch):
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setenv("RAY_TMPDIR", str(tmp_path / "no-ray-here"))
+    code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--engine", "ray", "--address", "auto")
+    assert code == 1 and "--address auto found no running Ray cluster" in _error_line(err)
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_http_server_is_not_taken_for_a_ray_cluster(tmp_path: Path):
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def answer() -> None:
+        conn, _ = srv.accept()
+        with conn:
+            conn.recv(64)
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\n\r\n")
+
+    t = threading.Thread(target=answer, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(batch.EngineError, match="answered, but not as a Ray cluster"):
+            batch.check_reachable(f"127.0.0.1:{srv.getsockname()[1]}", timeout=5)
+    finally:
+        t.join(timeout=5)
+        srv.close()

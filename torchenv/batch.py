@@ -1,0 +1,452 @@
+"""Batch jobs: one job description (a list of per-file tasks and a pure function per task), two engines.
+
+A directory command (``torchenv convert``, and every later one such as ``torchenv bake``) plans its whole job
+first: a list of tasks, each a plain JSON-able ``dict`` (the input, its outputs, the options), and one
+top-level function ``fn(task) -> dict`` that does one task and returns a JSON-able result record. Then
+:func:`run_tasks` runs them:
+
+- ``engine='local'``: one after the other in this process (the default; the CLI's progress bar and summary);
+- ``engine='ray'``: with Ray Data, ``ray.data.from_items(tasks).map(...)``, one block (so one Ray task) per
+  input, on a Ray cluster started here (``address=None``) or joined (``address='auto'``, ``'host:port'``,
+  ``'ray://host:port'``). Ray is imported only then (``pip install -e ".[ray]"``).
+
+Either way every task gives one :class:`TaskResult`, in task order. A task whose function raises fails alone
+(its one-line error is in its result); a Ray worker that dies (killed, out of memory) is retried by Ray up to
+``max_retries`` times, then that task fails alone too. ``fn`` must therefore be safe to run again: the
+commands write each output atomically (a temporary file, then a link), so a rerun finds either nothing or a
+complete file. On a cluster every node must see the inputs and outputs at the same paths (a shared
+filesystem) and have torchenv installed.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import sys
+import time
+import warnings
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+ENGINES = ("local", "ray")
+RAY_EXTRA = 'pip install -e ".[ray]"'
+CONNECT_TIMEOUT_S = 10.0  # an --address that does not answer the handshake within this long is refused
+DEFAULT_MAX_RETRIES = 3  # reruns of a task whose Ray worker died, before that task fails
+
+
+class EngineError(Exception):
+    """The engine cannot run at all (Ray missing, a cluster that cannot be reached); the message says why."""
+
+
+@dataclass
+class TaskResult:
+    """What one task gave: ``record`` (the task function's result) when ``ok``, else ``error`` (one line).
+
+    ``node`` is the Ray node id that ran the task (``'local'`` for the local engine), ``pid`` its process,
+    ``start`` when it began (``time.time()``), ``seconds`` its wall time, ``notes`` the warnings it raised
+    (those of a Ray task, which the caller shows; a local task's warnings show as they happen).
+    """
+
+    index: int
+    ok: bool
+    record: dict[str, Any] = field(default_factory=dict)
+    error: str = ""
+    node: str = "local"
+    pid: int = 0
+    start: float = 0.0
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+
+def one_line(e: BaseException) -> str:
+    """The message of ``e`` on one line; the type is named where the message alone would not say what failed.
+
+    Example:
+        >>> one_line(ValueError("bad\\n  size"))
+        'bad size'
+        >>> one_line(MemoryError())
+        'out of memory'
+        >>> one_line(KeyError("x"))
+        "KeyError: 'x'"
+    """
+    msg = " ".join(str(e).split())
+    if isinstance(e, MemoryError):
+        return "out of memory" + (f": {msg}" if msg else "")
+    if isinstance(e, (OSError, ValueError, TypeError, EngineError)) and msg:
+        return msg
+    if type(e).__name__ == "UsageError" and msg:  # the CLI's, without importing it
+        return msg
+    return f"{type(e).__name__}: {msg}" if msg else type(e).__name__
+
+
+def _call(fn: Callable[[dict], Mapping], index: int, task: dict, node: str = "local") -> TaskResult:
+    """Run one task; an exception becomes its failed result (KeyboardInterrupt and SystemExit pass)."""
+    began, start = time.time(), time.perf_counter()
+    try:
+        # Through JSON on either engine, so that a result that could not travel back from a Ray worker fails
+        # with the local engine too.
+        record, ok, error = json.loads(json.dumps(dict(fn(task)))), True, ""
+    except Exception as e:  # one bad input fails only its own task
+        record, ok, error = {}, False, one_line(e)
+    return TaskResult(index, ok, record=record, error=error, node=node, pid=os.getpid(), start=began,
+                      seconds=time.perf_counter() - start)
+
+
+def run_tasks(
+    tasks: Sequence[Mapping[str, Any]],
+    fn: Callable[[dict], Mapping[str, Any]],
+    *,
+    engine: str = "local",
+    address: str | None = None,
+    num_cpus: int | None = None,
+    max_retries: int = DEFAULT_MAX_RETRIES,
+    connect_timeout: float = CONNECT_TIMEOUT_S,
+    on_result: Callable[[TaskResult], None] | None = None,
+) -> list[TaskResult]:
+    """Run ``fn`` on every task with ``engine``; one :class:`TaskResult` per task, in task order.
+
+    Args:
+        tasks: JSON-able dicts, one per input (they travel to Ray workers as JSON).
+        fn: a top-level (importable) function ``fn(task) -> dict`` with a JSON-able result; it must be safe to
+            run twice on one task (Ray reruns the task of a worker that died).
+        engine: ``'local'`` (in this process, in order) or ``'ray'`` (Ray Data).
+        address: Ray only: ``None`` starts Ray on this machine; ``'auto'``, ``'host:port'`` (the head's GCS
+            port, 6379 by default) or ``'ray://host:port'`` (Ray Client) joins a running cluster, after a
+            handshake bounded by ``connect_timeout`` seconds.
+        num_cpus: Ray only: the CPUs of the Ray started here, or the most tasks at once on a joined cluster.
+            Each Ray task takes one CPU and runs torch with one thread.
+        max_retries: Ray only: reruns of a task whose worker died, before it fails.
+        on_result: called in this process with each result as it arrives (completion order for Ray).
+
+    Raises:
+        ValueError: an unknown engine, or Ray options with the local engine. EngineError: Ray is not installed,
+            or the cluster cannot be reached.
+
+    Example:
+        >>> from torchenv.batch import run_tasks
+        >>> [(r.ok, r.record) for r in run_tasks([{"x": 2}, {"x": 3}], _square)]
+        [(True, {'y': 4}), (True, {'y': 9})]
+        >>> run_tasks([{"x": "a"}], _square)[0].error
+        "can't multiply sequence by non-int of type 'str'"
+    """
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
+    if num_cpus is not None and num_cpus < 1:
+        raise ValueError(f"num_cpus must be >= 1, got {num_cpus}")
+    if engine == "local":
+        if address is not None or num_cpus is not None:
+            raise ValueError("address and num_cpus are options of the ray engine (engine='ray')")
+        results = []
+        # Each task through JSON, as it travels to a Ray worker: what works here works there.
+        for i, task in enumerate([json.loads(json.dumps(dict(t))) for t in tasks]):
+            results.append(_call(fn, i, task))
+            if on_result is not None:
+                on_result(results[-1])
+        return results
+    return _run_ray(tasks, fn, address, num_cpus, max_retries, connect_timeout, on_result)
+
+
+def _square(task: dict) -> dict:  # the doctest's task function
+    return {"y": task["x"] * task["x"]}
+
+
+# --------------------------------------------------------------------------------------------- ray
+
+
+def _import_ray() -> Any:
+    try:
+        import ray
+        import ray.data  # noqa: F401  (the extra is ray[data])
+    except ImportError as e:
+        raise EngineError(f"--engine ray needs Ray Data, which is not installed ({one_line(e)}): {RAY_EXTRA}") from e
+    return ray
+
+
+def parse_address(address: str) -> tuple[str, str, int]:
+    """``(scheme, host, port)`` of a Ray address: ``'host:port'``, ``'ray://host:port'`` or ``'[v6]:port'``.
+
+    Example:
+        >>> parse_address("ray://head:10001"), parse_address("10.0.0.5:6379")
+        (('ray://', 'head', 10001), ('', '10.0.0.5', 6379))
+    """
+    scheme = "ray://" if address.startswith("ray://") else ""
+    rest = address[len(scheme):].rstrip("/")
+    host, sep, port = rest.rpartition(":")
+    host = host[1:-1] if host.startswith("[") and host.endswith("]") else host
+    bad_host = not host or any(c in host for c in "/@ ") or (":" in host and not rest.startswith("["))
+    if not sep or bad_host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise EngineError(f"--address {address!r} is not auto, host:port or ray://host:port")
+    return scheme, host, int(port)
+
+
+def _resolve_auto() -> str | None:
+    """The address ``'auto'`` stands for: $RAY_ADDRESS, else the cluster ``ray start`` recorded on this machine."""
+    env = os.environ.get("RAY_ADDRESS", "")
+    if env and env != "auto":
+        return env
+    try:  # written by `ray start --head`, read by ray.init(address="auto") too
+        with open(os.path.join(os.environ.get("RAY_TMPDIR", "/tmp/ray"), "ray_current_cluster")) as f:
+            return f.read().strip() or None
+    except OSError:
+        return None
+
+
+# The HTTP/2 connection preface and an empty SETTINGS frame: Ray's GCS and Ray Client servers are gRPC (HTTP/2)
+# and answer with a SETTINGS frame at once. A TCP connect alone is not enough: a port that accepts and never
+# answers leaves ray.init waiting forever.
+_H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n" + b"\x00\x00\x00\x04\x00\x00\x00\x00\x00"
+
+
+def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
+    """Raise :class:`EngineError` unless a gRPC server answers at the Ray ``address`` within ``timeout`` s."""
+    _, host, port = parse_address(address)
+    deadline = time.monotonic() + timeout
+    try:
+        with socket.create_connection((host, port), timeout=timeout) as s:
+            s.settimeout(max(0.1, deadline - time.monotonic()))
+            s.sendall(_H2_PREFACE)
+            head = s.recv(9)
+    except TimeoutError:
+        raise EngineError(f"Ray cluster at {address} did not answer within {timeout:g} s (check the address, "
+                          "and that `ray start --head` runs there)") from None
+    except OSError as e:
+        raise EngineError(f"cannot reach a Ray cluster at {address}: {one_line(e)} (check the address, and that "
+                          "`ray start --head` runs there)") from None
+    if len(head) < 9 or head[3] != 0x04:  # not an HTTP/2 SETTINGS frame: not a gRPC server
+        raise EngineError(f"{address} answered, but not as a Ray cluster (Ray's GCS port is 6379 by default, "
+                          "Ray Client's 10001 with ray://)")
+
+
+def _ray_row(row: dict, fn: Callable, threads: int) -> dict:
+    """One Ray Data row: the task in, its result out, both as JSON (no Arrow schema to agree on)."""
+    import OpenImageIO as oiio
+    import ray
+    import torch
+
+    # As many threads as the task has CPUs, in torch and in the image codecs: tasks side by side do not
+    # oversubscribe the node's cores.
+    torch.set_num_threads(threads)
+    oiio.attribute("threads", threads)
+    oiio.attribute("exr_threads", threads)
+    node = ray.get_runtime_context().get_node_id()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = _call(fn, int(row["index"]), json.loads(row["task"]), node=node)
+    result.notes = [str(w.message) for w in caught]
+    return {"index": result.index, "result": json.dumps(asdict(result))}
+
+
+def _target(address: str) -> str:
+    """The address to join for ``--address``: ``auto`` resolved, or as given."""
+    if address != "auto":
+        return address
+    target = _resolve_auto()
+    if target is None:
+        raise EngineError("--address auto found no running Ray cluster on this machine (none started with "
+                          "`ray start --head`, and RAY_ADDRESS is unset); give host:port, or leave --address out "
+                          "to start Ray here")
+    return target
+
+
+class _DroppedBlocks(logging.Filter):
+    """Keeps the exceptions of the blocks Ray Data drops (it logs each one); lets no record through."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.errors: list[str] = []
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and record.exc_info[1] is not None:
+            self.errors.append(one_line(record.exc_info[1]))
+        return False
+
+    def why(self) -> str:
+        if not self.errors:
+            return "its Ray worker died (killed, or out of memory?); see the Ray logs"
+        common = max(set(self.errors), key=self.errors.count)
+        return common if len(common) < 300 else common[:297] + "..."
+
+
+def _connect(ray: Any, address: str | None, num_cpus: int | None, timeout: float) -> bool:
+    """Start or join Ray; True when this call started it (and so shuts it down)."""
+    if ray.is_initialized():  # a caller (a notebook, a test) that already chose its cluster
+        return False
+    kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.ERROR, "configure_logging": True}
+    if address is None:
+        ray.init(num_cpus=num_cpus, include_dashboard=False, **kwargs)
+        return True
+    target = _target(address)
+    check_reachable(target, timeout)
+    if target.startswith("ray://"):
+        try:
+            import grpc  # noqa: F401  (Ray Client needs it; ray[data] does not bring it)
+        except ImportError:
+            raise EngineError(f"--address {address} uses Ray Client, which needs pip install 'ray[client]'; or "
+                              "give the head's GCS address host:6379") from None
+    try:
+        ray.init(address=target, **kwargs)
+    except (ConnectionError, RuntimeError) as e:
+        raise EngineError(f"cannot join the Ray cluster at {target}: {one_line(e)}") from None
+    return True
+
+
+def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | None, num_cpus: int | None,
+             max_retries: int, timeout: float, on_result: Callable[[TaskResult], None] | None) -> list[TaskResult]:
+    ray = _import_ray()
+    rows = [{"index": i, "task": json.dumps(dict(t))} for i, t in enumerate(tasks)]
+    if not rows:
+        return []
+    started = _connect(ray, address, num_cpus, timeout)
+    ctx = ray.data.DataContext.get_current()
+    # The CLI shows its own progress; a task that fails for good is reported as failed, the others go on.
+    ours = {"enable_progress_bars": False, "print_on_execution_start": False, "max_errored_blocks": -1}
+    saved = {k: getattr(ctx, k) for k in ours}
+    try:
+        for k, v in ours.items():
+            setattr(ctx, k, v)
+        ds = ray.data.from_items(rows, override_num_blocks=len(rows))  # one block, so one Ray task, per input
+        with warnings.catch_warnings():
+            # Ray 2.61 deprecates passing Ray's task options through map() without offering max_retries by name
+            warnings.filterwarnings("ignore", message=".*ray_remote_args.* is deprecated")
+            ds = ds.map(_ray_row, fn_kwargs={"fn": fn, "threads": 1}, num_cpus=1, max_retries=max_retries,
+                        concurrency=num_cpus if address is not None else None)
+        got: dict[int, TaskResult] = {}
+        # Ray Data logs each dropped block with its traceback: keep the errors (for the tasks that never gave a
+        # result), print nothing (the result of each task says it in one line).
+        dropped = _DroppedBlocks()
+        # Ray Data's console handlers (its session log files keep everything)
+        consoles = [h for h in logging.getLogger("ray.data").handlers if type(h) is not logging.FileHandler
+                    and isinstance(h, logging.StreamHandler) and "File" not in type(h).__name__]
+        for h in consoles:
+            h.addFilter(dropped)
+        try:
+            for row in ds.iter_rows():
+                res = TaskResult(**json.loads(row["result"]))
+                got[res.index] = res
+                if on_result is not None:
+                    on_result(res)
+        finally:
+            for h in consoles:
+                h.removeFilter(dropped)
+    finally:
+        for k, v in saved.items():  # the caller's settings, for a Ray session that outlives the job
+            setattr(ctx, k, v)
+        if started:
+            ray.shutdown()
+    results = []
+    for i in range(len(rows)):
+        if i not in got:  # its Ray task failed on every try (Ray Data dropped the block)
+            got[i] = TaskResult(i, False, error=f"its Ray task failed {max_retries + 1} times: {dropped.why()}",
+                                node="")
+            if on_result is not None:
+                on_result(got[i])
+        results.append(got[i])
+    return results
+
+
+# --------------------------------------------------------------------------------------------- command line
+
+
+def add_engine_options(p: Any) -> None:
+    """The engine options of every directory command (an ``argparse`` parser ``p``); see :func:`run_job`."""
+    p.add_argument("--engine", choices=ENGINES, default="local",
+                   help="local (default: one input after another in this process) or ray (Ray Data: every input "
+                   f"a Ray task, on this machine or on the cluster of --address; needs {RAY_EXTRA})")
+    p.add_argument("--address", metavar="ADDR",
+                   help="with --engine ray, join this running Ray cluster: auto (the one `ray start` runs here, "
+                   "or $RAY_ADDRESS), HOST:PORT (the head's GCS port, 6379 by default) or ray://HOST:PORT (Ray "
+                   "Client); by default Ray starts on this machine for the job. Every node must see the inputs and "
+                   "outputs at the same paths")
+    p.add_argument("--num-cpus", type=int, metavar="N",
+                   help="with --engine ray, the CPUs of the Ray started here (default: all), or the most tasks at "
+                   "once on the cluster of --address; each task uses one CPU (one torch thread)")
+    p.add_argument("--report", metavar="FILE",
+                   help="write a JSON report of the job to FILE (replaced if it exists): per input its status, "
+                   "error, the Ray node and process that ran it, and its seconds")
+    p.add_argument("--resume", action="store_true",
+                   help="skip inputs whose outputs all exist and are complete (readable, of the planned size); "
+                   "the others are done again, replacing any incomplete output")
+
+
+def check_engine(args: Any) -> None:
+    """Refuse engine options that do not go together, and (``--engine ray``) a missing Ray or unreachable
+    ``--address``, before any work: ValueError for bad usage, :class:`EngineError` otherwise."""
+    if args.engine != "ray":
+        given = [o for o, v in (("--address", args.address), ("--num-cpus", args.num_cpus)) if v is not None]
+        if given:
+            raise ValueError(f"{' and '.join(given)} {'is an option' if len(given) == 1 else 'are options'} of "
+                             "--engine ray")
+        return
+    if args.num_cpus is not None and args.num_cpus < 1:
+        raise ValueError(f"--num-cpus must be >= 1, got {args.num_cpus}")
+    _import_ray()
+    if args.address is not None:
+        check_reachable(_target(args.address), CONNECT_TIMEOUT_S)
+
+
+def write_report(path: str, command: str, engine: str, results: Sequence[TaskResult], names: Sequence[str],
+                 skipped: Sequence[str] = ()) -> None:
+    """Write the JSON report of a job to ``path`` atomically (a temporary file, then a rename)."""
+    report = {"command": command, "engine": engine, "total": len(results) + len(skipped),
+              "failed": sum(not r.ok for r in results), "skipped": list(skipped),
+              "tasks": [{"input": names[r.index], **asdict(r)} for r in results]}
+    tmp = f"{path}.tmp-{os.getpid()}"
+    try:
+        with open(tmp, "w") as f:
+            json.dump(report, f, indent=1)
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.remove(tmp)
+
+
+def run_job(
+    command: str,
+    tasks: Sequence[Mapping[str, Any]],
+    fn: Callable[[dict], Mapping[str, Any]],
+    args: Any,
+    *,
+    names: Sequence[str],
+    verb: str,
+    many: bool,
+    skipped: Sequence[str] = (),
+) -> tuple[int, list[TaskResult]]:
+    """Run a command's tasks with ``args.engine`` and print what the CLI prints; ``(exit status, results)``.
+
+    Each task's record may hold ``'message'``, printed as ``NAME: MESSAGE`` unless ``args.quiet``; a failed task
+    prints ``torchenv COMMAND: error: NAME: ERROR``. With ``many`` (a directory of inputs) there is a progress
+    bar and a last line ``VERB K of N`` (``N`` counts the ``skipped`` inputs too), naming any failed inputs.
+    The status is 1 if any task failed, else 0.
+    """
+    from tqdm import tqdm
+
+    quiet = getattr(args, "quiet", False)
+    total = len(tasks) + len(skipped)
+    bar = tqdm(total=len(tasks), desc=command, unit="map", disable=not many or quiet)
+
+    def show(res: TaskResult) -> None:
+        for note in res.notes:  # a Ray task's warnings (a local task's show as they happen)
+            tqdm.write(f"torchenv {command}: {note}", file=sys.stderr)
+        if res.ok and not quiet and res.record.get("message"):
+            tqdm.write(f"{names[res.index]}: {res.record['message']}")
+        elif not res.ok:
+            tqdm.write(f"torchenv {command}: error: {names[res.index]}: {res.error}", file=sys.stderr)
+        bar.update(1)
+
+    try:
+        results = run_tasks(tasks, fn, engine=args.engine, address=getattr(args, "address", None),
+                            num_cpus=getattr(args, "num_cpus", None), on_result=show)
+    finally:
+        bar.close()
+    failed = [names[r.index] for r in results if not r.ok]
+    if getattr(args, "report", None):
+        write_report(args.report, command, args.engine, results, names, skipped)
+    if many:  # one input: its error line says it all
+        print(f"{verb} {len(results) - len(failed) + len(skipped)} of {total}"
+              + (f" ({len(skipped)} already complete)" if skipped else "")
+              + ("; failed: " + ", ".join(failed) if failed else ""),
+              file=sys.stderr if failed else sys.stdout)
+    return (1 if failed else 0), results
