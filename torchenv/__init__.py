@@ -69,6 +69,12 @@ _LAZY = {
     "CubePad": "torchenv.nn",
     "SphericalConv2d": "torchenv.nn",
     "spherical_conv2d": "torchenv.nn",
+    "equirect_to_perspective": "torchenv.nn",
+    "EquirectToPerspective": "torchenv.nn",
+    "perspective_cameras": "torchenv.nn",
+    "perspective_to_equirect": "torchenv.nn",
+    "PerspectiveToEquirect": "torchenv.nn",
+    "rotation_from_angles": "torchenv.core.geometry",
 }
 # Modules by their short names (``torchenv.mip``, ``torchenv.native``, ...), as before the subpackages.
 _SUBMODULES = {

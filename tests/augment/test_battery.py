@@ -122,7 +122,7 @@ def _random_rotation(resample: str, **opts: Any) -> Layer:
 def _view_reference(m: RandomPerspectiveView, x: Tensor) -> Tensor:
     p = m._params
     rot = rotation_from_angles(p["yaw"], p["pitch"], p["roll"])
-    return perspective_view(x, rot, p["fov"], VIEW, m.flags["resample"])[0]
+    return perspective_view(x, rot, p["fov"], VIEW, m.flags["resample"], m.flags["antialias"])[0]
 
 
 def _lighting_reference(m: RandomEnvironmentLighting, normals: Tensor, mask: Tensor) -> Tensor:

@@ -1,4 +1,4 @@
-"""Shared pieces of the augmentations: rotation modes, the viewer's axes, refusals, resample flags."""
+"""Shared pieces of the augmentations: rotation modes, refusals, resample flags."""
 
 
 from __future__ import annotations
@@ -10,8 +10,6 @@ from kornia.constants import Resample
 from torchenv.core._checks import check_choice
 
 ROTATION_MODES = ("bilinear", "nearest", "area")
-# OpenCV camera axes (right, down, forward) of the panorama's viewer (-Z, -Y, -X), as the columns of a matrix.
-_VIEWER_AXES = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0))
 
 
 def _refuse(kind: str) -> NotImplementedError:

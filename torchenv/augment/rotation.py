@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from torchenv._kernels import dispatch, tables
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
-from torchenv.core.geometry import dir_to_lonlat, equirect_dirs, uv_to_dir
+from torchenv.core.geometry import dir_to_lonlat, equirect_dirs, rotation_from_angles, uv_to_dir
 from torchenv.core.sampling import (
     equirect_grid,
     grid_sample_parallel,
@@ -25,30 +25,6 @@ from torchenv.core.sampling import (
 from ._common import ROTATION_MODES, _refuse, _resample_mode
 
 # --------------------------------------------------------------------------------------------- rotations
-
-
-def rotation_from_angles(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
-    r"""Rotations ``R = R_Y(yaw) R_Z(pitch) R_X(roll)`` ``(B, 3, 3)`` of angles in degrees ``(B,)``.
-
-    See the module docstring for what each angle does to a panorama.
-
-    Example:
-        >>> R = rotation_from_angles(torch.tensor([90.0]), torch.zeros(1), torch.zeros(1))
-        >>> (R[0] @ torch.tensor([1.0, 0.0, 0.0])).round() + 0.0  # yaw 90: +X goes to -Z
-        tensor([ 0.,  0., -1.])
-    """
-    yaw, pitch, roll = (torch.deg2rad(check_float(a, n)) for a, n in ((yaw, "yaw"), (pitch, "pitch"),
-                                                                   (roll, "roll")))
-    o, z = torch.ones_like(yaw), torch.zeros_like(yaw)
-
-    def mat(*rows: Tensor) -> Tensor:
-        return torch.stack(rows, -1).view(*yaw.shape, 3, 3)
-
-    cy, sy, cp, sp, cr, sr = yaw.cos(), yaw.sin(), pitch.cos(), pitch.sin(), roll.cos(), roll.sin()
-    r_y = mat(cy, z, sy, z, o, z, -sy, z, cy)
-    r_z = mat(cp, -sp, z, sp, cp, z, z, z, o)
-    r_x = mat(o, z, z, z, cr, -sr, z, sr, cr)
-    return r_y @ r_z @ r_x
 
 
 @constant_cache(maxsize=32)

@@ -16,33 +16,21 @@ from torch import Tensor
 
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_memory, check_size, compute_dtype
 from torchenv.core.geometry import equirect_dirs
-from torchenv.core.sampling import (
-    radial_sample,
-)
+from torchenv.nn.perspective import equirect_to_perspective, view_intrinsics, viewer_to_world
+from torchenv.nn.stitch import perspective_to_equirect
 
-from ._common import _VIEWER_AXES, _resample_mode
+from ._common import _resample_mode
 from .rotation import rotation_from_angles
 
 # --------------------------------------------------------------------------------------------- views
 
-
-def _intrinsics(fov: Tensor, size: tuple[int, int]) -> Tensor:
-    # OpenCV pinhole of a horizontal field of view (degrees): square pixels, centred principal point.
-    h, w = size
-    f = (w / 2) / torch.tan(torch.deg2rad(fov) / 2)
-    zero, one = torch.zeros_like(f), torch.ones_like(f)
-    rows = (f, zero, zero + (w - 1) / 2, zero, f, zero + (h - 1) / 2, zero, zero, one)
-    return torch.stack(rows, -1).view(*f.shape, 3, 3)
-
-
-def _camera_to_world(rotation: Tensor) -> Tensor:
-    # The viewer's OpenCV axes, turned by R^T: the viewer of the rotated panorama (module docstring).
-    axes = rotation.new_tensor(_VIEWER_AXES).t()  # columns right, down, forward
-    return rotation.transpose(-1, -2) @ axes
+# The camera math lives in torchenv.nn.perspective (one definition for the layers and the augmentations).
+_intrinsics = view_intrinsics
+_camera_to_world = viewer_to_world
 
 
 def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[int, int],
-                     mode: str = "bilinear") -> tuple[Tensor, Tensor, Tensor]:
+                     mode: str = "bilinear", antialias: bool = False) -> tuple[Tensor, Tensor, Tensor]:
     r"""Pinhole views ``(B, C, h, w)`` of equirect maps, and their cameras.
 
     The camera is the panorama's viewer (centre pixel, module docstring) turned like
@@ -56,6 +44,9 @@ def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[in
         fov: ``(B,)`` horizontal fields of view in degrees, in ``(0, 180)``.
         size: ``(h, w)`` of the views.
         mode: ``"bilinear"`` or ``"nearest"`` (:func:`torchenv.core.sampling.radial_sample`).
+        antialias: with ``"bilinear"``, sample the pole-aware pyramid at each pixel's level of detail
+            (:func:`torchenv.nn.perspective.equirect_to_perspective`, ``mode="antialiased"``): a view coarser than
+            the map does not alias; where it is finer, the same as without.
 
     Returns:
         ``(views, K, R_wc)``: views ``(B, C, h, w)``; intrinsics ``K`` ``(B, 3, 3)`` in pixels (square pixels,
@@ -82,15 +73,25 @@ def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[in
     rotation, fov = rotation.to(equi.device, dtype), fov.to(equi.device, dtype)
     if bool(((fov <= 0) | (fov >= 180)).any()):
         raise ValueError(f"fov must be in (0, 180) degrees, got {fov.tolist()}")
-    intr = _intrinsics(fov, (h, w))
-    c2w = _camera_to_world(rotation)
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=dtype, device=equi.device),
-                            torch.arange(w, dtype=dtype, device=equi.device), indexing="ij")
-    pix = torch.stack([xs, ys, torch.ones_like(xs)], -1).view(1, -1, 3)  # homogeneous pixel centres
-    rays = pix @ (c2w @ torch.linalg.inv(intr)).transpose(1, 2)  # (B, h w, 3) world directions
-    views = radial_sample(equi, rays.view(b, h, w, 3), mode)
-    return views, intr, c2w.transpose(1, 2)
+    if not isinstance(antialias, bool):
+        raise TypeError(f"antialias must be a bool, got {type(antialias).__name__}")
+    aa = "antialiased" if antialias and mode == "bilinear" else mode
+    views = equirect_to_perspective(equi, rotation, fov, (h, w), aa)
+    return views, _intrinsics(fov, (h, w)), _camera_to_world(rotation).transpose(1, 2)
 
+
+def _camera_from_projection(proj: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:
+    """``(K, R_wc)`` of projections ``P = K R_wc`` ``(B, 3, 3)`` with this module's intrinsics (square pixels,
+    principal point ``((w - 1) / 2, (h - 1) / 2)``): ``R_wc``'s last row is ``P``'s, ``f R_0 = P_0 - c_x P_2``."""
+    h, w = size
+    cx, cy = (w - 1) / 2, (h - 1) / 2
+    r2 = proj[:, 2]
+    r0, r1 = proj[:, 0] - cx * r2, proj[:, 1] - cy * r2
+    f = r0.norm(dim=-1)
+    r_wc = torch.stack([r0 / f.unsqueeze(-1), r1 / f.unsqueeze(-1), r2], 1)
+    zero, one = torch.zeros_like(f), torch.ones_like(f)
+    k = torch.stack([f, zero, zero + cx, zero, f, zero + cy, zero, zero, one], -1).view(-1, 3, 3)
+    return k, r_wc
 
 
 class RandomPerspectiveView(K.GeometricAugmentationBase2D):
@@ -109,7 +110,12 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
     ``return_camera=True`` the call returns ``(views, K, R_wc)`` (not composable in
     ``AugmentationSequential``, which expects a tensor). ``transform_matrix`` records the projections
     ``P = K R_wc`` (world direction to homogeneous pixel) and ``inverse()`` projects views back onto a
-    panorama of the input's size (zeros outside the views). Boxes and keypoints raise
+    panorama of the input's size (zeros outside the views): with ``"bilinear"`` through
+    :func:`torchenv.nn.stitch.perspective_to_equirect` (each texel the mean of the view pixels in its footprint,
+    normalised by the feathered weight, so the value holds up to the view's border), with ``"nearest"`` the
+    nearest view pixel. With ``antialias`` (the default) a bilinear view samples the map's pole-aware pyramid at
+    each pixel's level of detail (:func:`torchenv.nn.perspective.equirect_to_perspective`): wide, small views of
+    large panoramas do not alias, and views finer than the map are the plain bilinear lookup. Boxes and keypoints raise
     ``NotImplementedError``. Every sample is cropped (a crop changes the shape, so it cannot be skipped).
 
     Args:
@@ -120,6 +126,7 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         roll: as ``yaw``.
         uniform_sphere: draw the pitch uniformly in ``sin(pitch)``.
         resample: ``"bilinear"`` or ``"nearest"``.
+        antialias: per-pixel level of detail for ``"bilinear"`` (see above).
         same_on_batch: one draw for the whole batch.
         return_camera: return ``(views, K, R_wc)`` instead of the views.
 
@@ -142,6 +149,7 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         resample: str | Resample = "bilinear",
         same_on_batch: bool = False,
         return_camera: bool = False,
+        antialias: bool = True,
     ) -> None:
         super().__init__(p=1.0, same_on_batch=same_on_batch, keepdim=False)
         if not (isinstance(size, Sequence) and len(size) == 2):
@@ -160,7 +168,9 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
             (yaw, "yaw", 0.0, (-360.0, 360.0)), pitch_sampler, (roll, "roll", 0.0, (-360.0, 360.0)),
             (fov_range, "fov", None, None),
         )
-        self.flags = {"resample": _resample_mode(resample, ("bilinear", "nearest"))}
+        if not isinstance(antialias, bool):
+            raise TypeError(f"antialias must be a bool, got {type(antialias).__name__}")
+        self.flags = {"resample": _resample_mode(resample, ("bilinear", "nearest")), "antialias": antialias}
         self.return_camera = bool(return_camera)
 
     def generate_parameters(self, batch_shape: tuple[int, ...]) -> dict[str, Tensor]:
@@ -189,7 +199,8 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
                         transform: Tensor | None = None) -> Tensor:
         mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
         rot = rotation_from_angles(params["yaw"], params["pitch"], params["roll"]).to(input.device)
-        return perspective_view(input, rot, params["fov"].to(input.device), self.size, mode)[0]
+        return perspective_view(input, rot, params["fov"].to(input.device), self.size, mode,
+                                bool(flags.get("antialias", False)))[0]
 
     def inverse_transform(self, input: Tensor, flags: dict[str, Any], transform: Tensor | None = None,
                           size: tuple[int, int] | None = None) -> Tensor:
@@ -198,13 +209,18 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         b, c, h, w = input.shape
         dtype = compute_dtype(input)
         proj = torch.linalg.inv(transform.to(device=input.device, dtype=dtype))  # back to P = K R_wc
+        mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
+        if mode == "bilinear" and size[1] == 2 * size[0]:
+            k, r_wc = _camera_from_projection(proj, (h, w))
+            equi, _ = perspective_to_equirect(input.to(dtype).unsqueeze(1), k.unsqueeze(1), r_wc.unsqueeze(1),
+                                              size[0])
+            return equi.to(input.dtype)
         dirs = equirect_dirs(size[0], input.device, dtype).view(1, -1, 3)
         pix = dirs @ proj.transpose(1, 2)  # (B, H W, 3) homogeneous pixels
         front = pix[..., 2] > 0
         z = torch.where(front, pix[..., 2], torch.ones_like(pix[..., 2]))
         grid = torch.stack([(2 * pix[..., 0] / z + 1) / w - 1, (2 * pix[..., 1] / z + 1) / h - 1], -1)
         grid = torch.where(front.unsqueeze(-1), grid, torch.full_like(grid, -2.0))  # behind: outside the view
-        mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
         out = F.grid_sample(input.to(dtype), grid.view(b, size[0], size[1], 2), mode=mode,
                             padding_mode="zeros", align_corners=False)
         return out.to(input.dtype)

@@ -18,9 +18,10 @@ import math
 import torch
 from torch import Tensor
 
-from torchenv.core._checks import check_memory, compute_dtype
+from torchenv.core._checks import check_float, check_memory, compute_dtype
 
 __all__ = [
+    "rotation_from_angles",
     "FACE_NAMES",
     "unit_planes",
     "sanitize_dirs",
@@ -322,3 +323,28 @@ def cube_texel_solid_angle(
     b0, b1 = e[:-1].view(-1, 1), e[1:].view(-1, 1)
     w = _cube_area(a1, b1) - _cube_area(a0, b1) - _cube_area(a1, b0) + _cube_area(a0, b0)
     return w.to(dtype)
+
+
+def rotation_from_angles(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
+    r"""Rotations ``R = R_Y(yaw) R_Z(pitch) R_X(roll)`` ``(B, 3, 3)`` of angles in degrees ``(B,)``.
+
+    Yaw turns a panorama about +Y, pitch about +Z, roll about +X (what each does to a panorama:
+    :mod:`torchenv.augment.rotation`).
+
+    Example:
+        >>> R = rotation_from_angles(torch.tensor([90.0]), torch.zeros(1), torch.zeros(1))
+        >>> (R[0] @ torch.tensor([1.0, 0.0, 0.0])).round() + 0.0  # yaw 90: +X goes to -Z
+        tensor([ 0.,  0., -1.])
+    """
+    yaw, pitch, roll = (torch.deg2rad(check_float(a, n)) for a, n in ((yaw, "yaw"), (pitch, "pitch"),
+                                                                   (roll, "roll")))
+    o, z = torch.ones_like(yaw), torch.zeros_like(yaw)
+
+    def mat(*rows: Tensor) -> Tensor:
+        return torch.stack(rows, -1).view(*yaw.shape, 3, 3)
+
+    cy, sy, cp, sp, cr, sr = yaw.cos(), yaw.sin(), pitch.cos(), pitch.sin(), roll.cos(), roll.sin()
+    r_y = mat(cy, z, sy, z, o, z, -sy, z, cy)
+    r_z = mat(cp, -sp, z, sp, cp, z, z, z, o)
+    r_x = mat(o, z, z, z, cr, -sr, z, sr, cr)
+    return r_y @ r_z @ r_x
