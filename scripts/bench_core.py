@@ -2,11 +2,14 @@
 
     python scripts/bench_core.py            # full run (a few minutes on 2 cores)
     python scripts/bench_core.py --quick    # smaller sizes, for a smoke test
+    python scripts/bench_core.py --only-scale [--no-huge]   # only the one-shot / repeated large conversions
 
 Writes ``docs/bench_core.json`` and the speed-versus-accuracy chart ``docs/bench_core.png``.
 Accuracy is PSNR (peak 1) against exact references (``torchenv.testing.reference``): closed-form environments in
 float64, point truth at texel centres for point samplers, dense solid-angle supersampling for area truth; overall,
-in the seam band and in the pole bands (|latitude| > 60 degrees). Times are medians of repeated runs.
+in the seam band and in the pole bands (|latitude| > 60 degrees). Times are medians of repeated runs. The large
+conversions (4096x8192 and 20480x10240, against py360convert) are timed in fresh processes: the first call (what
+a one-shot CLI run or batch task pays) and the median of repeated ones.
 """
 
 from __future__ import annotations
@@ -162,7 +165,7 @@ def accuracy(args) -> dict:
         d = equirect_dirs(h).unsqueeze(0)
         out = cube_sample(cube64.float(), d, mode)
         methods[f"cube->equirect {mode}"] = out
-    # the conversion layer itself: native taps (CPU float32 default) and the torch path (autograd, CUDA)
+    # the conversion layer itself: the fused native kernel (CPU float32 default) and the torch path (autograd, CUDA)
     c2e = CubeToEquirect(h)
     methods["CubeToEquirect bilinear"] = c2e(cube64.float())
     methods["CubeToEquirect bilinear, torch path"] = torch_path(lambda: c2e(cube64.float()))
@@ -259,16 +262,18 @@ def py360_c2e(env, s, h):
 
 
 _MEM_CHILD = r"""
-import resource, sys, torch
+import resource, sys, time, torch
 sys.path.insert(0, sys.argv[1])
 from torchenv.core.conversion import CubeToEquirect
 s, h = int(sys.argv[2]), int(sys.argv[3])
 torch.manual_seed(0)
 cube = torch.rand(1, 6, 3, s, s)
 base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+t0 = time.perf_counter()
 out = CubeToEquirect(h)(cube)
+took = time.perf_counter() - t0
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-print(base, peak, cube.numel() * 4, out.numel() * 4)
+print(base, peak, cube.numel() * 4, out.numel() * 4, took)
 """
 
 
@@ -281,15 +286,94 @@ def memory(args) -> dict:
         text=True,
         check=True,
     )
-    base, peak, nin, nout = map(int, r.stdout.split())
+    *sizes, took = r.stdout.split()
+    base, peak, nin, nout = map(int, sizes)
     return {
         "size": f"6x{s}^2 -> {h}x{2 * h} RGB f32",
         "peak_rss_gib": peak / 2**30,
         "input_gib": nin / 2**30,
         "output_gib": nout / 2**30,
         "overhead_gib": (peak - nin - nout) / 2**30,
+        "conversion_s": float(took),  # the one-shot conversion itself, in a fresh process
         "seconds": time.perf_counter() - t0,
     }
+
+
+# ------------------------------------------------------------------------------------------ large conversions
+
+
+_SCALE_CHILD = r"""
+import json, statistics, sys, time
+import numpy as np, torch
+sys.path.insert(0, sys.argv[1])
+who, to, s, h, reps = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
+g = torch.Generator().manual_seed(0)
+if who == "ours":
+    from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
+    from torchenv import native
+    native.library()  # load the (cached) kernels: a one-time cost of the process, not of the first conversion
+    x = torch.rand(1, 6, 3, s, s, generator=g) if to == "equirect" else torch.rand(1, 3, h, 2 * h, generator=g)
+    fn = (lambda: cube_to_equirect(x, h)) if to == "equirect" else (lambda: equirect_to_cube(x, s))
+else:
+    import resource  # a peer that runs out of memory fails alone (MemoryError), not the machine
+    resource.setrlimit(resource.RLIMIT_AS, (int(sys.argv[7]) << 30, resource.RLIM_INFINITY))
+    import cv2  # noqa: F401  (py360convert uses cv2.remap when OpenCV is installed)
+    import py360convert
+    if to == "equirect":
+        x = [f.permute(1, 2, 0).numpy() for f in torch.rand(6, 3, s, s, generator=g)]
+        fn = lambda: py360convert.c2e(x, h, 2 * h, mode="bilinear", cube_format="list")
+    else:
+        x = torch.rand(h, 2 * h, 3, generator=g).numpy()
+        fn = lambda: py360convert.e2c(x, s, mode="bilinear", cube_format="list")
+times = []
+for _ in range(1 + reps):
+    t0 = time.perf_counter()
+    out = fn()
+    times.append(time.perf_counter() - t0)
+    del out
+print(json.dumps({"first_s": times[0], "repeated_s": statistics.median(times[1:]) if reps else None}))
+"""
+
+
+def conversion_scale(args) -> dict:
+    """One-shot and repeated bilinear conversions at large sizes, ours against py360convert.
+
+    Each measurement is a fresh process (the CLI's and a batch task's case): its first conversion, then the
+    median of ``reps`` more. Rounds alternate ours and py360convert, direction by direction.
+    """
+    sizes = [(2048, 4096, 3, 3)] if not args.quick else [(512, 1024, 2, 3)]
+    if not args.no_huge and not args.quick:
+        sizes.append((5120, 10240, 1, 1))  # 20480x10240: py360convert needs ~10 GB here; one round
+    res = {}
+    for s, h, rounds, reps in sizes:
+        for to in ("equirect", "cube"):
+            name = f"{'c2e' if to == 'equirect' else 'e2c'} 6x{s}^2 {'->' if to == 'equirect' else '<-'} {h}x{2 * h}"
+            got: dict[str, list[dict]] = {"ours": [], "py360convert": []}
+            for _ in range(rounds):
+                for who in got:
+                    r = subprocess.run([sys.executable, "-c", _SCALE_CHILD, str(ROOT), who, to, str(s), str(h),
+                                        str(reps), str(args.peer_memory_gib)], capture_output=True, text=True)
+                    if r.returncode != 0:
+                        got[who].append({"error": r.stderr.strip().splitlines()[-1] if r.stderr else "failed"})
+                        continue
+                    got[who].append(json.loads(r.stdout))
+            entry = {}
+            for who, runs in got.items():
+                ok = [r for r in runs if "error" not in r]
+                if not ok:
+                    entry[who] = {"error": runs[0]["error"]}
+                    continue
+                entry[who] = {"first_s": round(median([r["first_s"] for r in ok]), 3),
+                              "repeated_s": round(median([r["repeated_s"] for r in ok]), 3)}
+            o, p = entry["ours"], entry["py360convert"]
+            if "first_s" in o:
+                o["first_over_repeated"] = round(o["first_s"] / o["repeated_s"], 2)
+                if "first_s" in p:
+                    entry["speedup_first"] = round(p["first_s"] / o["first_s"], 2)
+                    entry["speedup_repeated"] = round(p["repeated_s"] / o["repeated_s"], 2)
+            res[name] = entry
+            print(name, json.dumps(entry), flush=True)
+    return res
 
 
 # ------------------------------------------------------------------------------------------ chart
@@ -337,6 +421,10 @@ def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true")
     p.add_argument("--no-memory", action="store_true")
+    p.add_argument("--no-scale", action="store_true", help="skip the large conversions (see --only-scale)")
+    p.add_argument("--no-huge", action="store_true", help="skip the 20480x10240 conversions (py360convert: ~10 GB)")
+    p.add_argument("--only-scale", action="store_true", help="only the large conversions (bench_core_scale.json)")
+    p.add_argument("--peer-memory-gib", type=int, default=16, help="address-space limit of the py360convert runs")
     p.add_argument("--out", default=str(ROOT / "docs"))
     args = p.parse_args()
     result = {
@@ -346,10 +434,20 @@ def main() -> None:
             "python": platform.python_version(),
         }
     }
+    if args.only_scale:
+        result["conversion_scale"] = conversion_scale(args)
+        out = Path(args.out)
+        out.mkdir(exist_ok=True)
+        name = "bench_core_scale" + ("_quick" if args.quick else "")
+        (out / f"{name}.json").write_text(json.dumps(result, indent=1))
+        print(f"wrote {out / name}.json")
+        return
     result["speed"] = speed(args)
     print(json.dumps(result["speed"], indent=1))
     result["accuracy"] = accuracy(args)
     print(json.dumps(result["accuracy"], indent=1))
+    if not args.no_scale:
+        result["conversion_scale"] = conversion_scale(args)
     if not args.no_memory:
         result["memory"] = memory(args)
         print(json.dumps(result["memory"], indent=1))

@@ -143,8 +143,57 @@ def _open(name: str) -> oiio.ImageInput:
     return inp
 
 
+# Images are read and written in strips of rows of about this many bytes: a huge panorama is never held twice
+# (as the interleaved (H, W, C) array OIIO uses and as the channel-planar (C, H, W) tensor), only once plus a strip.
+_STRIP_BYTES = 32 << 20
+
+
+def _strips(height: int, row_bytes: int, align: int = 1) -> list[tuple[int, int]]:
+    """Row ranges of about :data:`_STRIP_BYTES` covering ``height`` rows, each a multiple of ``align`` rows."""
+    step = max(1, _STRIP_BYTES // max(row_bytes, 1))
+    step = -(-step // align) * align
+    return [(y, min(height, y + step)) for y in range(0, height, step)]
+
+
+def _read_strips(name: str, sink: Callable[[int, int, Tensor], None] | None = None,
+                 srgb: bool = False) -> tuple[int, int, int]:
+    """Read the first subimage of ``name`` strip by strip: ``sink(y0, y1, rows)`` gets each ``(C, y1 - y0, W)``
+    float32 strip (sRGB decoded if asked); returns ``(C, H, W)``. With ``sink`` None, only the header is read.
+
+    OIIO converts any stored type to float32 as it reads, a strip at a time (for tiled files, whole rows of
+    tiles), so the whole image never exists in OIIO's interleaved layout.
+    """
+    inp = _open(name)
+    try:
+        spec = inp.spec()
+        if spec.deep:
+            raise OSError(f"cannot read {name!r}: deep images are not supported")
+        c, h, w = spec.nchannels, spec.height, spec.width
+        if sink is None:
+            return c, h, w
+        tiled = spec.tile_width > 0  # whole rows of tiles then (OpenEXR has no scanline access to tiled files)
+        for y0, y1 in _strips(h, w * c * 4, spec.tile_height if tiled else 1):
+            if tiled:
+                pixels = inp.read_tiles(0, 0, spec.x, spec.x + w, spec.y + y0, spec.y + y1, spec.z,
+                                        spec.z + max(spec.depth, 1), 0, c, "float")
+            else:
+                pixels = inp.read_scanlines(0, 0, spec.y + y0, spec.y + y1, spec.z, 0, c, "float")
+            # A damaged file can come back as a partly filled array with only has_error set, so check both.
+            err = inp.geterror() if inp.has_error else ""
+            if pixels is None or err:
+                raise OSError(f"cannot read image {name!r}: {err or oiio.geterror() or 'no pixels returned'}")
+            rows = torch.from_numpy(np.asarray(pixels, dtype=np.float32).reshape(y1 - y0, w, c)).permute(2, 0, 1)
+            sink(y0, y1, _on_colour(rows, srgb_to_linear) if srgb else rows)
+        return c, h, w
+    finally:
+        inp.close()
+
+
 def read_image(path: PathLike, *, srgb: bool = False) -> Tensor:
     """Read the first subimage of any file OpenImageIO reads.
+
+    The image is read in strips of rows straight into the returned tensor: reading needs its size plus a strip
+    (about 32 MB), never a second copy of it.
 
     Args:
         path: image file (EXR, HDR, TIFF, PNG, JPEG, ...).
@@ -159,21 +208,14 @@ def read_image(path: PathLike, *, srgb: bool = False) -> Tensor:
         OSError: OpenImageIO could not open or fully read it (unknown format, truncated or corrupt data).
     """
     name = os.fspath(path)
-    inp = _open(name)
-    try:
-        spec = inp.spec()
-        if spec.deep:
-            raise OSError(f"cannot read {name!r}: deep images are not supported")
-        pixels = inp.read_image(0, 0, 0, spec.nchannels, "float")
-        # A damaged file can come back as a partly filled array with only has_error set, so check both.
-        err = inp.geterror() if inp.has_error else ""
-    finally:
-        inp.close()
-    if pixels is None or err:
-        raise OSError(f"cannot read image {name!r}: {err or oiio.geterror() or 'no pixels returned'}")
-    pixels = np.asarray(pixels, dtype=np.float32).reshape(spec.height, spec.width, spec.nchannels)
-    img = torch.from_numpy(pixels).permute(2, 0, 1).contiguous()
-    return _on_colour(img, srgb_to_linear) if srgb else img
+    c, h, w = _read_strips(name)
+    img = torch.empty(c, h, w)
+
+    def sink(y0: int, y1: int, rows: Tensor) -> None:
+        img[:, y0:y1] = rows
+
+    _read_strips(name, sink, srgb)
+    return img
 
 
 def _check_float(x: object, what: str, shape: str) -> Tensor:
@@ -184,11 +226,27 @@ def _check_float(x: object, what: str, shape: str) -> Tensor:
     return x
 
 
-def _encode(path: str, img: Tensor, srgb: bool, dtype: str | None) -> tuple[np.ndarray, str]:
-    """Check ``(C, H, W)`` against the format of ``path``; return the ``(H, W, C)`` array to write."""
-    img = _check_float(img, "image", "(C, H, W)")
-    if img.dim() != 3 or img.numel() == 0:
-        raise ValueError(f"image must have shape (C, H, W) with no empty dimension, got {tuple(img.shape)}")
+class _Strips:
+    """An image to write, ``(H, W, C)`` as OIIO takes it, made a strip of rows at a time by ``rows(y0, y1)``
+    (each an ``(y1 - y0, W, C)`` contiguous array): a large output is never copied whole to be written."""
+
+    def __init__(self, shape: tuple[int, int, int], rows: Callable[[int, int], np.ndarray]) -> None:
+        self.shape, self.rows = shape, rows
+
+
+def _encode(path: str, img: Tensor | Callable[[int, int], Tensor], srgb: bool, dtype: str | None,
+            shape: tuple[int, int, int] | None = None) -> tuple[np.ndarray | _Strips, str]:
+    """Check ``(C, H, W)`` against the format of ``path``; return the ``(H, W, C)`` pixels to write, as one
+    array, or for an image over a strip's size as :class:`_Strips` encoded as they are written.
+
+    ``img`` is the image, or a function of ``(y0, y1)`` giving its rows ``(C, y1 - y0, W)`` (``shape`` is then
+    its ``(C, H, W)``: a packed cube layout, made a strip at a time).
+    """
+    if shape is None:
+        img = _check_float(img, "image", "(C, H, W)")
+        if img.dim() != 3 or img.numel() == 0:
+            raise ValueError(f"image must have shape (C, H, W) with no empty dimension, got {tuple(img.shape)}")
+        shape = tuple(img.shape)
     ext = os.path.splitext(path)[1].lower()
     if ext not in _FORMATS:
         raise ValueError(
@@ -198,34 +256,47 @@ def _encode(path: str, img: Tensor, srgb: bool, dtype: str | None) -> tuple[np.n
     dtype = dtype or default
     if dtype not in dtypes:
         raise ValueError(f"cannot write {path!r}: {ext} holds dtype {' or '.join(dtypes)}, got {dtype!r}")
-    if channels is not None and img.shape[0] not in channels:
+    if channels is not None and shape[0] not in channels:
         raise ValueError(
-            f"cannot write {path!r}: {ext} holds (C, H, W) with C in {channels}, got shape {tuple(img.shape)}"
+            f"cannot write {path!r}: {ext} holds (C, H, W) with C in {channels}, got shape {tuple(shape)}"
         )
-    x = img.detach().cpu()
-    x = x if x.dtype == torch.float64 else x.float()
-    if dtype in _INT_MAX:
-        top, np_type = _INT_MAX[dtype]
-        # Integer formats cannot hold HDR values: clamp first, so the sRGB curve sees [0, 1].
-        x = x.nan_to_num(0.0).clamp(0.0, 1.0)
+    source = img if callable(img) else (lambda y0, y1: img[:, y0:y1])
+
+    def rows(y0: int, y1: int) -> np.ndarray:
+        x = source(y0, y1).detach().cpu()
+        x = x if x.dtype == torch.float64 else x.float()
+        if dtype in _INT_MAX:
+            top, np_type = _INT_MAX[dtype]
+            # Integer formats cannot hold HDR values: clamp first, so the sRGB curve sees [0, 1].
+            x = x.nan_to_num(0.0).clamp(0.0, 1.0)
+            x = _on_colour(x, linear_to_srgb) if srgb else x
+            return np.ascontiguousarray((x * top).round().permute(1, 2, 0).numpy().astype(np_type))
         x = _on_colour(x, linear_to_srgb) if srgb else x
-        arr = np.ascontiguousarray((x * top).round().permute(1, 2, 0).numpy().astype(np_type))
-    else:
-        x = _on_colour(x, linear_to_srgb) if srgb else x
-        arr = x.float().permute(1, 2, 0).contiguous().numpy()
-    return arr, dtype
+        return x.float().permute(1, 2, 0).contiguous().numpy()
+
+    c, h, w = shape
+    if c * h * w * 4 <= _STRIP_BYTES:
+        return rows(0, h), dtype
+    return _Strips((h, w, c), rows), dtype
 
 
-def _oiio_write(tmp: str, arr: np.ndarray, dtype: str, name: str) -> None:
+def _oiio_write(tmp: str, arr: np.ndarray | _Strips, dtype: str, name: str) -> None:
     out = oiio.ImageOutput.create(tmp)
     if out is None:
         raise ValueError(f"cannot write {name!r}: {oiio.geterror()}")
     spec = oiio.ImageSpec(arr.shape[1], arr.shape[0], arr.shape[2], dtype)
     spec.attribute("oiio:UnassociatedAlpha", 1)
+    # No capture time (OpenEXR's capDate is the clock otherwise): a file is a function of its pixels, so the
+    # same job writes the same bytes on any engine, machine or day.
+    spec.attribute("DateTime", "")
     if not out.open(tmp, spec):
         raise OSError(f"cannot write {name!r}: {out.geterror() or oiio.geterror()}")
     try:
-        wrote = out.write_image(arr)
+        if isinstance(arr, np.ndarray):
+            wrote = out.write_image(arr)
+        else:  # in order, a strip at a time (scanline writers, PNG and JPEG included, take rows in order)
+            wrote = all(out.write_scanlines(y0, y1, 0, arr.rows(y0, y1))
+                        for y0, y1 in _strips(arr.shape[0], arr.shape[1] * arr.shape[2] * 4))
         err = "" if wrote else out.geterror() or oiio.geterror()
     finally:
         # close flushes, so its failure is a failed write; trust only its return value, because OIIO's TIFF
@@ -315,7 +386,7 @@ def _publish_new(tmp: str, path: str) -> None:
     os.remove(tmp)
 
 
-def _write_all(items: Sequence[tuple[str, np.ndarray, str]], overwrite: bool) -> None:
+def _write_all(items: Sequence[tuple[str, np.ndarray | _Strips, str]], overwrite: bool) -> None:
     """Write ``(path, pixels, dtype)`` items: all to temporary files first, then move each into place."""
     for path, _, _ in items:
         _remove_stale_temps(path)
@@ -388,9 +459,11 @@ class FixedNonFiniteWarning(UserWarning):
 
 def _finite_map(x: Tensor, name: str, fix: bool) -> Tensor:
     """Check a map ``(1, C, H, 2H)`` or ``(1, 6, C, S, S)`` read from ``name``; fix it or raise (module docstring)."""
-    bad = ~torch.isfinite(x)
-    if not bool(bad.any()):
+    flat = x.reshape(-1)  # the check in slices: a huge map is not followed by a mask of its size
+    step = 1 << 24
+    if all(bool(torch.isfinite(flat[i : i + step]).all()) for i in range(0, flat.numel(), step)):
         return x
+    bad = ~torch.isfinite(x)
     nan, inf = count_nonfinite(x)
     cube = x.dim() == 5
     if not fix:
@@ -468,26 +541,55 @@ def _detect_layout(w: int, h: int, name: str) -> str:
     raise ValueError(f"{name!r} is {w}x{h}, which fits no cube layout; accepted aspects are {_ASPECTS}")
 
 
-def _unpack(img: Tensor, layout: str, name: str) -> Tensor:
-    """``(C, H, W)`` layout image -> ``(6, C, S, S)`` faces."""
-    cols, rows, cells, rotated = _GRIDS[layout]
-    _, h, w = img.shape
+def _tiles(layout: str, s: int, y0: int, y1: int) -> list[tuple[int, int, int, int, bool]]:
+    """The faces whose tiles rows ``[y0, y1)`` of a packed ``layout`` image cross: ``(face, top, a, b, column,
+    rotated)``: the tile's rows ``[a, b)`` lie at rows ``top + [0, b - a)`` of the strip, in tile ``column``."""
+    _, _, cells, rotated = _GRIDS[layout]
+    out = []
+    for i, (r, col) in enumerate(cells):
+        a, b = max(y0, r * s), min(y1, (r + 1) * s)
+        if a < b:
+            out.append((i, a - y0, a - r * s, b - r * s, col, i in rotated))
+    return out
+
+
+def _read_packed(name: str, layout: str | None, srgb: bool) -> Tensor:
+    """Read a cube map ``(1, 6, C, S, S)`` stored in one ``layout`` image (detected from the aspect if None),
+    a strip at a time straight into the faces: the packed image (twice the faces for a cross) is never made."""
+    c, h, w = _read_strips(name)
+    layout = layout or _detect_layout(w, h, name)
+    cols, rows = _GRIDS[layout][:2]
     if w * rows != h * cols or w % cols:
         raise ValueError(f"{name!r} is {w}x{h}; layout {layout!r} needs {cols}S x {rows}S pixels")
     s = w // cols
-    faces = [img[:, r * s : (r + 1) * s, c * s : (c + 1) * s] for r, c in cells]
-    return torch.stack([f.flip(-2, -1) if i in rotated else f for i, f in enumerate(faces)])
+    faces = torch.empty(1, 6, c, s, s)
+
+    def sink(y0: int, y1: int, strip: Tensor) -> None:
+        for i, top, a, b, col, rotated in _tiles(layout, s, y0, y1):
+            piece = strip[:, top : top + b - a, col * s : (col + 1) * s]
+            if rotated:  # stored turned by 180 degrees: these rows are the face's last ones, reversed
+                faces[0, i, :, s - b : s - a] = piece.flip(-2, -1)
+            else:
+                faces[0, i, :, a:b] = piece
+
+    _read_strips(name, sink, srgb)
+    return faces
 
 
-def _pack_faces(faces: Tensor, layout: str) -> Tensor:
-    """``(6, C, S, S)`` faces -> ``(C, rows * S, cols * S)`` layout image; unused tiles are 0."""
-    cols, rows, cells, rotated = _GRIDS[layout]
+def _packed_rows(faces: Tensor, layout: str) -> Callable[[int, int], Tensor]:
+    """Rows ``[y0, y1)`` ``(C, y1 - y0, cols S)`` of the ``layout`` image of ``(6, C, S, S)`` faces (unused
+    tiles 0), made on demand: a cross is written without making the whole image (twice the faces)."""
+    cols = _GRIDS[layout][0]
     _, c, s, _ = faces.shape
-    img = faces.new_zeros(c, rows * s, cols * s)
-    for i, (r, col) in enumerate(cells):
-        face = faces[i].flip(-2, -1) if i in rotated else faces[i]
-        img[:, r * s : (r + 1) * s, col * s : (col + 1) * s] = face
-    return img
+
+    def rows(y0: int, y1: int) -> Tensor:
+        img = faces.new_zeros(c, y1 - y0, cols * s)
+        for i, top, a, b, col, rotated in _tiles(layout, s, y0, y1):
+            face = faces[i, :, s - b : s - a].flip(-2, -1) if rotated else faces[i, :, a:b]
+            img[:, top : top + b - a, col * s : (col + 1) * s] = face
+        return img
+
+    return rows
 
 
 def _faces_template(name: str, layout: str | None) -> str | None:
@@ -523,19 +625,23 @@ def read_cube(
     name = os.fspath(path)
     template = _faces_template(name, layout)
     if template is not None:
-        faces = []
-        for face in FACE_NAMES:
+        faces: Tensor | None = None  # (1, 6, C, S, S), each face read straight into its place
+        for k, face in enumerate(FACE_NAMES):
             face_path = template.replace("{face}", face)
-            img = read_image(face_path, srgb=srgb)
-            if img.shape[-1] != img.shape[-2] or (faces and img.shape != faces[0].shape):
+            shape = _read_strips(face_path)
+            if shape[-1] != shape[-2] or (faces is not None and shape != tuple(faces.shape[2:])):
                 raise ValueError(
-                    f"cube face {face_path!r} has shape {tuple(img.shape)}; faces must be square and equal"
+                    f"cube face {face_path!r} has shape {shape}; faces must be square and equal"
                 )
-            faces.append(img)
-        return _finite_map(torch.stack(faces)[None], template, fix_nonfinite)
-    img = read_image(name, srgb=srgb)
-    layout = layout or _detect_layout(img.shape[-1], img.shape[-2], name)
-    return _finite_map(_unpack(img, layout, name)[None], name, fix_nonfinite)
+            if faces is None:
+                faces = torch.empty(1, 6, *shape)
+
+            def sink(y0: int, y1: int, rows: Tensor, dst: Tensor = faces[0, k]) -> None:
+                dst[:, y0:y1] = rows
+
+            _read_strips(face_path, sink, srgb)
+        return _finite_map(faces, template, fix_nonfinite)
+    return _finite_map(_read_packed(name, layout, srgb), name, fix_nonfinite)
 
 
 def cube_files(path: PathLike, layout: str = "hcross") -> list[str]:
@@ -574,8 +680,10 @@ def write_cube(
     if not batched_ok or shape[-4] != 6 or shape[-1] != shape[-2]:
         raise ValueError(f"cube map must have shape (1, 6, C, S, S) or (6, C, S, S), got {shape}")
     cube = cube.reshape(shape[-4:])
-    if layout != "faces":
-        arr, dt = _encode(name, _pack_faces(cube, layout), srgb, dtype)
+    if layout != "faces":  # the packed image made a strip at a time as it is written (a cross is 2x the faces)
+        cols, rows = _GRIDS[layout][:2]
+        packed = (cube.shape[1], rows * cube.shape[-1], cols * cube.shape[-1])
+        arr, dt = _encode(name, _packed_rows(cube, layout), srgb, dtype, shape=packed)
         _write_all([(name, arr, dt)], overwrite)
         return
     _write_all([(f, *_encode(f, img, srgb, dtype)) for f, img in zip(files, cube, strict=True)], overwrite)
@@ -619,11 +727,10 @@ def read_env(
         return "equirect", read_equirect(name, srgb=srgb, fix_nonfinite=fix_nonfinite)
     if layout is not None or _face_template(name) is not None:
         return "cube", read_cube(name, layout=layout, srgb=srgb, fix_nonfinite=fix_nonfinite)
-    img = read_image(name, srgb=srgb)
-    _, h, w = img.shape
+    _, h, w = _read_strips(name)  # the header decides the kind: the pixels are read once, into their place
     if w == 2 * h:
-        return "equirect", _finite_map(img[None], name, fix_nonfinite)
-    return "cube", _finite_map(_unpack(img, _detect_layout(w, h, name), name)[None], name, fix_nonfinite)
+        return "equirect", _finite_map(read_image(name, srgb=srgb)[None], name, fix_nonfinite)
+    return "cube", _finite_map(_read_packed(name, None, srgb), name, fix_nonfinite)
 
 
 def load_env(

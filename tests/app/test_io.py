@@ -351,3 +351,17 @@ def test_shared_hdri():
     kind, env = read_env(files[0])
     assert kind == "equirect" and env.shape == (1, 3, 256, 512) and env.dtype == torch.float32
     assert torch.isfinite(env).all() and env.abs().max() > 0
+
+
+def test_the_same_pixels_give_the_same_file_bytes(tmp_path):
+    # No capture time in the header: a job rerun (or run on another engine) writes identical files.
+    import time
+
+    img = torch.rand(3, 4, 8, generator=torch.Generator().manual_seed(0))
+    exts = ("exr", "png", "tif")
+    for ext in exts:
+        tio.write_image(tmp_path / f"a.{ext}", img)
+    time.sleep(1.1)  # a second later: a clock in the header would differ
+    for ext in exts:
+        tio.write_image(tmp_path / f"b.{ext}", img)
+        assert (tmp_path / f"a.{ext}").read_bytes() == (tmp_path / f"b.{ext}").read_bytes(), ext

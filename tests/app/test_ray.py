@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import re
 import shutil
 import subprocess
 import sys
@@ -43,16 +42,6 @@ def _skip_reason() -> str | None:
     if probe.returncode != 0:
         return f"unshare -n is not permitted here: {probe.stderr.decode(errors='replace').strip()[:200]}"
     return None
-
-
-def _without_capture_date(data: bytes) -> bytes:
-    """The file with the value of OpenEXR's ``capDate`` header attribute (the wall-clock time of writing, which
-    OpenImageIO adds to every file) zeroed: the only bytes two runs may differ in."""
-    m = re.search(rb"capDate\x00string\x00(....)", data)
-    if m is None:
-        return data
-    n = int.from_bytes(m.group(1), "little")
-    return data[: m.end()] + b"\x00" * n + data[m.end() + n :]
 
 
 def _tree(d: Path) -> dict[str, bytes]:
@@ -100,7 +89,7 @@ def _same_as_local(jobs: dict, out: str, missing: tuple[str, ...] = ()) -> None:
     assert sorted(local) == _names()
     assert sorted(ray_out) == [n for n in _names() if n not in missing]  # no temporary file left behind
     for name in ray_out:
-        assert _without_capture_date(ray_out[name]) == _without_capture_date(local[name]), name
+        assert ray_out[name] == local[name], name  # byte for byte
 
 
 def test_ray_outputs_are_byte_identical_a_killed_worker_is_retried_and_failures_stay_their_own(jobs: dict):

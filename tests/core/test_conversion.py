@@ -1,4 +1,3 @@
-import contextlib
 
 import pytest
 import torch
@@ -105,18 +104,19 @@ def test_gradcheck_both_modes():
         assert torch.autograd.gradcheck(lambda x, m=mode: equirect_to_cube(x, 2, m), (e,))
 
 
-@pytest.mark.parametrize("use_native", [True, False])
-def test_sampling_state_is_cached_and_reused(use_native):
-    if use_native and not native.available():
-        pytest.skip("native kernels unavailable")
-    cache = conv._c2e_taps if use_native else conv._c2e_grid  # the native gather's taps, or the torch grid
-    cache.cache_clear()
+def test_sampling_state_is_cached_and_reused():
+    # The torch path caches its grid; the native kernel keeps nothing (taps on the fly), so it never fills it.
+    conv._c2e_grid.cache_clear()
     m = CubeToEquirect(8)
-    with contextlib.nullcontext() if use_native else native.disabled():
+    with native.disabled():
         for _ in range(3):
             m(torch.rand(1, 6, 3, 8, 8))
-    info = cache.cache_info()
+    info = conv._c2e_grid.cache_info()
     assert info.misses == 1 and info.hits == 2
+    if native.available():
+        conv._c2e_grid.cache_clear()
+        m(torch.rand(1, 6, 3, 8, 8))
+        assert conv._c2e_grid.cache_info().misses == 0
 
 
 def test_chunked_path_equals_cached_path(monkeypatch):
@@ -125,7 +125,8 @@ def test_chunked_path_equals_cached_path(monkeypatch):
         ref = cube_to_equirect(cube, 24)
     monkeypatch.setattr(conv, "_CACHE_BYTES", 0)  # force per-chunk grids and a per-channel atlas
     monkeypatch.setattr(conv, "_CHUNK_TEXELS", 48 * 5)
-    assert torch.allclose(cube_to_equirect(cube, 24), ref, atol=1e-6)
+    with native.disabled():
+        assert torch.allclose(cube_to_equirect(cube, 24), ref, atol=1e-6)
 
 
 def test_seamless_output_at_the_wrap_and_poles():

@@ -1,8 +1,8 @@
 """Every native kernel pinned to its definition: the torch path, on random content.
 
 One matrix: each operator and mode (lookups nearest and bilinear, from the map and from an atlas; both mip
-modes over levels of every kind; rotations nearest, bilinear and area; conversion taps and area rows in both
-directions) x odd sizes x input layouts (contiguous, strided views, a broadcast batch). Every case asserts that
+modes over levels of every kind; rotations nearest, bilinear and area; bilinear conversions and area rows in
+both directions) x odd sizes x input layouts (contiguous, strided views, a broadcast batch). Every case asserts that
 its kernel ran, then compares it with the same call under ``native.disabled()``: within 1e-5, and nearest
 lookups pick the same texel, exactly.
 """
@@ -114,7 +114,7 @@ def _c2e(mode: str):
     def case(g, layout, size):
         s, c = size
         cube = _layout(torch.rand(2, 6, c, s, s, generator=g), layout)
-        return (lambda: cube_to_equirect(cube, s - 2, mode)), "te_taps_f32" if mode == "bilinear" else \
+        return (lambda: cube_to_equirect(cube, s - 2, mode)), "te_c2e_f32" if mode == "bilinear" else \
             "te_csr_f32", False
     return case
 
@@ -123,7 +123,7 @@ def _e2c(mode: str):
     def case(g, layout, size):
         h, c = size
         equi = _layout(torch.rand(2, c, h, 2 * h, generator=g), layout)
-        return (lambda: equirect_to_cube(equi, h - 2, mode)), "te_taps_f32" if mode == "bilinear" else \
+        return (lambda: equirect_to_cube(equi, h - 2, mode)), "te_e2c_f32" if mode == "bilinear" else \
             "te_csr_f32", False
     return case
 
@@ -139,8 +139,8 @@ CASES: dict[str, Callable] = {
     "equirect_rotate-bilinear": _rotation("bilinear"),
     "equirect_rotate-area2": _rotation("area", 2),
     "equirect_rotate-area3": _rotation("area", 3),
-    "convert_taps-cube_to_equirect": _c2e("bilinear"),
-    "convert_taps-equirect_to_cube": _e2c("bilinear"),
+    "cube_to_equirect-bilinear": _c2e("bilinear"),
+    "equirect_to_cube-bilinear": _e2c("bilinear"),
     "convert_rows-cube_to_equirect": _c2e("area"),
     "convert_rows-equirect_to_cube": _e2c("area"),
 }

@@ -101,15 +101,17 @@ def test_threads_do_not_change_results():
 @pytest.mark.parametrize("mode", ["bilinear", "area"])
 def test_one_row_and_one_texel_sources(mode):
     # A 1x2 equirect map (one row: no texel has a row below) and 1x1 faces: every tap crosses an edge, so there
-    # are no neighbour taps (whose blind reads could leave the map) and the general gather writes every texel.
+    # are no neighbour taps (whose reads could leave the map): the border path takes every texel.
     g = torch.Generator().manual_seed(9)
     equi, cube = torch.rand(2, 1, 1, 2, generator=g), torch.rand(2, 6, 1, 1, 1, generator=g)
-    fn = native.library().te_gather_f32 if mode == "bilinear" else native.library().te_csr_f32
-    before = fn.calls
-    for call in (lambda: equirect_to_cube(equi, 3, mode), lambda: cube_to_equirect(cube, 2, mode)):
+    lib = native.library()
+    fns = [lib.te_e2c_f32, lib.te_c2e_f32] if mode == "bilinear" else [lib.te_csr_f32] * 2
+    for fn, call in zip(fns, (lambda: equirect_to_cube(equi, 3, mode), lambda: cube_to_equirect(cube, 2, mode)),
+                        strict=True):
+        before = fn.calls
         out, ref = _both(call)
         assert (out - ref).abs().max() <= 1e-5
-    assert fn.calls > before
+        assert fn.calls > before
 
 
 def test_infinite_texels_stay_infinite():

@@ -53,10 +53,12 @@ def _op_samples() -> list:
                      id="atlas_sample-mip-nearest"),
         pytest.param(ops.equirect_rotate, (torch.rand(2, c, 8, 16, generator=g), rot, "bilinear", "rotation_strata",
                                            [8, 2]), id="equirect_rotate"),
-        pytest.param(ops.convert_taps, (torch.rand(2, 6, c, s, s, generator=g), "c2e_bilinear", [h, s, c],
-                                        [c, h, 2 * h]), id="convert_taps-c2e"),
-        pytest.param(ops.convert_taps, (torch.rand(2, c, h, 2 * h, generator=g), "e2c_bilinear", [s, h, c],
-                                        [6, c, s, s]), id="convert_taps-e2c"),
+        pytest.param(ops.cube_to_equirect, (torch.rand(2, 6, c, s, s, generator=g), h), id="cube_to_equirect"),
+        pytest.param(ops.cube_to_equirect, (torch.rand(1, 6, c, s, s, generator=g).expand(2, -1, -1, -1, -1), 7),
+                     id="cube_to_equirect-broadcast"),
+        pytest.param(ops.equirect_to_cube, (torch.rand(2, c, h, 2 * h, generator=g), s), id="equirect_to_cube"),
+        pytest.param(ops.equirect_to_cube, (torch.rand(2, c, h, 2 * h + 3, generator=g)[..., :2 * h], 3),
+                     id="equirect_to_cube-strided-rows"),
         pytest.param(ops.convert_rows, (torch.rand(2, 6, c, s, s, generator=g), "c2e_area", [h, s, c],
                                         [c, h, 2 * h]), id="convert_rows-c2e"),
         pytest.param(ops.convert_rows, (torch.rand(2, c, h, 2 * h, generator=g), "e2c_area", [s, h, c],
@@ -72,7 +74,8 @@ def test_opcheck(op, args):
 
 
 def test_every_kernel_is_an_operator():
-    names = {"equirect_sample", "atlas_sample", "equirect_rotate", "convert_taps", "convert_rows"}
+    names = {"equirect_sample", "atlas_sample", "equirect_rotate", "cube_to_equirect", "equirect_to_cube",
+             "convert_rows"}
     assert names <= set(dir(torch.ops.torchenv)) - {"name"}
     for n in names:
         assert getattr(torch.ops.torchenv, n).default._schema.name == f"torchenv::{n}"
@@ -80,7 +83,7 @@ def test_every_kernel_is_an_operator():
 
 def test_operators_refuse_what_the_kernel_cannot_take():
     tex, d = torch.rand(1, 3, 4, 8), torch.randn(1, 2, 2, 3)
-    before = _calls("te_equirect_f32", "te_taps_f32")
+    before = _calls("te_equirect_f32", "te_c2e_f32", "te_e2c_f32", "te_csr_f32")
     with pytest.raises(ValueError, match="float32"):
         ops.equirect_sample(tex.double(), d, "bilinear")
     with pytest.raises(ValueError, match="do not broadcast"):
@@ -88,10 +91,18 @@ def test_operators_refuse_what_the_kernel_cannot_take():
     with pytest.raises(ValueError, match="mode"):
         ops.equirect_sample(tex, d, "linear-mipmap-linear")
     with pytest.raises(ValueError, match="reads"):  # the table of other sizes than the source
-        ops.convert_taps(torch.rand(1, 6, 3, 5, 5), "c2e_bilinear", [4, 6, 3], [3, 4, 8])
+        ops.convert_rows(torch.rand(1, 6, 3, 5, 5), "c2e_area", [4, 6, 3], [3, 4, 8])
     with pytest.raises(KeyError, match="no table 'nope'"):
-        ops.convert_taps(torch.rand(1, 6, 3, 5, 5), "nope", [4, 5, 3], [3, 4, 8])
-    assert _ran(before) == {"te_equirect_f32": 0, "te_taps_f32": 0}
+        ops.convert_rows(torch.rand(1, 6, 3, 5, 5), "nope", [4, 5, 3], [3, 4, 8])
+    with pytest.raises(ValueError, match=r"cube must be \(B, 6, C, S, S\)"):
+        ops.cube_to_equirect(torch.rand(1, 6, 3, 5, 4), 4)
+    with pytest.raises(ValueError, match=r"equi must be \(B, C, H, 2H\)"):
+        ops.equirect_to_cube(torch.rand(1, 3, 5, 9), 4)
+    with pytest.raises(ValueError, match="float32"):
+        ops.equirect_to_cube(torch.rand(1, 3, 5, 10, dtype=torch.float64), 4)
+    with pytest.raises(ValueError, match="size must be >= 1"):
+        ops.cube_to_equirect(torch.rand(1, 6, 3, 5, 5), 0)
+    assert not any(_ran(before).values())
 
 
 def test_no_autograd_formula_so_dispatch_keeps_gradients_on_torch():
@@ -147,27 +158,15 @@ def test_c_calls_are_named_and_checked_before_they_run():
 
 
 def test_tables_refuse_offsets_outside_the_maps():
-    fast = torch.tensor([True, False])
-    base, f = torch.tensor([0, 0]), torch.zeros(2)
-    layout = dict(row=2, channels=1, src_shape=(1, 2, 2), src_channel_stride=4, out_shape=(1, 1, 2),
-                  out_channel_stride=2)
-    t = tables.tap_table(fast, base, f, f, torch.tensor([[0, 3]]), torch.ones(1, 2), **layout)
-    assert t.base.tolist() == [0, 0] and t.pix.tolist() == [1]  # the general texel: written again by te_gather
-    none = tables.tap_table(~fast & fast, base, f, f, torch.zeros(2, 2, dtype=torch.long), torch.ones(2, 2),
-                            **layout)
-    assert none.base.numel() == 0 and none.pix.tolist() == [0, 1]  # no neighbour taps: no texel read blindly
-    with pytest.raises(ValueError, match="tap offsets"):  # base 1 would read texel 1 + row + 1 = 4 of 4
-        tables.tap_table(fast, torch.tensor([1, 0]), f, f, torch.tensor([[0, 3]]), torch.ones(1, 2), **layout)
-    with pytest.raises(ValueError, match="general tap offsets"):
-        tables.tap_table(fast, base, f, f, torch.tensor([[0, 4]]), torch.ones(1, 2), **layout)
-    with pytest.raises(ValueError, match="output offsets"):
-        tables.tap_table(fast, base, f, f, torch.tensor([[0, 3]]), torch.ones(1, 2), pos=torch.tensor([0, 2]),
-                         **layout)
+    layout = dict(channels=1, src_shape=(1, 2, 2), src_channel_stride=4, out_shape=(1, 1, 2), out_channel_stride=2)
     with pytest.raises(ValueError, match="column offsets"):
         tables.row_table(torch.tensor([0, 1, 2]), torch.tensor([0, 4]), torch.ones(2), torch.tensor([0, 1]),
-                         **{k: v for k, v in layout.items() if k != "row"})
+                         **layout)
+    with pytest.raises(ValueError, match="output offsets"):
+        tables.row_table(torch.tensor([0, 1, 2]), torch.tensor([0, 3]), torch.ones(2), torch.tensor([0, 2]),
+                         **layout)
     with pytest.raises(ValueError, match="registered already"):
-        tables.register("c2e_bilinear")(lambda *key: t)
+        tables.register("c2e_area")(lambda *key: None)
 
 
 def test_sorted_rows_keep_every_row_where_it_goes():
@@ -214,9 +213,11 @@ def test_one_predicate_owns_every_condition():
 
 def test_int32_offsets_guard_the_conversions():
     cube = torch.rand(1, 6, 1, 4, 4)
-    assert dispatch.convert(cube, "c2e_bilinear", (3, 4, 1), (1, 3, 6)) is not None
-    # an output of 2^31 texels per map: the torch path (the tables are never built)
-    assert dispatch.convert(cube, "c2e_area", (32768, 4, 1), (1, 32768, 65536), rows=True) is None
+    assert dispatch.convert_bilinear(cube, "equirect", 3) is not None
+    assert dispatch.convert(cube, "c2e_area", (3, 4, 1), (1, 3, 6)) is not None
+    # an output of 2^31 texels per map: the torch path (no kernel runs, no table is built)
+    assert dispatch.convert_bilinear(cube, "equirect", 32768) is None
+    assert dispatch.convert(cube, "c2e_area", (32768, 4, 1), (1, 32768, 65536)) is None
 
 
 # --------------------------------------------------------------------------------------------- capture
@@ -238,7 +239,7 @@ class _Pipeline(nn.Module):
         return torch.cat([self.sample(e, dirs), self.sample_mip(pyramid, dirs, lod=0.5)], 1)
 
 
-KERNELS = ("te_taps_f32", "te_equirect_f32", "te_radial_f32")
+KERNELS = ("te_c2e_f32", "te_equirect_f32", "te_radial_f32")
 
 
 def _pipeline_inputs():
@@ -267,11 +268,11 @@ def test_exported_program_holds_and_runs_the_operators():
     cube = torch.rand(1, 6, 3, 8, 8)
     ep = torch.export.export(m, (cube,))
     targets = {str(n.target) for n in ep.graph.nodes if n.op == "call_function"}
-    assert {"torchenv.convert_taps.default", "torchenv.equirect_rotate.default"} <= targets
+    assert {"torchenv.cube_to_equirect.default", "torchenv.equirect_rotate.default"} <= targets
     assert not any("grid_sampler" in t for t in targets)
     before = _calls(*KERNELS)
     out = ep.module()(cube)
-    assert _ran(before)["te_taps_f32"] and _ran(before)["te_equirect_f32"]
+    assert _ran(before)["te_c2e_f32"] and _ran(before)["te_equirect_f32"]
     with native.disabled():
         assert float((out - m(cube)).abs().max()) <= 1e-5
 

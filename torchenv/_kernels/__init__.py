@@ -5,7 +5,8 @@ The no-gradient float32 lookups and conversions that eager torch cannot fuse, bo
 * ``native.c``: the kernels; ``native.py``: compile on first use, verify the cached build, load (or do
   without: ``TORCHENV_NATIVE=0``, :func:`native.disabled`, no compiler);
 * ``bindings.py``: each C entry point declared once as named parameters; every call named and checked;
-* ``tables.py``: the layouts of the conversions' precomputed taps and sparse rows, kept by name;
+* ``tables.py``: the layout of the area conversions' sparse rows (the bilinear conversions compute their taps
+  on the fly), and the tables kept by name;
 * ``ops.py``: the kernels as ``torch.library`` custom operators (``torchenv::...``) with fake
   implementations, so ``torch.compile`` and ``torch.export`` run them;
 * ``dispatch.py``: the one predicate "kernel or torch path" and the operator of each lookup.

@@ -5,8 +5,8 @@ Here each entry point is declared once, as named ``(name, type)`` parameters in 
 and called with keyword arguments only. Before the call every argument is checked: all names present and no
 others; pointer arguments are CPU tensors of the declared dtype (or ``None`` where the C code accepts
 ``NULL``), dense in their trailing dimensions, and large enough for what the kernel reaches from their first
-element, computed from the other arguments (``span``). Offsets that depend on table contents (the taps and
-sparse rows of the conversions) are checked once, when :mod:`torchenv._kernels.tables` lays the table out.
+element, computed from the other arguments (``span``). Offsets that depend on table contents (the sparse rows
+of the area conversions) are checked once, when :mod:`torchenv._kernels.tables` lays the table out.
 
 May import: torch only.
 """
@@ -47,6 +47,11 @@ class Param:
 def _last(a: Mapping[str, Any], per_map: str) -> int:
     """Index of the last map the range ``[q0, q1)`` touches (``per_map`` items per map)."""
     return (a["q1"] - 1) // max(a[per_map], 1)
+
+
+def _maps(a: Mapping[str, Any], per_map: int) -> int:
+    """Index of the last map the range ``[q0, q1)`` touches, ``per_map`` items per map."""
+    return (a["q1"] - 1) // max(per_map, 1)
 
 
 def _work(a: Mapping[str, Any]) -> bool:
@@ -97,23 +102,25 @@ SIGNATURES: dict[str, tuple[Param, ...]] = {
         _ptr("out", "f32*", lambda a: _last(a, "n") * a["obs"] + (a["channels"] - 1) * a["ocs"] + a["n"], dense=2),
         _i("obs"), _i("ocs"), Param("alpha", "f32"), _n("add"), _i("n"), *_RANGE,
     ),
-    # void te_taps_f32(tex, tbs, channels, cs, row, base, fx, fy, pos, out, obs, ocs, n, q0, q1, nt); the texels
-    # and outputs the taps reach are checked by tables.TapTable
-    "te_taps_f32": (
-        _ptr("tex", "f32*"), _i("tbs"), _n("channels"), _i("cs"), _i("row"),
-        _ptr("base", "i32*", lambda a: a["n"], dense=1),
-        _ptr("fx", "f32*", lambda a: a["n"], dense=1),
-        _ptr("fy", "f32*", lambda a: a["n"], dense=1),
-        _ptr("pos", "i32*", lambda a: a["n"], dense=1, optional=True),
-        _ptr("out", "f32*"), _i("obs"), _i("ocs"), _i("n"), *_RANGE,
+    # void te_c2e_f32(cube, tbs, fs, cs, channels, size, height, out, obs, ocs, q0, q1, nt): texel range of
+    # 2 height^2 per map
+    "te_c2e_f32": (
+        _ptr("cube", "f32*", lambda a: _maps(a, 2 * a["height"] ** 2) * a["tbs"] + 5 * a["fs"]
+             + (a["channels"] - 1) * a["cs"] + a["size"] ** 2, dense=2),
+        _i("tbs"), _n("fs"), _n("cs"), _n("channels"), _n("size"), _n("height"),
+        _ptr("out", "f32*", lambda a: _maps(a, 2 * a["height"] ** 2) * a["obs"] + (a["channels"] - 1) * a["ocs"]
+             + 2 * a["height"] ** 2, dense=2),
+        _i("obs"), _i("ocs"), *_RANGE,
     ),
-    # void te_gather_f32(tex, tbs, channels, cs, pix, off, w, taps, out, obs, ocs, m, q0, q1, nt)
-    "te_gather_f32": (
-        _ptr("tex", "f32*"), _i("tbs"), _n("channels"), _i("cs"),
-        _ptr("pix", "i32*", lambda a: a["m"], dense=1),
-        _ptr("off", "i32*", lambda a: a["m"] * a["taps"], dense=2),
-        _ptr("w", "f32*", lambda a: a["m"] * a["taps"], dense=2),
-        _n("taps"), _ptr("out", "f32*"), _i("obs"), _i("ocs"), _i("m"), *_RANGE,
+    # void te_e2c_f32(equi, tbs, cs, channels, height, width, size, out, obs, ofs, ocs, q0, q1, nt): texel range
+    # of 6 size^2 per map
+    "te_e2c_f32": (
+        _ptr("equi", "f32*", lambda a: _maps(a, 6 * a["size"] ** 2) * a["tbs"] + (a["channels"] - 1) * a["cs"]
+             + a["height"] * a["width"], dense=2),
+        _i("tbs"), _i("cs"), _n("channels"), _n("height"), _n("width"), _n("size"),
+        _ptr("out", "f32*", lambda a: _maps(a, 6 * a["size"] ** 2) * a["obs"] + 5 * a["ofs"]
+             + (a["channels"] - 1) * a["ocs"] + a["size"] ** 2, dense=2),
+        _i("obs"), _i("ofs"), _i("ocs"), *_RANGE,
     ),
     # void te_csr_f32(tex, tbs, channels, cs, rowptr, col, w, pos, rows, out, obs, ocs, q0, q1, nt)
     "te_csr_f32": (

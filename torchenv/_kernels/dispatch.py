@@ -9,7 +9,8 @@ lookup                        caller                                            
 equirect map, level 0         ``core.sampling`` (``radial_sample``)             ``torchenv::equirect_sample``
 padded atlas / pyramid        ``core.sampling`` (mip modes, a held atlas)       ``torchenv::atlas_sample``
 rotation of equirect maps     ``augment.rotation`` (``rotate_equirect``)        ``torchenv::equirect_rotate``
-conversion, bilinear taps     ``core.conversion``                               ``torchenv::convert_taps``
+conversion, bilinear          ``core.conversion``                               ``torchenv::cube_to_equirect``,
+                                                                                ``torchenv::equirect_to_cube``
 conversion, area rows         ``core.conversion``                               ``torchenv::convert_rows``
 ============================  ================================================  ==========================
 
@@ -26,10 +27,11 @@ from torch import Tensor
 
 from torchenv._kernels import native, ops
 
-__all__ = ["use_kernel", "TABLE_BUDGET", "sample_equirect", "rotate_equirect", "convert"]
+__all__ = ["use_kernel", "TABLE_BUDGET", "sample_equirect", "rotate_equirect", "convert_bilinear", "convert"]
 
 TABLE_BUDGET = 256 << 20
-"""Bytes of precomputed tables (the conversions' taps) a kernel may keep cached; beyond, torch answers."""
+"""Bytes of precomputed tables a kernel may keep cached (the callers' default budget); beyond, torch answers.
+The bilinear conversions keep none: their kernels compute every texel's taps on the fly."""
 _INT32 = 2**31
 
 
@@ -94,15 +96,30 @@ def rotate_equirect(tex: Tensor, rot: Tensor, strata: str, key: Sequence[int], m
     return ops.equirect_rotate(tex, rot.transpose(1, 2), mode, strata, list(key))
 
 
-def convert(src: Tensor, table: str, key: Sequence[int], shape: Sequence[int], rows: bool = False,
-            table_bytes: int = 0, budget: int = TABLE_BUDGET) -> Tensor | None:
-    """The kernel's conversion of the maps ``src`` through the registered table ``table`` of the sizes ``key``
-    (:mod:`~torchenv._kernels.tables`) into ``(B, *shape)``: bilinear taps, or sparse ``rows`` (area), or
-    ``None``. ``table_bytes``, ``budget``: as in :func:`use_kernel`."""
-    out_numel = 1
+def _numel(shape: Sequence[int]) -> int:
+    n = 1
     for s in shape:
-        out_numel *= s
-    if not use_kernel(src, extent=max(src[0].numel(), out_numel), table_bytes=table_bytes, budget=budget):
+        n *= s
+    return n
+
+
+def convert_bilinear(src: Tensor, to: str, size: int) -> Tensor | None:
+    """The kernel's bilinear conversion of the maps ``src`` to ``to``: ``"equirect"`` of height ``size`` from
+    cube maps ``(B, 6, C, S, S)``, or ``"cube"`` of face size ``size`` from equirect maps ``(B, C, H, 2H)``; or
+    ``None``. Each output texel's taps are computed where they are used: no table is built, nothing allocated
+    but the output, so a one-shot conversion costs what a repeated one does, at any size."""
+    c = src.shape[2] if to == "equirect" else src.shape[1]
+    shape = (c, size, 2 * size) if to == "equirect" else (6, c, size, size)
+    if not use_kernel(src, extent=max(src[0].numel(), _numel(shape))):
         return None
-    op = ops.convert_rows if rows else ops.convert_taps
-    return op(src, table, list(key), list(shape))
+    return ops.cube_to_equirect(src, size) if to == "equirect" else ops.equirect_to_cube(src, size)
+
+
+def convert(src: Tensor, table: str, key: Sequence[int], shape: Sequence[int], table_bytes: int = 0,
+            budget: int = TABLE_BUDGET) -> Tensor | None:
+    """The kernel's area conversion of the maps ``src`` through the registered sparse rows ``table`` of the sizes
+    ``key`` (:mod:`~torchenv._kernels.tables`) into ``(B, *shape)``, or ``None``. ``table_bytes``, ``budget``:
+    as in :func:`use_kernel`."""
+    if not use_kernel(src, extent=max(src[0].numel(), _numel(shape)), table_bytes=table_bytes, budget=budget):
+        return None
+    return ops.convert_rows(src, table, list(key), list(shape))

@@ -3,8 +3,9 @@
  *
  * They compute what the torch paths of core/sampling.py, core/conversion.py and augment/rotation.py compute
  * (the conventions of core/geometry.py, bilinear filtering of padded textures with border clamping) in one
- * pass per pixel, without the temporaries of eager elementwise torch code. tests/kernels/test_equivalence.py
- * pins every kernel to its torch path.
+ * pass per pixel, without the temporaries of eager elementwise torch code: each output texel's source
+ * coordinates are computed where they are used (the area conversions alone read precomputed sparse rows).
+ * tests/kernels/test_equivalence.py pins every kernel to its torch path.
  *
  * Each kernel works on the flattened (batch, pixel) range [q0, q1), split over nt threads with OpenMP. Built
  * with -fopenmp the library shares the OpenMP runtime torch has loaded (same soname), so its threads are the
@@ -12,6 +13,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #define SPLIT(q0, q1, nt, CALL)                                                           \
     do {                                                                                  \
@@ -19,9 +21,12 @@
             CALL(q0, q1);                                                                 \
             break;                                                                        \
         }                                                                                 \
-        _Pragma("omp parallel for num_threads(nt) schedule(static, 1)")                   \
-        for (int th_ = 0; th_ < nt; th_++) {                                              \
-            int64_t a_ = q0 + (q1 - q0) * th_ / nt, b_ = q0 + (q1 - q0) * (th_ + 1) / nt; \
+        /* 8 pieces per thread, handed out as threads come free: a core taken by another process delays    \
+         * one piece, not half of the work */                                                              \
+        const int np_ = 8 * nt;                                                           \
+        _Pragma("omp parallel for num_threads(nt) schedule(dynamic, 1)")                  \
+        for (int th_ = 0; th_ < np_; th_++) {                                             \
+            int64_t a_ = q0 + (q1 - q0) * th_ / np_, b_ = q0 + (q1 - q0) * (th_ + 1) / np_; \
             CALL(a_, b_);                                                                 \
         }                                                                                 \
     } while (0)
@@ -68,7 +73,8 @@ static inline void lonlat1(float x, float y, float z, float *uq, float *ua, floa
     int ok = (ax < INFINITY) & (ay < INFINITY) & (az < INFINITY) & ((ax + ay + az) > 0.0f);
     /* scaled by the largest component (divided: 1 / s overflows for subnormal s), so that |(x, z)| below
      * neither under- nor overflows; the angles do not depend on the scale */
-    float s = fmaxf(fmaxf(ax, ay), az);
+    float s = ax > ay ? ax : ay;  /* not fmaxf: its NaN rule keeps the loops from vectorising (and s is */
+    s = s > az ? s : az;           /* only used where all three are finite) */
     s = ok ? s : 1.0f;
     x /= s, y /= s, z /= s, ax /= s, ay /= s, az /= s;
     /* longitude: octant angle a, then theta = a or pi/2 - a, pi - theta for x < 0, 2 pi - . for z < 0
@@ -108,12 +114,11 @@ static void lonlat(const float *restrict d, const float *restrict m, int64_t n, 
         float dx = d[3 * i], dy = d[3 * i + 1], dz = d[3 * i + 2];
         /* scale by the largest component before rotating: tiny vectors keep their bits, huge ones do not
          * overflow in the products (angles do not depend on the scale) */
-        float s = fmaxf(fmaxf(fabsf(dx), fabsf(dy)), fabsf(dz));
-        if (s > 0.0f && s < INFINITY) {
-            dx /= s;
-            dy /= s;
-            dz /= s;
-        }
+        float ax = fabsf(dx), ay = fabsf(dy), az = fabsf(dz);
+        float s = ax > ay ? ax : ay;  /* branch-free (no fmaxf, no if): the loop vectorises */
+        s = s > az ? s : az;
+        s = (s > 0.0f) & (s < INFINITY) ? s : 1.0f;
+        dx /= s, dy /= s, dz /= s;
         lonlat1(m0 * dx + m1 * dy + m2 * dz, m3 * dx + m4 * dy + m5 * dz, m6 * dx + m7 * dy + m8 * dz, uq + i,
                 ua + i, vq + i, va + i);
     }
@@ -250,49 +255,6 @@ static void radial_range(const float *tex, int64_t tbs, int channels, int64_t ah
     }
 }
 
-/* Bilinear taps precomputed per output pixel (the conversions): out[b, c, pos[p]] is the bilinear mix with
- * weights (fx[p], fy[p]) of the texels base[p] + {0, 1, row, row + 1} of channel plane c (stride cs) of map b
- * (stride tbs). pos NULL means pos[p] = p. Pixels whose taps are not neighbours get base 0 and are written
- * again by te_gather_f32 after this (tables.py: the texels 0, 1, row and row + 1 they read are inside the map). */
-static void taps_range(const float *tex, int64_t tbs, int channels, int64_t cs, int64_t row, const int32_t *base,
-                 const float *fx, const float *fy, const int32_t *pos, float *out, int64_t obs, int64_t ocs,
-                 int64_t n, int64_t q0, int64_t q1) {
-    for (int64_t q = q0; q < q1;) {
-        const int64_t b = q / n, p0 = q % n;
-        int64_t len = n - p0 < 4 * CHUNK ? n - p0 : 4 * CHUNK;  /* blocks: the taps stay in cache per channel */
-        if (len > q1 - q) len = q1 - q;
-        const float *t = tex + b * tbs;
-        float *o = out + b * obs;
-        for (int c = 0; c < channels; c++) {
-            const float *tc = t + c * cs;
-            float *oc = o + c * ocs;
-            for (int64_t p = p0; p < p0 + len; p++) {
-                const float *s = tc + base[p];
-                float top = (1.0f - fx[p]) * s[0] + fx[p] * s[1];
-                float bot = (1.0f - fx[p]) * s[row] + fx[p] * s[row + 1];
-                oc[pos ? pos[p] : p] = (1.0f - fy[p]) * top + fy[p] * bot;
-            }
-        }
-        q += len;
-    }
-}
-
-/* General taps for the few pixels whose footprint crosses an edge of the source layout: out[b, c, pix[g]] =
- * sum over k < taps of w[g, k] * tex[b, c, off[g, k]]. */
-static void gather_range(const float *tex, int64_t tbs, int channels, int64_t cs, const int32_t *pix,
-                   const int32_t *off, const float *w, int taps, float *out, int64_t obs, int64_t ocs, int64_t m,
-                   int64_t q0, int64_t q1) {
-    for (int64_t q = q0; q < q1; q++) {
-        const int64_t b = q / m, g = q % m;
-        const float *t = tex + b * tbs;
-        for (int c = 0; c < channels; c++) {
-            float acc = 0.0f;
-            for (int k = 0; k < taps; k++) acc += w[g * taps + k] * t[c * cs + off[g * taps + k]];
-            out[b * obs + c * ocs + pix[g]] = acc;
-        }
-    }
-}
-
 /* Taps of (u, v) in an unpadded (h, w) map: what the padded layout of sampling.pad_equirect holds, as indices.
  * Columns wrap; the row above row 0 (below row h - 1) is that row seen across the pole, shifted by w / 2. */
 static inline int32_t wrap_col(int32_t j, int32_t w) { return j < 0 ? j + w : (j >= w ? j - w : j); }
@@ -414,6 +376,205 @@ static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, c
     }
 }
 
+/* ----------------------------------------------------------------------------- fused conversions
+ *
+ * The bilinear conversions with each output texel's source taps computed on the fly: no table to build (a
+ * one-shot conversion costs what a repeated one does) and nothing allocated but the output. They compute what
+ * the torch paths of core/conversion.py compute: the sampling position in float64 as the cached grids do, then
+ * bilinear filtering of the seamless padded source (cube atlas borders from the neighbour faces, corner borders
+ * the mean of the three texels meeting there; equirect columns wrapped, rows across the poles half a turn
+ * round). */
+
+/* GL cube-face table of geometry.py: d = origin + sc s_axis + tc t_axis on face f. */
+static const double FACE_O[6][3] = {{1, 0, 0}, {-1, 0, 0}, {0, 1, 0}, {0, -1, 0}, {0, 0, 1}, {0, 0, -1}};
+static const double FACE_S[6][3] = {{0, 0, -1}, {0, 0, 1}, {1, 0, 0}, {1, 0, 0}, {1, 0, 0}, {-1, 0, 0}};
+static const double FACE_T[6][3] = {{0, -1, 0}, {0, -1, 0}, {0, 0, 1}, {0, 0, -1}, {0, -1, 0}, {0, -1, 0}};
+
+/* Face and face coordinates (s, t) in [0, 1] of a direction, ties to x then y (geometry.cube_coords). */
+static inline int cube_face(double x, double y, double z, double *s, double *t) {
+    double ax = fabs(x), ay = fabs(y), az = fabs(z), ma, sc, tc;
+    int f;
+    if (ax >= ay && ax >= az) {
+        f = x > 0 ? 0 : 1, ma = ax, sc = x > 0 ? -z : z, tc = -y;
+    } else if (ay >= az) {
+        f = y > 0 ? 2 : 3, ma = ay, sc = x, tc = y > 0 ? z : -z;
+    } else {
+        f = z > 0 ? 4 : 5, ma = az, sc = z > 0 ? x : -x, tc = -y;
+    }
+    double h = 0.5 / ma;
+    *s = sc * h + 0.5;
+    *t = tc * h + 0.5;
+    return f;
+}
+
+static inline int32_t clampi(int32_t v, int32_t lo, int32_t hi) { return v < lo ? lo : (v > hi ? hi : v); }
+
+/* What texel (pi, pj) in [0, S + 1]^2 of padded face f holds (sampling.cube_atlas), as channel-0 offsets in a
+ * map whose faces are fs apart: its own texel inside; on an edge border, the edge texel of the neighbour face
+ * that the border texel's extended centre projects into; at a corner, the three corner texels of the faces
+ * meeting at that cube corner (returns 3, their mean), else 1. */
+static int cube_padded(int f, int32_t pi, int32_t pj, int32_t S, int32_t fs, int32_t m[3]) {
+    if (pi >= 1 && pi <= S && pj >= 1 && pj <= S) {
+        m[0] = f * fs + (pi - 1) * S + (pj - 1);
+        return 1;
+    }
+    double sc = ((pj - 0.5) / S) * 2 - 1, tc = ((pi - 0.5) / S) * 2 - 1, d[3];
+    for (int k = 0; k < 3; k++) d[k] = FACE_O[f][k] + sc * FACE_S[f][k] + tc * FACE_T[f][k];
+    if (!((pi == 0 || pi == S + 1) && (pj == 0 || pj == S + 1))) {
+        double s, t;
+        int g = cube_face(d[0], d[1], d[2], &s, &t);
+        m[0] = g * fs + clampi((int32_t)floor(t * S), 0, S - 1) * S + clampi((int32_t)floor(s * S), 0, S - 1);
+        return 1;
+    }
+    /* a cube corner: on each of the three faces around it (in face order) the texel at the corner's (s, t) */
+    const double c[3] = {d[0] > 0 ? 1.0 : -1.0, d[1] > 0 ? 1.0 : -1.0, d[2] > 0 ? 1.0 : -1.0};
+    const int faces[3] = {c[0] > 0 ? 0 : 1, c[1] > 0 ? 2 : 3, c[2] > 0 ? 4 : 5};
+    for (int k = 0; k < 3; k++) {
+        const int g = faces[k];
+        double s = 0.5, t = 0.5;
+        for (int a = 0; a < 3; a++) s += 0.5 * c[a] * FACE_S[g][a], t += 0.5 * c[a] * FACE_T[g][a];
+        m[k] = g * fs + (t > 0.5 ? S - 1 : 0) * S + (s > 0.5 ? S - 1 : 0);
+    }
+    return 3;
+}
+
+/* Value of padded cube texel (pi, pj) of face f in channel plane t (offsets as cube_padded). */
+static inline float cube_texel(const float *t, int f, int32_t pi, int32_t pj, int32_t S, int32_t fs) {
+    int32_t m[3];
+    if (cube_padded(f, pi, pj, S, fs, m) == 1) return t[m[0]];
+    return (t[m[0]] + t[m[1]] + t[m[2]]) / 3.0f;
+}
+
+/* Cube maps (B, 6, C, S, S) -> equirect maps (B, C, H, 2H), bilinear (conversion._c2e_bilinear).
+ *
+ * cube: batch stride tbs (0: one map for the batch), face stride fs, channel stride cs, rows dense.
+ * out:  (B, C, H, 2H) with strides (obs, ocs, 1). Range over the flattened (map, texel) index, n = 2 H^2. */
+static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, int channels, int32_t S, int32_t H,
+                      float *out, int64_t obs, int64_t ocs, int64_t q0, int64_t q1) {
+    const int32_t W = 2 * H;
+    const int64_t n = (int64_t)H * W;
+    int32_t base[CHUNK], slow[CHUNK];
+    float fx[CHUNK], fy[CHUNK];
+    /* cos and sin of each column's longitude, in float64: W of them once per call, not per row (or, should
+     * that allocation fail, those of each chunk where it is used: slower, the same values) */
+    double *tab = malloc(2 * (size_t)W * sizeof(double)), ccos[CHUNK], csin[CHUNK];
+    for (int32_t j = 0; tab && j < W; j++) {
+        const double lon = ((j + 0.5) / W) * (2.0 * PI);
+        tab[j] = cos(lon), tab[W + j] = sin(lon);
+    }
+    for (int64_t q = q0; q < q1;) {
+        const int64_t b = q / n, p0 = q % n;
+        const int32_t i = (int32_t)(p0 / W), j0 = (int32_t)(p0 % W);
+        int64_t len = W - j0 < CHUNK ? W - j0 : CHUNK;  /* within one row */
+        if (len > q1 - q) len = q1 - q;
+        /* the texel-centre directions of equirect_dirs, in float64 */
+        const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat);
+        const double *cj = tab ? tab + j0 : ccos, *sj = tab ? tab + W + j0 : csin;
+        for (int64_t k = 0; !tab && k < len; k++) {
+            const double lon = ((j0 + k + 0.5) / W) * (2.0 * PI);
+            ccos[k] = cos(lon), csin[k] = sin(lon);
+        }
+        /* branch-free (cube_face as selects), so that it vectorises */
+        const int m = (int)len;
+        const double y = cr, ay = fabs(cr);
+#pragma omp simd
+        for (int k = 0; k < m; k++) {
+            const double x = sr * cj[k], z = sr * sj[k], ax = fabs(x), az = fabs(z);
+            const int is_x = (ax >= ay) & (ax >= az), is_y = !is_x & (ay >= az);
+            const int f = is_x ? (x > 0 ? 0 : 1) : (is_y ? (y > 0 ? 2 : 3) : (z > 0 ? 4 : 5));
+            const double ma = is_x ? ax : (is_y ? ay : az);
+            const double sc = is_x ? (x > 0 ? -z : z) : (is_y ? x : (z > 0 ? x : -x));
+            const double tc = is_y ? (y > 0 ? z : -z) : -y;
+            const double h = 0.5 / ma;
+            const double px = (sc * h + 0.5) * S + 0.5, py = (tc * h + 0.5) * S + 0.5;  /* padded face texels */
+            const double x0 = floor(px), y0 = floor(py);
+            const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
+            const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
+            base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;  /* else texel 0 (inside the map), */
+            fx[k] = fast ? (float)(px - x0) : 0.0f;                  /* written again below */
+            fy[k] = fast ? (float)(py - y0) : 0.0f;
+            slow[k] = !fast;
+        }
+        const float *tb = cube + b * tbs;
+        float *ob = out + b * obs + p0;
+        for (int c = 0; c < channels; c++) {
+            const float *restrict t = tb + (int64_t)c * cs;
+            float *restrict o = ob + c * ocs;
+            const int m2 = (int)len;
+#pragma omp simd
+            for (int k = 0; k < m2; k++) {
+                const int32_t j = base[k];
+                float top = (1.0f - fx[k]) * t[j] + fx[k] * t[j + 1];
+                float bot = (1.0f - fx[k]) * t[j + S] + fx[k] * t[j + S + 1];
+                o[k] = (1.0f - fy[k]) * top + fy[k] * bot;
+            }
+        }
+        for (int64_t k = 0; k < len; k++) {  /* taps on a face border: a few per cent of the texels */
+            if (!slow[k]) continue;
+            double s, t;
+            const int f = cube_face(sr * cj[k], cr, sr * sj[k], &s, &t);
+            const double px = s * S + 0.5, py = t * S + 0.5;
+            const int32_t ix = (int32_t)floor(px), iy = (int32_t)floor(py);
+            const float wx = (float)(px - floor(px)), wy = (float)(py - floor(py));
+            for (int c = 0; c < channels; c++) {
+                const float *t = tb + (int64_t)c * cs;
+                float t00 = cube_texel(t, f, iy, ix, S, fs), t01 = cube_texel(t, f, iy, ix + 1, S, fs);
+                float t10 = cube_texel(t, f, iy + 1, ix, S, fs), t11 = cube_texel(t, f, iy + 1, ix + 1, S, fs);
+                float top = (1.0f - wx) * t00 + wx * t01, bot = (1.0f - wx) * t10 + wx * t11;
+                ob[c * ocs + k] = (1.0f - wy) * top + wy * bot;
+            }
+        }
+        q += len;
+    }
+    free(tab);
+}
+
+/* Equirect maps (B, C, H, W) -> cube maps (B, 6, C, S, S), bilinear (conversion._e2c_bilinear): the lookup of
+ * te_equirect_f32 along the cube texel-centre directions, made here instead of read.
+ *
+ * equi: batch stride tbs (0: one map for the batch), channel stride cs, planes dense.
+ * out:  (B, 6, C, S, S) with strides (obs, ofs, ocs, S, 1). Range over the flattened (map, texel) index,
+ *       n = 6 S^2. */
+static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, int32_t H, int32_t W, int32_t S,
+                      float *out, int64_t obs, int64_t ofs, int64_t ocs, int64_t q0, int64_t q1) {
+    const int64_t s2 = (int64_t)S * S, n = 6 * s2;
+    float fx[CHUNK], fy[CHUNK];
+    int32_t k00[CHUNK], k01[CHUNK], k10[CHUNK], k11[CHUNK];
+    for (int64_t q = q0; q < q1;) {
+        const int64_t b = q / n, p0 = q % n;
+        const int f = (int)(p0 / s2);
+        const int32_t i = (int32_t)((p0 % s2) / S), j0 = (int32_t)(p0 % S);
+        int64_t len = S - j0 < CHUNK ? S - j0 : CHUNK;  /* within one face row */
+        if (len > q1 - q) len = q1 - q;
+        /* the texel-centre directions of cube_dirs (on the unit cube; the angles do not depend on the scale) */
+        const double tc = ((i + 0.5) / S) * 2 - 1;
+        const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]), oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
+                    oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
+        const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2];
+        const float s0 = (float)S;
+        /* one loop that vectorises: direction in float32 (the position then rounds about as the torch path's
+         * float32 grid does; the face axes are 0 or +-1, and the centre column of an odd face is exactly sc = 0,
+         * so the seam and the poles are hit exactly), angles, taps */
+        const int m = (int)len;
+#pragma omp simd
+        for (int k = 0; k < m; k++) {
+            const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
+            float u0, u1, v0, v1, wx, wy;
+            lonlat1(ox + sc * ax, oy + sc * ay, oz + sc * az, &u0, &u1, &v0, &v1);
+            /* wrap1, with its results kept in registers until stored (so that the loop vectorises) */
+            const int32_t ix = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
+            const int32_t iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+            k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
+            k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+            fx[k] = wx, fy[k] = wy;
+        }
+        for (int c = 0; c < channels; c++)
+            mix4(equi + b * tbs + c * cs, k00, k01, k10, k11, fx, fy, len,
+                 out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0, 1.0f, 0);
+        q += len;
+    }
+}
+
 /* Exported entry points: the kernels above over [q0, q1) on nt threads. */
 void te_radial_f32(const float *tex, int64_t tbs, int channels, int64_t ah, int64_t aw, const float *table,
                    int levels, const float *dirs, int64_t dbs, const float *lod, int64_t lbs, int64_t lps,
@@ -421,22 +582,6 @@ void te_radial_f32(const float *tex, int64_t tbs, int channels, int64_t ah, int6
                    int64_t q0, int64_t q1, int nt) {
 #define CALL(a, b) radial_range(tex, tbs, channels, ah, aw, table, levels, dirs, dbs, lod, lbs, lps, lod_scalar, \
                                 bias, mode, out, obs, ocs, n, a, b)
-    SPLIT(q0, q1, nt, CALL);
-#undef CALL
-}
-
-void te_taps_f32(const float *tex, int64_t tbs, int channels, int64_t cs, int64_t row, const int32_t *base,
-                 const float *fx, const float *fy, const int32_t *pos, float *out, int64_t obs, int64_t ocs,
-                 int64_t n, int64_t q0, int64_t q1, int nt) {
-#define CALL(a, b) taps_range(tex, tbs, channels, cs, row, base, fx, fy, pos, out, obs, ocs, n, a, b)
-    SPLIT(q0, q1, nt, CALL);
-#undef CALL
-}
-
-void te_gather_f32(const float *tex, int64_t tbs, int channels, int64_t cs, const int32_t *pix,
-                   const int32_t *off, const float *w, int taps, float *out, int64_t obs, int64_t ocs, int64_t m,
-                   int64_t q0, int64_t q1, int nt) {
-#define CALL(a, b) gather_range(tex, tbs, channels, cs, pix, off, w, taps, out, obs, ocs, m, a, b)
     SPLIT(q0, q1, nt, CALL);
 #undef CALL
 }
@@ -454,6 +599,21 @@ void te_csr_f32(const float *tex, int64_t tbs, int channels, int64_t cs, const i
                 const float *w, const int32_t *pos, int64_t rows, float *out, int64_t obs, int64_t ocs, int64_t q0,
                 int64_t q1, int nt) {
 #define CALL(a, b) csr_range(tex, tbs, channels, cs, rowptr, col, w, pos, rows, out, obs, ocs, a, b)
+    SPLIT(q0, q1, nt, CALL);
+#undef CALL
+}
+
+
+void te_c2e_f32(const float *cube, int64_t tbs, int fs, int cs, int channels, int size, int height, float *out,
+                int64_t obs, int64_t ocs, int64_t q0, int64_t q1, int nt) {
+#define CALL(a, b) c2e_range(cube, tbs, fs, cs, channels, size, height, out, obs, ocs, a, b)
+    SPLIT(q0, q1, nt, CALL);
+#undef CALL
+}
+
+void te_e2c_f32(const float *equi, int64_t tbs, int64_t cs, int channels, int height, int width, int size,
+                float *out, int64_t obs, int64_t ofs, int64_t ocs, int64_t q0, int64_t q1, int nt) {
+#define CALL(a, b) e2c_range(equi, tbs, cs, channels, height, width, size, out, obs, ofs, ocs, a, b)
     SPLIT(q0, q1, nt, CALL);
 #undef CALL
 }

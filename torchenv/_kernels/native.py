@@ -4,9 +4,9 @@ This module owns the *library*, not its use: :mod:`~torchenv._kernels.bindings` 
 :mod:`~torchenv._kernels.ops` wraps them as torch operators and :mod:`~torchenv._kernels.dispatch` decides
 when they run. Eager torch spends most of a direction lookup in its temporaries (some fifteen elementwise
 passes over the pixels for one ``grid_sample``); ``native.c`` does the direction -> uv math and the filtering
-in one pass per pixel, and the conversions as a gather of precomputed taps. The torch code stays the
-definition: it runs for autograd, CUDA, float64, ONNX export and jit tracing, and the tests pin the kernels to
-it.
+in one pass per pixel, the bilinear conversions with each texel's taps computed on the fly, the area
+conversions as precomputed sparse rows. The torch code stays the definition: it runs for autograd, CUDA,
+float64, ONNX export and jit tracing, and the tests pin the kernels to it.
 
 The kernels are compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into
 ``$TORCHENV_CACHE`` (default ``~/.cache/torchenv``), a second or so once per machine. Each cached library has

@@ -1,5 +1,5 @@
 """The native kernels as torch operators: ``torchenv::equirect_sample``, ``atlas_sample``, ``equirect_rotate``,
-``convert_taps`` and ``convert_rows``.
+``cube_to_equirect``, ``equirect_to_cube`` (bilinear conversions) and ``convert_rows`` (area conversions).
 
 Each is a ``torch.library.custom_op`` with a fake implementation (the output's shape and dtype, with the
 same argument checks), so ``torch.compile`` and ``torch.export`` trace a call as one node instead of stepping
@@ -31,7 +31,8 @@ from torch import Tensor
 from torchenv._kernels import native, tables
 from torchenv._kernels.bindings import Library
 
-__all__ = ["MODES", "equirect_sample", "atlas_sample", "equirect_rotate", "convert_taps", "convert_rows"]
+__all__ = ["MODES", "equirect_sample", "atlas_sample", "equirect_rotate", "cube_to_equirect", "equirect_to_cube",
+           "convert_rows"]
 
 MODES = {"nearest": 0, "bilinear": 1, "linear-mipmap-nearest": 2, "linear-mipmap-linear": 3}
 """The filter of each lookup mode, as ``te_radial_f32`` numbers it."""
@@ -249,6 +250,71 @@ def _(atlas: Tensor, table: Tensor, dirs: Tensor, mode: str, lod: Tensor | None,
 # --------------------------------------------------------------------------------------------- conversions
 
 
+def _fused_shape(op: str, src: Tensor, size: int, to_equirect: bool) -> tuple[int, ...]:
+    _float32(op, src=src)
+    _require(size >= 1, op, f"the output size must be >= 1, got {size}")
+    if to_equirect:
+        _require(src.dim() == 5 and src.shape[1] == 6 and src.shape[-1] == src.shape[-2] and src.shape[-1] >= 1,
+                 op, f"cube must be (B, 6, C, S, S), got {tuple(src.shape)}")
+        return (src.shape[0], src.shape[2], size, 2 * size)
+    _require(src.dim() == 4 and src.shape[-1] == 2 * src.shape[-2] and src.shape[-2] >= 1, op,
+             f"equi must be (B, C, H, 2H), got {tuple(src.shape)}")
+    return (src.shape[0], 6, src.shape[1], size, size)
+
+
+def _rows_dense(t: Tensor) -> Tensor:
+    """``t`` with its last two dimensions row-major (any other strides kept: a broadcast batch, a face stride)."""
+    return t if t.stride(-1) == 1 and t.stride(-2) == t.shape[-1] else t.contiguous()
+
+
+@torch.library.custom_op("torchenv::cube_to_equirect", mutates_args=(), device_types="cpu")
+def cube_to_equirect(cube: Tensor, height: int) -> Tensor:
+    """Bilinear conversion of cube maps ``(B, 6, C, S, S)`` to equirect maps ``(B, C, height, 2 height)``, each
+    texel's taps found on the fly (``te_c2e_f32``): nothing is built or allocated but the output."""
+    op = "cube_to_equirect"
+    lib = _library()
+    out = cube.new_empty(_fused_shape(op, cube, height, True))
+    cube = _rows_dense(cube)
+    b, c = out.shape[:2]
+    n = 2 * height * height
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_c2e_f32(cube=cube, tbs=_batch_stride(cube, b), fs=cube.stride(1), cs=cube.stride(2), channels=c,
+                       size=cube.shape[-1], height=height, out=out, obs=c * n, ocs=n, q0=q0, q1=q1, nt=nt)
+
+    _parallel(lib, run, b * n)
+    return out
+
+
+@cube_to_equirect.register_fake
+def _(cube: Tensor, height: int) -> Tensor:
+    return cube.new_empty(_fused_shape("cube_to_equirect", cube, height, True))
+
+
+@torch.library.custom_op("torchenv::equirect_to_cube", mutates_args=(), device_types="cpu")
+def equirect_to_cube(equi: Tensor, face_size: int) -> Tensor:
+    """Bilinear conversion of equirect maps ``(B, C, H, 2H)`` to cube maps ``(B, 6, C, face_size, face_size)``,
+    each texel's taps found on the fly (``te_e2c_f32``): nothing is built or allocated but the output."""
+    op = "equirect_to_cube"
+    lib = _library()
+    out = equi.new_empty(_fused_shape(op, equi, face_size, False))
+    equi = _rows_dense(equi)
+    b, _, c, s, _ = out.shape
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_e2c_f32(equi=equi, tbs=_batch_stride(equi, b), cs=equi.stride(1), channels=c, height=equi.shape[-2],
+                       width=equi.shape[-1], size=s, out=out, obs=6 * c * s * s, ofs=c * s * s, ocs=s * s, q0=q0,
+                       q1=q1, nt=nt)
+
+    _parallel(lib, run, b * 6 * s * s)
+    return out
+
+
+@equirect_to_cube.register_fake
+def _(equi: Tensor, face_size: int) -> Tensor:
+    return equi.new_empty(_fused_shape("equirect_to_cube", equi, face_size, False))
+
+
 def _convert_shape(op: str, src: Tensor, shape: list[int]) -> tuple[int, ...]:
     _float32(op, src=src)
     _require(src.dim() in (4, 5), op, f"src must be (B, C, H, W) or (B, 6, C, S, S), got {tuple(src.shape)}")
@@ -262,38 +328,6 @@ def _table(op: str, kind: type, src: Tensor, name: str, key: list[int], shape: l
              f"src maps are {tuple(src.shape[1:])}, table {name!r} {list(key)} reads {t.src_shape}")
     _require(tuple(shape) == t.out_shape, op, f"shape {list(shape)} is not the table's output {t.out_shape}")
     return t
-
-
-@torch.library.custom_op("torchenv::convert_taps", mutates_args=(), device_types="cpu")
-def convert_taps(src: Tensor, table: str, key: list[int], shape: list[int]) -> Tensor:
-    """Bilinear conversion of ``src`` maps through the :class:`~torchenv._kernels.tables.TapTable` ``table`` of
-    the sizes ``key``: ``(B, *shape)`` (``te_taps_f32``, then ``te_gather_f32`` for the texels whose taps are
-    not neighbours)."""
-    op = "convert_taps"
-    lib = _library()
-    out = src.new_empty(_convert_shape(op, src, shape))
-    t = _table(op, tables.TapTable, src, table, key, shape)
-    src = _maps_dense(src)
-    b, tbs, obs = out.shape[0], _batch_stride(src, out.shape[0]), out[0].numel()
-    common = dict(tex=src, tbs=tbs, channels=t.channels, cs=t.src_channel_stride, out=out, obs=obs,
-                  ocs=t.out_channel_stride)
-    n, (m, k) = t.base.shape[0], t.off.shape
-
-    def run(q0: int, q1: int, nt: int) -> None:
-        lib.te_taps_f32(**common, row=t.row, base=t.base, fx=t.fx, fy=t.fy, pos=t.pos, n=n, q0=q0, q1=q1, nt=nt)
-
-    def run_general(q0: int, q1: int, nt: int) -> None:
-        lib.te_gather_f32(**common, pix=t.pix, off=t.off, w=t.w, taps=k, m=m, q0=q0, q1=q1, nt=nt)
-
-    _parallel(lib, run, b * n)
-    if m:
-        _parallel(lib, run_general, b * m)
-    return out
-
-
-@convert_taps.register_fake
-def _(src: Tensor, table: str, key: list[int], shape: list[int]) -> Tensor:
-    return src.new_empty(_convert_shape("convert_taps", src, shape))
 
 
 @torch.library.custom_op("torchenv::convert_rows", mutates_args=(), device_types="cpu")

@@ -1,12 +1,13 @@
-"""The precomputed tables the kernels read: their layouts (bilinear taps, sparse rows), and a registry.
+"""The precomputed tables the kernels read: the layout of sparse rows (area conversions), and a registry.
 
-The geometry (which source texels an output texel reads, and with what weights) is made in
-:mod:`torchenv.core.conversion`; this module lays it out for the kernels as memory offsets in one map, in
-int32 with float32 weights, and checks that every offset lies inside the maps it addresses.
+The geometry of the area conversions (which source texels an output texel reads, and with what weights) is
+made in :mod:`torchenv.core.conversion`; this module lays it out for the kernels as memory offsets in one map,
+in int32 with float32 weights, and checks that every offset lies inside the maps it addresses. (The bilinear
+conversions need no table: their kernels compute each texel's taps on the fly.)
 
-Tables are fetched by name and sizes (:func:`register`, :func:`get`): the conversions' taps and rows, the
+Tables are fetched by name and sizes (:func:`register`, :func:`get`): the area conversions' rows, the
 rotations' output directions. A kernel operator takes the name and the sizes, not the tables, so a compiled
-or exported graph holds the operator and no constants (megabytes of taps, a grid of directions recomputed on
+or exported graph holds the operator and no constants (megabytes of weights, a grid of directions recomputed on
 every call); the tables are made on first use by the eager code of the layer that registered them, cached as
 any other constant (``torchenv.clear_caches()`` frees them).
 
@@ -21,7 +22,7 @@ from dataclasses import dataclass, fields
 import torch
 from torch import Tensor
 
-__all__ = ["TapTable", "RowTable", "Table", "tap_table", "row_table", "cube_offsets", "register", "get"]
+__all__ = ["RowTable", "Table", "row_table", "cube_offsets", "register", "get"]
 
 _INT32 = 2**31
 
@@ -73,66 +74,10 @@ class _Table:
 
 
 @dataclass(frozen=True)
-class TapTable(_Table):
-    """Bilinear taps of every output texel (``te_taps_f32`` then ``te_gather_f32``).
-
-    Texel ``p`` mixes the source offsets ``base[p] + {0, 1, row, row + 1}`` with weights ``fx[p], fy[p]`` into
-    output offset ``pos[p]`` (``p`` where ``pos`` is ``None``); then the texels whose taps are not neighbours
-    (they cross a cube-face edge, the seam or a pole), the rows of ``pix, off, w``, are written again: output
-    offset ``pix[g]`` is ``sum_k w[g, k] src[off[g, k]]``. Offsets are those of channel 0 of one map
-    (:class:`_Table`).
-    """
-
-    base: Tensor
-    fx: Tensor
-    fy: Tensor
-    pos: Tensor | None
-    pix: Tensor
-    off: Tensor
-    w: Tensor
-    row: int
-
-
-def tap_table(fast: Tensor, base: Tensor, fx: Tensor, fy: Tensor, off: Tensor, w: Tensor, *, row: int,
-              channels: int, src_shape: tuple[int, ...], src_channel_stride: int, out_shape: tuple[int, ...],
-              out_channel_stride: int, pos: Tensor | None = None) -> TapTable:
-    """Lay out the taps of ``N`` output texels.
-
-    Args:
-        fast: ``(N,)`` bool, whether the texel's four taps are ``base + {0, 1, row, row + 1}``.
-        base, fx, fy: ``(N,)`` top-left source offset and weights (read where ``fast``).
-        off, w: ``(M, K)`` source offsets and weights of the ``M`` texels that are not ``fast``, in order.
-        row: the source offset of the next row (a channel plane's width).
-        channels: of the source and of the output.
-        src_shape, out_shape: one source and one output map (channels included), which every offset must fit.
-        src_channel_stride, out_channel_stride: the offset of channel 1 in a source and an output map.
-        pos: ``(N,)`` output offsets of the texels, or ``None`` for ``0 .. N - 1``.
-    """
-    src_limit, out_limit = _limits(src_shape, src_channel_stride, out_shape, out_channel_stride, channels)
-    out_pos = pos if pos is not None else torch.arange(fast.shape[0])
-    general = torch.nonzero(~fast).squeeze(1)
-    # The other texels take the neighbour taps of texel 0 too (no test in the kernel's loop), written again by
-    # their general taps. Where no texel has four neighbour taps (a map of one row or of one texel) those reads
-    # might leave the map: then there are no neighbour taps at all.
-    keep = slice(None) if bool(fast.any()) else slice(0)
-    base = torch.where(fast, base, 0)[keep]
-    _check_offsets("tap", base, src_limit - row - 1)  # all four taps inside the map
-    _check_offsets("general tap", off, src_limit)
-    _check_offsets("output", out_pos, out_limit)
-    i32 = torch.int32
-    return TapTable(channels, tuple(src_shape), src_channel_stride, tuple(out_shape), out_channel_stride,
-                    base=base.to(i32).contiguous(), fx=torch.where(fast, fx, 0)[keep].float().contiguous(),
-                    fy=torch.where(fast, fy, 0)[keep].float().contiguous(),
-                    pos=pos[keep].to(i32).contiguous() if pos is not None else None,
-                    pix=out_pos[general].to(i32).contiguous(), off=off.to(i32).contiguous(), w=w.float().contiguous(),
-                    row=row)
-
-
-@dataclass(frozen=True)
 class RowTable(_Table):
     """Sparse rows in CSR (``te_csr_f32``): output offset ``pos[r]`` is ``sum_k w[k] src[col[k]]`` over
     ``k`` in ``[rowptr[r], rowptr[r + 1])``. ``rowptr`` is int64, ``col`` (source offsets) and ``pos`` int32;
-    offsets as in :class:`TapTable`."""
+    offsets are those of channel 0 of one map (:class:`_Table`)."""
 
     rowptr: Tensor
     col: Tensor
@@ -164,7 +109,7 @@ def row_table(rowptr: Tensor, col: Tensor, w: Tensor, pos: Tensor, *, channels: 
 
 # --------------------------------------------------------------------------------------------- registry
 
-Table = TapTable | RowTable | Tensor
+Table = RowTable | Tensor
 _SOURCES: dict[str, Callable[..., Table]] = {}
 
 

@@ -16,11 +16,14 @@ Two modes:
   megapixel maps (once per size pair and device); the product itself costs 2-3x bilinear sampling (it reads
   every source texel).
 
-Each conversion is decided in one place, :func:`_convert`: on the CPU in float32 without gradients the
-weights are applied by a native kernel (``torchenv::convert_taps`` / ``convert_rows`` of
-:mod:`torchenv._kernels`, through the tables registered here), otherwise by the torch steps below (the
-definition): cached grids or row chunks for bilinear, the sparse product (or, while a graph is captured, a
-gather and scatter-add) for area.
+Each conversion is decided in one place, :func:`_convert`: on the CPU in float32 without gradients a native
+kernel of :mod:`torchenv._kernels` runs it, otherwise the torch steps below (the definition): cached grids or
+row chunks for bilinear, the sparse product (or, while a graph is captured, a gather and scatter-add) for area.
+The bilinear kernels (``torchenv::cube_to_equirect`` / ``equirect_to_cube``) compute each output texel's
+source position and taps on the fly, in float64 where the torch grids are (the cube sampling position), with
+the same seamless borders: nothing is built, nothing allocated but the output, so the first conversion of a
+size costs what later ones do, at any size. The area kernel (``torchenv::convert_rows``) applies the sparse
+weights registered here as tables.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from torch import Tensor, nn
 from torchenv._kernels import dispatch, tables
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_memory, check_size, compute_dtype
-from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, equirect_dirs, uv_to_dir
+from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from torchenv.core.sampling import (
     cube_atlas,
     cube_grid,
@@ -47,11 +50,11 @@ from torchenv.core.sampling import (
 __all__ = ["cube_to_equirect", "equirect_to_cube", "CubeToEquirect", "EquirectToCube", "CONVERSION_MODES"]
 
 CONVERSION_MODES = ("bilinear", "area")
-# Above this, grids are made per chunk of output rows instead of cached, and the cube atlas per channel,
-# so that huge conversions stay within input + output + about 1 GiB; the kernels' taps are cached within it too.
+# Above this, the torch path's grids are made per chunk of output rows instead of cached, and the cube atlas per
+# channel, so that huge conversions stay within input + output + about 1 GiB (the native kernels allocate only
+# the output at any size).
 _CACHE_BYTES = dispatch.TABLE_BUDGET
 _CHUNK_TEXELS = 1 << 20
-_TAP_BYTES = 12  # per output texel: the native taps' int32 offset and two float32 weights
 
 
 # --------------------------------------------------------------------------------------------- dispatch
@@ -60,15 +63,15 @@ _TAP_BYTES = 12  # per output texel: the native taps' int32 offset and two float
 def _convert(x: Tensor, to: str, mode: str, size: int) -> Tensor:
     """The conversion of the maps ``x`` to ``to`` (``"equirect"`` of height ``size``, or ``"cube"`` of face
     size ``size``): the native kernel where :mod:`torchenv._kernels.dispatch` takes it, else the torch steps."""
-    if to == "equirect":
-        s, c = x.shape[-1], x.shape[2]
-        key, shape, n_out = (size, s, c), (c, size, 2 * size), 2 * size * size
+    table = f"{'c2e' if to == 'equirect' else 'e2c'}_{mode}"  # the names of the torch steps and native rows
+    if mode == "bilinear":
+        out = dispatch.convert_bilinear(x, to, size)  # taps on the fly: no table, only the output allocated
     else:
-        h, c = x.shape[-2], x.shape[1]
-        key, shape, n_out = (size, h, c), (6, c, size, size), 6 * size * size
-    table = f"{'c2e' if to == 'equirect' else 'e2c'}_{mode}"  # the names registered below
-    out = dispatch.convert(x, table, key, shape, rows=mode == "area",
-                           table_bytes=n_out * _TAP_BYTES if mode == "bilinear" else 0, budget=_CACHE_BYTES)
+        if to == "equirect":
+            key, shape = (size, x.shape[-1], x.shape[2]), (x.shape[2], size, 2 * size)
+        else:
+            key, shape = (size, x.shape[-2], x.shape[1]), (6, x.shape[1], size, size)
+        out = dispatch.convert(x, table, key, shape, budget=_CACHE_BYTES)
     if out is not None:
         return out
     return _TORCH[table](x, size)
@@ -150,53 +153,7 @@ def _e2c_bilinear(equi: Tensor, size: int) -> Tensor:
     return torch.stack([grid_sample_parallel(p.expand(6, -1, -1, -1), grid, "bilinear") for p in padded.split(1)])
 
 
-# --------------------------------------------------------------------------------------------- bilinear, taps
-
-
-def _taps(px: Tensor, py: Tensor, y_base: Tensor | int, nx: int, ny: int, first_id, id_map: Tensor,
-          members: Tensor | None, offsets, **layout) -> tables.TapTable:
-    """The bilinear taps of float64 padded coordinates ``px, py`` (texel k spans [k, k+1]) as a tap table.
-
-    The real texels of the pixel's map are columns ``1..nx`` and rows ``y_base + 1..ny`` of the padding;
-    where all four taps are real the top-left one is ``first_id(x0, y0)`` (0-based in that map), the others
-    its neighbours. The rest (a few percent: taps in the padding) take their ids from ``id_map`` (source ids of
-    the padded texels; cube-corner ids are the mean of the three ``members``, as
-    :func:`~torchenv.core.sampling.cube_atlas` stores them). ``offsets(ids)`` gives memory offsets; ``layout``
-    is passed on to :func:`torchenv._kernels.tables.tap_table`.
-    """
-    x, y = px - 0.5, py - 0.5
-    x0, y0 = x.floor(), y.floor()
-    xl, yl = x0.long() - 1, (y0 - y_base).long() - 1  # top-left tap in the map's own texels
-    fast = (xl >= 0) & (xl <= nx - 2) & (yl >= 0) & (yl <= ny - 2)
-    base = offsets(first_id(xl.clamp(0, max(nx - 2, 0)), yl.clamp(0, max(ny - 2, 0))))
-    general = torch.nonzero(~fast).squeeze(1)
-    ids, w = _bilinear_taps(px[general], py[general], id_map)  # (M, 4)
-    if members is not None:  # a cube (nx = ny = S): ids from 6 S^2 on are its corners
-        ids, w = _expand_corners(ids, w, members, 6 * nx * nx)
-    return tables.tap_table(fast, base, x - x0, y - y0, offsets(ids), w, **layout)
-
-
-@tables.register("c2e_bilinear")
-@constant_cache(maxsize=8)
-def _c2e_taps(height: int, size: int, channels: int) -> tables.TapTable:
-    face, fs, ft = cube_coords(equirect_dirs(height, dtype=torch.float64).reshape(-1, 3))
-    ids_map, members = cube_padded_ids(size)
-    return _taps(fs * size + 1, ft * size + 1 + face * (size + 2), face * (size + 2), size, size,
-                 lambda x, y: face * size * size + y * size + x, ids_map.reshape(6 * (size + 2), size + 2), members,
-                 lambda ids: tables.cube_offsets(ids, size, channels), row=size, channels=channels,
-                 src_shape=(6, channels, size, size), src_channel_stride=size * size,
-                 out_shape=(channels, height, 2 * height), out_channel_stride=2 * height * height)
-
-
-@tables.register("e2c_bilinear")
-@constant_cache(maxsize=8)
-def _e2c_taps(size: int, height: int, channels: int) -> tables.TapTable:
-    w = 2 * height
-    px, py = _equirect_texels(*dir_to_lonlat(cube_dirs(size, dtype=torch.float64).reshape(-1, 3)), w, height)
-    pos = tables.cube_offsets(torch.arange(6 * size * size), size, channels)  # into (6, C, S, S)
-    return _taps(px, py, 0, w, height, lambda x, y: y * w + x, _equirect_padded_ids(height), None, lambda ids: ids,
-                 row=w, channels=channels, src_shape=(channels, height, w), src_channel_stride=height * w,
-                 out_shape=(6, channels, size, size), out_channel_stride=size * size, pos=pos)
+# --------------------------------------------------------------------------------------------- area, weights
 
 
 def _equirect_padded_ids(height: int) -> Tensor:
@@ -204,8 +161,6 @@ def _equirect_padded_ids(height: int) -> Tensor:
     w = 2 * height
     return pad_equirect(torch.arange(height * w, dtype=torch.float64).view(1, 1, height, w))[0, 0].long()
 
-
-# --------------------------------------------------------------------------------------------- area, weights
 
 
 def _bilinear_taps(px: Tensor, py: Tensor, id_map: Tensor) -> tuple[Tensor, Tensor]:
@@ -425,13 +380,17 @@ _TORCH = {"c2e_bilinear": _c2e_bilinear, "e2c_bilinear": _e2c_bilinear, "c2e_are
 def _check_work(x: Tensor, n_out: int, n_in: int, mode: str, what: str) -> None:
     """Refuse sizes whose output and working memory cannot be allocated, before any work.
 
-    ``n_out`` / ``n_in``: texels of one output / input channel. Bilinear needs the output, a padded copy of
-    the input and grids (chunked beyond a cache budget); area also builds its weights in float64 (about 96
-    bytes per output and per input texel, the order of what the builder holds at its peak).
+    ``n_out`` / ``n_in``: texels of one output / input channel. The native bilinear kernel needs the output
+    only; the torch path also a padded copy of the input and grids (chunked beyond a cache budget); area also
+    builds its weights in float64 (about 96 bytes per output and per input texel, the order of what the
+    builder holds at its peak).
     """
     planes = x.shape[0] * x.shape[-3 if x.dim() == 4 else 2]
-    work = planes * (n_out + n_in) * x.element_size()
-    work += min(n_out * 16, 1 << 30) if mode == "bilinear" else (n_out + n_in) * 96
+    work = planes * n_out * x.element_size()
+    if mode == "area":
+        work += planes * n_in * x.element_size() + (n_out + n_in) * 96
+    elif not dispatch.use_kernel(x):
+        work += planes * n_in * x.element_size() + min(n_out * 16, 1 << 30)
     check_memory(work, what, x.device)
 
 
