@@ -63,6 +63,8 @@ def _op_samples() -> list:
                                         [c, h, 2 * h]), id="convert_rows-c2e"),
         pytest.param(ops.convert_rows, (torch.rand(2, c, h, 2 * h, generator=g), "e2c_area", [s, h, c],
                                         [6, c, s, s]), id="convert_rows-e2c"),
+        pytest.param(ops.sh_eval, (torch.randn(2, c, 9, generator=g), d), id="sh_eval-order2"),
+        pytest.param(ops.sh_eval, (torch.randn(1, c, 4, generator=g), d), id="sh_eval-order1-broadcast"),
     ]
 
 
@@ -75,7 +77,7 @@ def test_opcheck(op, args):
 
 def test_every_kernel_is_an_operator():
     names = {"equirect_sample", "atlas_sample", "equirect_rotate", "cube_to_equirect", "equirect_to_cube",
-             "convert_rows"}
+             "convert_rows", "sh_eval"}
     assert names <= set(dir(torch.ops.torchenv)) - {"name"}
     for n in names:
         assert getattr(torch.ops.torchenv, n).default._schema.name == f"torchenv::{n}"

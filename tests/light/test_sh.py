@@ -7,6 +7,7 @@ axes) and hand-integrated coefficients.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -15,6 +16,7 @@ import torch
 from numpy.polynomial import legendre
 
 import torchenv.light.sh as sh_module
+from torchenv._kernels import native
 from torchenv.core.finite import NonFiniteError
 from torchenv.core.geometry import equirect_dirs
 from torchenv.light import sh_basis, sh_count, sh_eval, sh_index, sh_project
@@ -273,6 +275,25 @@ def test_eval_paths_agree(monkeypatch, order: int) -> None:
     c = coeffs.clone().requires_grad_()
     torch.testing.assert_close(sh_eval(c, dirs).detach(), want, rtol=0, atol=1e-12)
     torch.testing.assert_close(sh_eval(coeffs.float(), dirs.float()).double(), want, rtol=0, atol=1e-5)
+    with native.disabled():  # float32 on the torch path too (above: the fused kernel where it is built)
+        torch.testing.assert_close(sh_eval(coeffs.float(), dirs.float()).double(), want, rtol=0, atol=1e-5)
+
+
+@pytest.mark.parametrize("order", [0, 1, 2])
+def test_eval_float32_at_the_extremes_of_the_float_range(order: int) -> None:
+    """Subnormal, huge and infinite float32 directions: the unit vector's value, or +Y (kernel and torch path)."""
+    gen = torch.Generator().manual_seed(3)
+    coeffs = torch.randn(1, 2, sh_count(order), generator=gen)
+    d = torch.tensor([[1e-40, 2e-41, -3e-40], [3e38, -3e38, 1e38], [0.0, 0.0, 0.0], [math.inf, 0.0, 1.0],
+                      [1e-45, 0.0, 0.0], [-0.0, -1e-44, 0.0]]).view(1, 1, 6, 3)
+    unit = d.double() / d.double().norm(dim=-1, keepdim=True)
+    unit[0, 0, 2:4] = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+    want = torch.einsum("bck,bhwk->bchw", coeffs.double(), sh_basis(unit, order))
+    for off in (False, True):
+        with native.disabled() if off else contextlib.nullcontext():
+            got = sh_eval(coeffs, d)
+        assert torch.isfinite(got).all()
+        torch.testing.assert_close(got.double(), want, rtol=0, atol=1e-5)
 
 
 def test_eval_errors() -> None:

@@ -91,6 +91,15 @@ SIGNATURES: dict[str, tuple[Param, ...]] = {
     ),
     # void te_equirect_f32(tex, tbs, cs, channels, h, w, dirs, dbs, rot, rbs, nearest, out, obs, ocs, alpha, add,
     #                      n, q0, q1, nt)
+    # void te_sh2_f32(coef, cbs, channels, nk, dirs, dbs, out, obs, ocs, n, q0, q1, nt): pixel range of n per map
+    "te_sh2_f32": (
+        _ptr("coef", "f32*", lambda a: _last(a, "n") * a["cbs"] + a["channels"] * a["nk"], dense=2),
+        _i("cbs"), _n("channels"), _n("nk"),
+        _ptr("dirs", "f32*", lambda a: _last(a, "n") * a["dbs"] + 3 * a["n"], dense=3),
+        _i("dbs"),
+        _ptr("out", "f32*", lambda a: _last(a, "n") * a["obs"] + (a["channels"] - 1) * a["ocs"] + a["n"], dense=2),
+        _i("obs"), _i("ocs"), _i("n"), *_RANGE,
+    ),
     "te_equirect_f32": (
         _ptr("tex", "f32*", lambda a: _last(a, "n") * a["tbs"] + (a["channels"] - 1) * a["cs"] + a["h"] * a["w"],
              dense=2),

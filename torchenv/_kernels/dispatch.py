@@ -103,6 +103,14 @@ def _numel(shape: Sequence[int]) -> int:
     return n
 
 
+def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor | None:
+    """The kernel's evaluation of order <= 2 SH expansions ``coeffs (B or 1, C, K)``, normalisation folded in
+    (:func:`ops.sh_eval`), at ``dirs (B or 1, h, w, 3)``; or ``None``."""
+    if coeffs.shape[-1] not in ops.SH_MONOMIALS or not use_kernel(coeffs, dirs):
+        return None
+    return ops.sh_eval(coeffs, dirs)
+
+
 def convert_bilinear(src: Tensor, to: str, size: int) -> Tensor | None:
     """The kernel's bilinear conversion of the maps ``src`` to ``to``: ``"equirect"`` of height ``size`` from
     cube maps ``(B, 6, C, S, S)``, or ``"cube"`` of face size ``size`` from equirect maps ``(B, C, H, 2H)``; or

@@ -617,3 +617,52 @@ void te_e2c_f32(const float *equi, int64_t tbs, int64_t cs, int channels, int he
     SPLIT(q0, q1, nt, CALL);
 #undef CALL
 }
+
+/* Order <= 2 SH expansions along directions: out[c][p] = sum_k coef[c][k] m_k(d_p / |d_p|) over the monomials
+ * m = (1, z, y, x, xz, yz, yy, xy, xx - zz) (k < nk), the basis' normalisation folded into coef (sh.py's
+ * _fold_matrix). Each direction is divided by its largest component first (no over- or underflow at any
+ * scale); zero, infinite and NaN ones evaluate as +Y, as geometry.unit_planes makes them. */
+static void sh2_range(const float *coef, int64_t cbs, int channels, int nk, const float *dirs, int64_t dbs,
+                      float *out, int64_t obs, int64_t ocs, int64_t n, int64_t q0, int64_t q1) {
+    float m[9][CHUNK];
+    for (int64_t q = q0; q < q1;) {
+        int64_t b = q / n, p0 = q - b * n;
+        int64_t len = n - p0 < q1 - q ? n - p0 : q1 - q;
+        len = len < CHUNK ? len : CHUNK;
+        const float *d = dirs + b * dbs + 3 * p0;
+#pragma omp simd
+        for (int64_t i = 0; i < len; i++) {
+            float x = d[3 * i], y = d[3 * i + 1], z = d[3 * i + 2];
+            /* the squared length in double: no over- or underflow for any float components */
+            double sq = (double)x * x + (double)y * y + (double)z * z;
+            int ok = (sq > 0.0) & (sq < INFINITY);  /* NaN fails both */
+            double r = ok ? 1.0 / sqrt(sq) : 0.0;  /* in double: 1 / |d| overflows float for subnormal d */
+            x = ok ? (float)(x * r) : 0.0f, y = ok ? (float)(y * r) : 1.0f, z = ok ? (float)(z * r) : 0.0f;
+            m[0][i] = 1.0f, m[1][i] = z, m[2][i] = y, m[3][i] = x;
+            m[4][i] = x * z, m[5][i] = y * z, m[6][i] = y * y, m[7][i] = x * y, m[8][i] = x * x - z * z;
+        }
+        for (int c = 0; c < channels; c++) {
+            const float *k = coef + b * cbs + c * nk;
+            float *o = out + b * obs + c * ocs + p0;
+            float k0 = k[0], k1 = nk > 1 ? k[1] : 0, k2 = nk > 1 ? k[2] : 0, k3 = nk > 1 ? k[3] : 0;
+            if (nk > 4) {
+                float k4 = k[4], k5 = k[5], k6 = k[6], k7 = k[7], k8 = k[8];
+#pragma omp simd
+                for (int64_t i = 0; i < len; i++)
+                    o[i] = k0 + k1 * m[1][i] + k2 * m[2][i] + k3 * m[3][i] + k4 * m[4][i] + k5 * m[5][i] +
+                           k6 * m[6][i] + k7 * m[7][i] + k8 * m[8][i];
+            } else {
+#pragma omp simd
+                for (int64_t i = 0; i < len; i++) o[i] = k0 + k1 * m[1][i] + k2 * m[2][i] + k3 * m[3][i];
+            }
+        }
+        q += len;
+    }
+}
+
+void te_sh2_f32(const float *coef, int64_t cbs, int channels, int nk, const float *dirs, int64_t dbs, float *out,
+                int64_t obs, int64_t ocs, int64_t n, int64_t q0, int64_t q1, int nt) {
+#define CALL(a, b) sh2_range(coef, cbs, channels, nk, dirs, dbs, out, obs, ocs, n, a, b)
+    SPLIT(q0, q1, nt, CALL);
+#undef CALL
+}

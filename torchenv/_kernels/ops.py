@@ -1,5 +1,6 @@
 """The native kernels as torch operators: ``torchenv::equirect_sample``, ``atlas_sample``, ``equirect_rotate``,
-``cube_to_equirect``, ``equirect_to_cube`` (bilinear conversions) and ``convert_rows`` (area conversions).
+``cube_to_equirect``, ``equirect_to_cube`` (bilinear conversions), ``convert_rows`` (area conversions) and
+``sh_eval`` (SH expansions of order <= 2, the diffuse irradiance).
 
 Each is a ``torch.library.custom_op`` with a fake implementation (the output's shape and dtype, with the
 same argument checks), so ``torch.compile`` and ``torch.export`` trace a call as one node instead of stepping
@@ -32,7 +33,7 @@ from torchenv._kernels import native, tables
 from torchenv._kernels.bindings import Library
 
 __all__ = ["MODES", "equirect_sample", "atlas_sample", "equirect_rotate", "cube_to_equirect", "equirect_to_cube",
-           "convert_rows"]
+           "convert_rows", "sh_eval"]
 
 MODES = {"nearest": 0, "bilinear": 1, "linear-mipmap-nearest": 2, "linear-mipmap-linear": 3}
 """The filter of each lookup mode, as ``te_radial_f32`` numbers it."""
@@ -354,3 +355,46 @@ def convert_rows(src: Tensor, table: str, key: list[int], shape: list[int]) -> T
 @convert_rows.register_fake
 def _(src: Tensor, table: str, key: list[int], shape: list[int]) -> Tensor:
     return src.new_empty(_convert_shape("convert_rows", src, shape))
+
+
+# --------------------------------------------------------------------------------------------- spherical harmonics
+
+SH_MONOMIALS = (1, 4, 9)
+"""Coefficient counts ``te_sh2_f32`` takes: orders 0, 1 and 2."""
+
+
+def _sh_shape(coeffs: Tensor, dirs: Tensor) -> tuple[int, ...]:
+    op = "sh_eval"
+    _float32(op, coeffs=coeffs, dirs=dirs)
+    _require(coeffs.dim() == 3 and coeffs.shape[-1] in SH_MONOMIALS, op,
+             f"coeffs must be (B, C, K) with K in {SH_MONOMIALS}, got {tuple(coeffs.shape)}")
+    _directions(op, dirs)
+    return (_batch(op, coeffs.shape[0], dirs.shape[0]), coeffs.shape[1], dirs.shape[1], dirs.shape[2])
+
+
+@torch.library.custom_op("torchenv::sh_eval", mutates_args=(), device_types="cpu")
+def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
+    """``(B, C, h, w)``: ``sum_k coeffs[b, c, k] m_k(d / |d|)`` over the monomials ``m = (1, z, y, x, xz, yz, yy,
+    xy, xx - zz)`` (the first ``K``: the SH basis of order <= 2 with its normalisation folded into the
+    coefficients, :mod:`torchenv.light.sh`), at ``(B or 1, h, w, 3)`` directions of any length; zero and
+    non-finite ones evaluate as +Y (``te_sh2_f32``)."""
+    out = coeffs.new_empty(_sh_shape(coeffs, dirs))
+    b, c, h, w = out.shape
+    n = h * w
+    if n == 0 or b == 0:
+        return out
+    lib = _library()
+    coeffs = coeffs.contiguous()
+    dirs = _maps_dense(dirs)
+
+    def run(q0: int, q1: int, nt: int) -> None:
+        lib.te_sh2_f32(coef=coeffs, cbs=_batch_stride(coeffs, b), channels=c, nk=coeffs.shape[-1], dirs=dirs,
+                       dbs=_batch_stride(dirs, b), out=out, obs=c * n, ocs=n, n=n, q0=q0, q1=q1, nt=nt)
+
+    _parallel(lib, run, b * n)
+    return out
+
+
+@sh_eval.register_fake
+def _(coeffs: Tensor, dirs: Tensor) -> Tensor:
+    return coeffs.new_empty(_sh_shape(coeffs, dirs))

@@ -64,6 +64,7 @@ import math
 import torch
 from torch import Tensor
 
+from torchenv._kernels import dispatch
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_dirs, check_equirect, check_float, check_memory, compute_dtype
 from torchenv.core.finite import check_finite
@@ -292,7 +293,8 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
 
     The order is read from the coefficient count. Orders <= 2 evaluate the raw monomials (``x, y, z, xz, ...``)
     with the normalisation constants folded into the coefficients (one multiply per basis function and pixel)
-    and one matrix product; higher orders use the Legendre recurrence. On the CPU the pixels run in chunks
+    and one matrix product, or, for float32 CPU tensors without autograd, in one pass of the fused kernel
+    (``torchenv::sh_eval``); higher orders use the Legendre recurrence. On the CPU the pixels run in chunks
     that stay in cache (without autograd, into preallocated buffers, and directions of ordinary length skip
     the guards of :func:`~torchenv.core.geometry.unit_planes`: same values to rounding); exported graphs and
     GPUs take one pass.
@@ -330,6 +332,10 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
     b = coeffs.shape[0] if bd == 1 else bd
     if b == 0 or n == 0:
         return coeffs.new_zeros(b, coeffs.shape[1], h, w)
+    if order <= 2:  # the fused CPU kernel where the dispatch takes it (float32, no gradient)
+        fused = dispatch.sh_eval(c, dirs)
+        if fused is not None:
+            return fused.to(coeffs.dtype)
     grad = torch.is_grad_enabled() and (c.requires_grad or d.requires_grad)
     # Chunks on the CPU only (GPUs gain nothing from them); in autograd the chunks are concatenated, otherwise
     # each is copied into its slice of the output while it is still in cache.
