@@ -22,6 +22,7 @@ from torchenv.light.specular import (
     specular_prefilter,
     specular_sample,
 )
+from torchenv.testing import assert_same_lookup
 from torchenv.testing.ggx import EDGES, SUN, reference_specular, sample_directions, sun_sky_map
 from torchenv.testing.reference import psnr
 
@@ -97,7 +98,9 @@ def test_roughness_zero_is_the_map() -> None:
     d = torch.randn(1, 5, 7, 3, generator=torch.Generator().manual_seed(2))
     from torchenv.core.sampling import radial_sample
 
-    assert torch.equal(specular_sample(p, d, 0.0), radial_sample(x, d))
+    # The same texels: exactly on the kernels; on the torch path grid_sample's coordinates are normalised over the
+    # whole atlas of levels rather than over the map, a few ulps of position (1.5e-6 here, 64 ulps allowed).
+    assert_same_lookup(specular_sample(p, d, 0.0), radial_sample(x, d), ulps=64)
 
 
 def test_rotation_about_axis_commutes() -> None:

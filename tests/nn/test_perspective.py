@@ -25,6 +25,7 @@ from torchenv.nn.perspective import (
     perspective_cameras,
     view_lod,
 )
+from torchenv.testing import assert_same_lookup
 from torchenv.testing.reference import psnr, smooth_env
 
 F64 = torch.float64
@@ -138,8 +139,8 @@ def test_a_view_finer_than_the_map_is_the_plain_bilinear_lookup():
     rot = _angles((10.0, 200.0), (80.0, -30.0), (5.0, 0.0))
     # 1 / f = tan(45 deg) / 64 rad per pixel < pi / 32 rad per texel * 2^0.75: level <= 0 everywhere
     want = equirect_to_perspective(env, rot, 90.0, (128, 128), "bilinear")
-    for tex in (env, pyr, prepare_texture(pyr)):
-        assert torch.equal(equirect_to_perspective(tex, rot, 90.0, (128, 128)), want)
+    for tex in (env, pyr, prepare_texture(pyr)):  # exactly on the kernels (the torch path: see below)
+        assert_same_lookup(equirect_to_perspective(tex, rot, 90.0, (128, 128)), want, ulps=64)
     # a view that is finer than the map near its corners only: there, the bilinear lookup too
     lod = view_lod(torch.tensor([(16 / 2) / math.tan(math.radians(80))]), (16, 16), 32, -0.75)
     fine = (lod <= 0).expand(2, 16, 16)
@@ -155,9 +156,10 @@ def test_map_pyramid_and_prepared_inputs_agree():
     pyr = pole_aware_pyramid(env)
     rot = _angles((30.0,), (-20.0,), (10.0,))
     from_map = equirect_to_perspective(env, rot, 110.0, (12, 16))  # builds only the levels it needs
-    assert torch.allclose(from_map, equirect_to_perspective(pyr, rot, 110.0, (12, 16)), rtol=0, atol=1e-6)
-    assert torch.allclose(from_map, equirect_to_perspective(prepare_texture(pyr), rot, 110.0, (12, 16)),
-                          rtol=0, atol=1e-6)
+    # Exactly on the kernels; on the torch path grid_sample normalises coordinates over atlases of different
+    # sizes (the levels built differ), a few ulps of position (1.1e-6 here, 64 ulps allowed).
+    assert_same_lookup(from_map, equirect_to_perspective(pyr, rot, 110.0, (12, 16)), ulps=64)
+    assert_same_lookup(from_map, equirect_to_perspective(prepare_texture(pyr), rot, 110.0, (12, 16)), ulps=64)
     module = EquirectToPerspective((12, 16), fov=110.0)
     assert torch.equal(module(env, rot), from_map)
     K, r_wc = module.cameras(rot)
