@@ -41,6 +41,7 @@ int te_openmp(void) {
 }
 
 #define CHUNK 256
+#define BAND 16
 #define PI 3.14159265358979323846
 
 /* atan(t) for t in [0, 1]: Abramowitz & Stegun 4.4.49, |error| <= 2e-8 rad before float rounding.
@@ -66,8 +67,10 @@ static inline float atan01(float t) {
  * 3/4, 1} and |ua| <= 1/8 (the octant angle atan(min / max) / 2pi), vq in {0, 1/2, 1} and |va| <= 1/4. Texel
  * coordinates then keep the precision of the octant angle whatever the map size, and d and (-x, y, -z) differ
  * by exactly uq = 1/2 with the same ua: the seam cannot be seen, to the last bit. */
+static inline void lon_part(float x, float z, int ok, float *uq, float *ua, float *r);
+static inline void colat_part(float r, float y, int ok, float *vq, float *va);
+
 static inline void lonlat1(float x, float y, float z, float *uq, float *ua, float *vq, float *va) {
-    const float turn = (float)(0.5 / PI), half_turn = (float)(1.0 / PI);
     float ax = fabsf(x), ay = fabsf(y), az = fabsf(z);
     /* valid at any scale: all finite (NaN fails <), not all zero */
     int ok = (ax < INFINITY) & (ay < INFINITY) & (az < INFINITY) & ((ax + ay + az) > 0.0f);
@@ -76,9 +79,17 @@ static inline void lonlat1(float x, float y, float z, float *uq, float *ua, floa
     float s = ax > ay ? ax : ay;  /* not fmaxf: its NaN rule keeps the loops from vectorising (and s is */
     s = s > az ? s : az;           /* only used where all three are finite) */
     s = ok ? s : 1.0f;
-    x /= s, y /= s, z /= s, ax /= s, ay /= s, az /= s;
-    /* longitude: octant angle a, then theta = a or pi/2 - a, pi - theta for x < 0, 2 pi - . for z < 0
-     * (-0 < 0 is false: both zeros of the seam give pi) */
+    float r;
+    lon_part(x / s, z / s, ok, uq, ua, &r);
+    colat_part(r, y / s, ok, vq, va);
+}
+
+/* The two halves of lonlat1, for a direction already divided by its largest component (ok: it was valid).
+ * Longitude: u = uq + ua and r = |(x, z)|; it is the octant angle a, then theta = a or pi/2 - a, pi - theta
+ * for x < 0, 2 pi - . for z < 0 (-0 < 0 is false: both zeros of the seam give pi). */
+static inline void lon_part(float x, float z, int ok, float *uq, float *ua, float *r) {
+    const float turn = (float)(0.5 / PI);
+    float ax = fabsf(x), az = fabsf(z);
     float hi = ax > az ? ax : az, lo = ax > az ? az : ax;
     int on = ok & (hi > 0.0f);
     float t = lo / (hi > 0.0f ? hi : 1.0f);
@@ -90,8 +101,13 @@ static inline void lonlat1(float x, float y, float z, float *uq, float *ua, floa
     sg = z < 0.0f ? -sg : sg;
     *uq = on ? q : 0.0f;
     *ua = on ? sg * a : 0.0f;
-    /* colatitude: atan2(r, y) the same way (r >= 0) */
-    float r = hi * sqrtf(1.0f + t * t); /* |(x, z)|, with no underflow of x^2 for tiny x */
+    *r = hi * sqrtf(1.0f + t * t); /* with no underflow of x^2 for tiny x */
+}
+
+/* Colatitude: atan2(r, y) the same way (r >= 0), v = vq + va. */
+static inline void colat_part(float r, float y, int ok, float *vq, float *va) {
+    const float half_turn = (float)(1.0 / PI);
+    float ay = fabsf(y);
     float hi2 = r > ay ? r : ay, lo2 = r > ay ? ay : r;
     float t2 = lo2 / (hi2 > 0.0f ? hi2 : 1.0f);
     float b = t2 == 1.0f ? 0.25f : atan01(t2) * half_turn;
@@ -438,11 +454,9 @@ static int cube_padded(int f, int32_t pi, int32_t pj, int32_t S, int32_t fs, int
     return 3;
 }
 
-/* Value of padded cube texel (pi, pj) of face f in channel plane t (offsets as cube_padded). */
-static inline float cube_texel(const float *t, int f, int32_t pi, int32_t pj, int32_t S, int32_t fs) {
-    int32_t m[3];
-    if (cube_padded(f, pi, pj, S, fs, m) == 1) return t[m[0]];
-    return (t[m[0]] + t[m[1]] + t[m[2]]) / 3.0f;
+/* Value in channel plane t of the padded cube texel that cube_padded found as (n, m). */
+static inline float padded_value(const float *t, int n, const int32_t m[3]) {
+    return n == 1 ? t[m[0]] : (t[m[0]] + t[m[1]] + t[m[2]]) / 3.0f;
 }
 
 /* Cube maps (B, 6, C, S, S) -> equirect maps (B, C, H, 2H), bilinear (conversion._c2e_bilinear).
@@ -462,69 +476,86 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
         const double lon = ((j + 0.5) / W) * (2.0 * PI);
         tab[j] = cos(lon), tab[W + j] = sin(lon);
     }
+    /* Chunks of up to CHUNK texels within one row, visited in bands of BAND whole rows column chunk by column
+     * chunk: the cube texels a band's chunk reads stay in cache for the next row (near the poles a whole row's
+     * taps, circles across the polar faces, would not) */
     for (int64_t q = q0; q < q1;) {
         const int64_t b = q / n, p0 = q % n;
-        const int32_t i = (int32_t)(p0 / W), j0 = (int32_t)(p0 % W);
-        int64_t len = W - j0 < CHUNK ? W - j0 : CHUNK;  /* within one row */
-        if (len > q1 - q) len = q1 - q;
-        /* the texel-centre directions of equirect_dirs, in float64 */
-        const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat);
-        const double *cj = tab ? tab + j0 : ccos, *sj = tab ? tab + W + j0 : csin;
-        for (int64_t k = 0; !tab && k < len; k++) {
-            const double lon = ((j0 + k + 0.5) / W) * (2.0 * PI);
-            ccos[k] = cos(lon), csin[k] = sin(lon);
+        const int32_t i0 = (int32_t)(p0 / W), jq = (int32_t)(p0 % W);
+        int32_t rows = 1;
+        int64_t row_len = W - jq < q1 - q ? W - jq : q1 - q;
+        if (jq == 0 && q1 - q >= W) {  /* whole rows of this map */
+            const int64_t whole = (q1 - q) / W, left = H - i0, r = whole < left ? whole : left;
+            rows = (int32_t)(r < BAND ? r : BAND), row_len = W;
         }
-        /* branch-free (cube_face as selects), so that it vectorises */
-        const int m = (int)len;
-        const double y = cr, ay = fabs(cr);
+        for (int32_t j0 = jq; j0 < jq + row_len; j0 += CHUNK) {
+            for (int32_t i = i0; i < i0 + rows; i++) {
+                const int64_t len = jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK;
+                /* the texel-centre directions of equirect_dirs, in float64 */
+                const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat);
+                const double *cj = tab ? tab + j0 : ccos, *sj = tab ? tab + W + j0 : csin;
+                for (int64_t k = 0; !tab && k < len; k++) {
+                    const double lon = ((j0 + k + 0.5) / W) * (2.0 * PI);
+                    ccos[k] = cos(lon), csin[k] = sin(lon);
+                }
+                /* branch-free (cube_face as selects), so that it vectorises */
+                const int m = (int)len;
+                const double y = cr, ay = fabs(cr);
 #pragma omp simd
-        for (int k = 0; k < m; k++) {
-            const double x = sr * cj[k], z = sr * sj[k], ax = fabs(x), az = fabs(z);
-            const int is_x = (ax >= ay) & (ax >= az), is_y = !is_x & (ay >= az);
-            const int f = is_x ? (x > 0 ? 0 : 1) : (is_y ? (y > 0 ? 2 : 3) : (z > 0 ? 4 : 5));
-            const double ma = is_x ? ax : (is_y ? ay : az);
-            const double sc = is_x ? (x > 0 ? -z : z) : (is_y ? x : (z > 0 ? x : -x));
-            const double tc = is_y ? (y > 0 ? z : -z) : -y;
-            const double h = 0.5 / ma;
-            const double px = (sc * h + 0.5) * S + 0.5, py = (tc * h + 0.5) * S + 0.5;  /* padded face texels */
-            const double x0 = floor(px), y0 = floor(py);
-            const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
-            const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
-            base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;  /* else texel 0 (inside the map), */
-            fx[k] = fast ? (float)(px - x0) : 0.0f;                  /* written again below */
-            fy[k] = fast ? (float)(py - y0) : 0.0f;
-            slow[k] = !fast;
-        }
-        const float *tb = cube + b * tbs;
-        float *ob = out + b * obs + p0;
-        for (int c = 0; c < channels; c++) {
-            const float *restrict t = tb + (int64_t)c * cs;
-            float *restrict o = ob + c * ocs;
-            const int m2 = (int)len;
+                for (int k = 0; k < m; k++) {
+                    const double x = sr * cj[k], z = sr * sj[k], ax = fabs(x), az = fabs(z);
+                    const int is_x = (ax >= ay) & (ax >= az), is_y = !is_x & (ay >= az);
+                    const int f = is_x ? (x > 0 ? 0 : 1) : (is_y ? (y > 0 ? 2 : 3) : (z > 0 ? 4 : 5));
+                    const double ma = is_x ? ax : (is_y ? ay : az);
+                    const double sc = is_x ? (x > 0 ? -z : z) : (is_y ? x : (z > 0 ? x : -x));
+                    const double tc = is_y ? (y > 0 ? z : -z) : -y;
+                    const double h = 0.5 / ma;
+                    const double px = (sc * h + 0.5) * S + 0.5, py = (tc * h + 0.5) * S + 0.5;  /* padded face texels */
+                    const double x0 = floor(px), y0 = floor(py);
+                    const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
+                    const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
+                    base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;  /* else texel 0 (inside the map), */
+                    fx[k] = fast ? (float)(px - x0) : 0.0f;                  /* written again below */
+                    fy[k] = fast ? (float)(py - y0) : 0.0f;
+                    slow[k] = !fast;
+                }
+                const float *tb = cube + b * tbs;
+                float *ob = out + b * obs + (int64_t)i * W + j0;
+                for (int c = 0; c < channels; c++) {
+                    const float *restrict t = tb + (int64_t)c * cs;
+                    float *restrict o = ob + c * ocs;
+                    const int m2 = (int)len;
 #pragma omp simd
-            for (int k = 0; k < m2; k++) {
-                const int32_t j = base[k];
-                float top = (1.0f - fx[k]) * t[j] + fx[k] * t[j + 1];
-                float bot = (1.0f - fx[k]) * t[j + S] + fx[k] * t[j + S + 1];
-                o[k] = (1.0f - fy[k]) * top + fy[k] * bot;
+                    for (int k = 0; k < m2; k++) {
+                        const int32_t j = base[k];
+                        float top = (1.0f - fx[k]) * t[j] + fx[k] * t[j + 1];
+                        float bot = (1.0f - fx[k]) * t[j + S] + fx[k] * t[j + S + 1];
+                        o[k] = (1.0f - fy[k]) * top + fy[k] * bot;
+                    }
+                }
+                for (int64_t k = 0; k < len; k++) {  /* taps on a face border: a few per cent of the texels */
+                    if (!slow[k]) continue;
+                    double s, t;
+                    const int f = cube_face(sr * cj[k], cr, sr * sj[k], &s, &t);
+                    const double px = s * S + 0.5, py = t * S + 0.5;
+                    const int32_t ix = (int32_t)floor(px), iy = (int32_t)floor(py);
+                    const float wx = (float)(px - floor(px)), wy = (float)(py - floor(py));
+                    int32_t tap[4][3];  /* the four taps' texels, found once for all the channels */
+                    const int n00 = cube_padded(f, iy, ix, S, fs, tap[0]);
+                    const int n01 = cube_padded(f, iy, ix + 1, S, fs, tap[1]);
+                    const int n10 = cube_padded(f, iy + 1, ix, S, fs, tap[2]);
+                    const int n11 = cube_padded(f, iy + 1, ix + 1, S, fs, tap[3]);
+                    for (int c = 0; c < channels; c++) {
+                        const float *t = tb + (int64_t)c * cs;
+                        float t00 = padded_value(t, n00, tap[0]), t01 = padded_value(t, n01, tap[1]);
+                        float t10 = padded_value(t, n10, tap[2]), t11 = padded_value(t, n11, tap[3]);
+                        float top = (1.0f - wx) * t00 + wx * t01, bot = (1.0f - wx) * t10 + wx * t11;
+                        ob[c * ocs + k] = (1.0f - wy) * top + wy * bot;
+                    }
+                }
             }
         }
-        for (int64_t k = 0; k < len; k++) {  /* taps on a face border: a few per cent of the texels */
-            if (!slow[k]) continue;
-            double s, t;
-            const int f = cube_face(sr * cj[k], cr, sr * sj[k], &s, &t);
-            const double px = s * S + 0.5, py = t * S + 0.5;
-            const int32_t ix = (int32_t)floor(px), iy = (int32_t)floor(py);
-            const float wx = (float)(px - floor(px)), wy = (float)(py - floor(py));
-            for (int c = 0; c < channels; c++) {
-                const float *t = tb + (int64_t)c * cs;
-                float t00 = cube_texel(t, f, iy, ix, S, fs), t01 = cube_texel(t, f, iy, ix + 1, S, fs);
-                float t10 = cube_texel(t, f, iy + 1, ix, S, fs), t11 = cube_texel(t, f, iy + 1, ix + 1, S, fs);
-                float top = (1.0f - wx) * t00 + wx * t01, bot = (1.0f - wx) * t10 + wx * t11;
-                ob[c * ocs + k] = (1.0f - wy) * top + wy * bot;
-            }
-        }
-        q += len;
+        q += rows * row_len;
     }
     free(tab);
 }
@@ -540,40 +571,79 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
     const int64_t s2 = (int64_t)S * S, n = 6 * s2;
     float fx[CHUNK], fy[CHUNK];
     int32_t k00[CHUNK], k01[CHUNK], k10[CHUNK], k11[CHUNK];
+    float cw[CHUNK], cr[CHUNK];
+    int32_t cx[CHUNK];
+    /* chunks within one face row, whole rows in bands of BAND column chunk by column chunk (as c2e_range: the
+     * equirect texels of a band's chunk stay in cache for its next row) */
     for (int64_t q = q0; q < q1;) {
         const int64_t b = q / n, p0 = q % n;
         const int f = (int)(p0 / s2);
-        const int32_t i = (int32_t)((p0 % s2) / S), j0 = (int32_t)(p0 % S);
-        int64_t len = S - j0 < CHUNK ? S - j0 : CHUNK;  /* within one face row */
-        if (len > q1 - q) len = q1 - q;
-        /* the texel-centre directions of cube_dirs (on the unit cube; the angles do not depend on the scale) */
-        const double tc = ((i + 0.5) / S) * 2 - 1;
-        const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]), oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
-                    oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
+        const int32_t i0 = (int32_t)((p0 % s2) / S), jq = (int32_t)(p0 % S);
+        int32_t rows = 1;
+        int64_t row_len = S - jq < q1 - q ? S - jq : q1 - q;
+        if (jq == 0 && q1 - q >= S) {  /* whole rows of this face */
+            const int64_t whole = (q1 - q) / S, left = S - i0, r = whole < left ? whole : left;
+            rows = (int32_t)(r < BAND ? r : BAND), row_len = S;
+        }
+        /* the texel-centre directions of cube_dirs, on the unit cube: their largest component is the face's
+         * +-1 (|sc|, |tc| < 1), so they need no scaling before lon_part and colat_part. In float32 (the
+         * position then rounds about as the torch path's float32 grid does; the face axes are 0 or +-1, and the
+         * centre column of an odd face is exactly sc = 0, so the seam and the poles are hit exactly) */
         const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2];
         const float s0 = (float)S;
-        /* one loop that vectorises: direction in float32 (the position then rounds about as the torch path's
-         * float32 grid does; the face axes are 0 or +-1, and the centre column of an odd face is exactly sc = 0,
-         * so the seam and the poles are hit exactly), angles, taps */
-        const int m = (int)len;
+        const int side = f != 2 && f != 3;  /* t along -y: x, z and so u depend on the column alone */
+        for (int32_t j0 = jq; j0 < jq + row_len; j0 += CHUNK) {
+            const int m = (int)(jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK);
+            if (side) {  /* the column's longitude taps and |(x, z)|, once for the band's rows */
+                const float ox = (float)FACE_O[f][0], oz = (float)FACE_O[f][2];
 #pragma omp simd
-        for (int k = 0; k < m; k++) {
-            const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
-            float u0, u1, v0, v1, wx, wy;
-            lonlat1(ox + sc * ax, oy + sc * ay, oz + sc * az, &u0, &u1, &v0, &v1);
-            /* wrap1, with its results kept in registers until stored (so that the loop vectorises) */
-            const int32_t ix = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
-            const int32_t iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
-            k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
-            k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
-            fx[k] = wx, fy[k] = wy;
+                for (int k = 0; k < m; k++) {
+                    const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
+                    float u0, u1, wx, r;
+                    lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &r);
+                    cx[k] = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
+                    cw[k] = wx, cr[k] = r;
+                }
+            }
+            for (int32_t i = i0; i < i0 + rows; i++) {
+                const double tc = ((i + 0.5) / S) * 2 - 1;
+                const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]),
+                            oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
+                            oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
+                /* loops that vectorise: angles, taps (wrap1's, kept in registers until stored) */
+                if (side) {
+#pragma omp simd
+                    for (int k = 0; k < m; k++) {
+                        float v0, v1, wy;
+                        colat_part(cr[k], oy, 1, &v0, &v1);
+                        const int32_t ix = cx[k], iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+                        k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
+                        k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+                        fx[k] = cw[k], fy[k] = wy;
+                    }
+                } else {
+#pragma omp simd
+                    for (int k = 0; k < m; k++) {
+                        const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
+                        float u0, u1, v0, v1, wx, wy, r;
+                        lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &r);
+                        colat_part(r, oy + sc * ay, 1, &v0, &v1);
+                        const int32_t ix = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
+                        const int32_t iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+                        k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
+                        k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+                        fx[k] = wx, fy[k] = wy;
+                    }
+                }
+                for (int c = 0; c < channels; c++)
+                    mix4(equi + b * tbs + c * cs, k00, k01, k10, k11, fx, fy, m,
+                         out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0, 1.0f, 0);
+            }
         }
-        for (int c = 0; c < channels; c++)
-            mix4(equi + b * tbs + c * cs, k00, k01, k10, k11, fx, fy, len,
-                 out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0, 1.0f, 0);
-        q += len;
+        q += rows * row_len;
     }
 }
+
 
 /* Exported entry points: the kernels above over [q0, q1) on nt threads. */
 void te_radial_f32(const float *tex, int64_t tbs, int channels, int64_t ah, int64_t aw, const float *table,
