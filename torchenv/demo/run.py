@@ -568,7 +568,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                        args.overwrite, args.quiet, fix_nonfinite=args.fix_nan)
     if not args.quiet:
         s = summary["stats"]
-        print(f"wrote {args.out}/contact_sheet.png and {len(DEMO_MODES) * args.views} frames (EXR + PNG) in "
+        print(f"wrote {args.out}/contact_sheet.png and {len(DEMO_MODES) * args.views + 1} frames (EXR + PNG) in "
               f"{summary['seconds']['total']:.1f} s; cube vs radial {_db(s['psnr_cube_vs_radial_object'])} "
               f"on the horse, Orange Book vs ours {_db(s['psnr_orange_book_vs_ours_object'])}")
     return 0
