@@ -117,7 +117,14 @@ def register(name: str) -> Callable[[Callable[..., Table]], Callable[..., Table]
     """Decorator: ``fn(*key)`` makes (or returns its cached) table ``name`` of the sizes ``key``."""
 
     def decorate(fn: Callable[..., Table]) -> Callable[..., Table]:
-        if _SOURCES.get(name, fn) is not fn:
+        old = _SOURCES.get(name, fn)
+        # the same definition imported again (a module loaded twice, as doctest collection may) replaces itself
+        def where(f: Callable) -> tuple[str, str]:
+            f = getattr(f, "__wrapped__", f)
+            return f.__qualname__, f.__code__.co_filename
+
+        same = where(old) == where(fn)
+        if old is not fn and not same:
             raise ValueError(f"a table {name!r} is registered already")
         _SOURCES[name] = fn
         return fn
