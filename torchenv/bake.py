@@ -21,7 +21,6 @@ Read back with :func:`load_bake`.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 from collections.abc import Sequence
@@ -67,26 +66,6 @@ def _as_map(env: object) -> Tensor:
         raise ValueError(f"env must be one equirect map (1, C, H, 2H) or (C, H, 2H), or a cube map (1, 6, C, S, S), "
                          f"got shape {tuple(env.shape)}")
     return env
-
-
-def _write_json(path: Path, data: dict, overwrite: bool) -> None:
-    """Atomic JSON write with :mod:`torchenv.io`'s temporary names and publish rules."""
-    name = os.fspath(path)
-    tio._remove_stale_temps(name)
-    tmp = tio._temp_path(name)
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            json.dump(data, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        if overwrite:
-            os.replace(tmp, name)
-        else:
-            tio._publish_new(tmp, name)
-    finally:
-        if os.path.lexists(tmp):
-            with contextlib.suppress(OSError):
-                os.remove(tmp)
 
 
 def bake(
@@ -163,13 +142,13 @@ def bake(
         name = os.fspath(paths["brdf_lut"])
         items.append((name, *tio._encode(name, lut3, False, "float")))
         tio._write_all(items, overwrite)
-        _write_json(paths["sh"], {
+        tio.write_json(paths["sh"], {
             "basis": SH_BASIS, "order": order, "window": window, "channels": int(equi.shape[1]),
             "map_size": [int(equi.shape[-2]), int(equi.shape[-1])],
             "radiance": radiance.tolist(), "irradiance": irradiance.tolist(),
             "roughness": list(rough), "specular_files": [paths[f"specular_r{r:g}"].name for r in rough],
             "brdf_lut_file": paths["brdf_lut"].name, "brdf_lut_channels": ["A", "B", "zero"],
-        }, overwrite)
+        }, overwrite=overwrite)
         bar.update()
     return paths
 

@@ -389,18 +389,13 @@ def check_engine(args: Any) -> None:
 
 def write_report(path: str, command: str, engine: str, results: Sequence[TaskResult], names: Sequence[str],
                  skipped: Sequence[str] = ()) -> None:
-    """Write the JSON report of a job to ``path`` atomically (a temporary file, then a rename)."""
+    """Write the JSON report of a job to ``path`` atomically (:func:`torchenv.io.write_json`, replacing it)."""
+    from torchenv import io
+
     report = {"command": command, "engine": engine, "total": len(results) + len(skipped),
               "failed": sum(not r.ok for r in results), "skipped": list(skipped),
               "tasks": [{"input": names[r.index], **asdict(r)} for r in results]}
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with open(tmp, "w") as f:
-            json.dump(report, f, indent=1)
-        os.replace(tmp, path)
-    finally:
-        if os.path.lexists(tmp):
-            os.remove(tmp)
+    io.write_json(path, report, overwrite=True)
 
 
 def run_job(

@@ -14,7 +14,7 @@ import contextlib
 import os
 import sys
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -296,19 +296,25 @@ def plan_convert(args: argparse.Namespace) -> ConvertPlan:
     return plan
 
 
-def cmd_convert(args: argparse.Namespace) -> int:
+def _run_batch(command: str, args: argparse.Namespace, plan_fn: Callable[[argparse.Namespace], ConvertPlan],
+               task_fn: Callable[[dict], dict], verb: str) -> int:
+    """A directory command: the engine checked, the whole plan made (both before any work), then its tasks run."""
     from torchenv import batch
 
     try:
         batch.check_engine(args)  # Ray installed, the cluster answering: before any work
     except ValueError as e:
         raise UsageError(str(e)) from None
-    plan = plan_convert(args)
+    plan = plan_fn(args)
     if plan.out_dir is not None:
         plan.out_dir.mkdir(parents=True, exist_ok=True)
-    code, _ = batch.run_job("convert", plan.tasks, convert_task, args, names=plan.names, verb="converted",
+    code, _ = batch.run_job(command, plan.tasks, task_fn, args, names=plan.names, verb=verb,
                             many=plan.out_dir is not None, skipped=plan.skipped)
     return code
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    return _run_batch("convert", args, plan_convert, convert_task, "converted")
 
 
 # --------------------------------------------------------------------------------------------- bake
@@ -375,18 +381,7 @@ def plan_bake(args: argparse.Namespace) -> ConvertPlan:
 
 
 def cmd_bake(args: argparse.Namespace) -> int:
-    from torchenv import batch
-
-    try:
-        batch.check_engine(args)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
-    plan = plan_bake(args)
-    if plan.out_dir is not None:
-        plan.out_dir.mkdir(parents=True, exist_ok=True)
-    code, _ = batch.run_job("bake", plan.tasks, bake_task, args, names=plan.names, verb="baked",
-                            many=plan.out_dir is not None, skipped=plan.skipped)
-    return code
+    return _run_batch("bake", args, plan_bake, bake_task, "baked")
 
 
 # --------------------------------------------------------------------------------------------- main

@@ -40,6 +40,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import hashlib
+import json
 import os
 import re
 import secrets
@@ -62,6 +63,7 @@ __all__ = [
     "linear_to_srgb",
     "read_image",
     "write_image",
+    "write_json",
     "read_equirect",
     "write_equirect",
     "read_cube",
@@ -420,6 +422,28 @@ def _write_all(items: Sequence[tuple[str, np.ndarray | _Strips, str]], overwrite
             if os.path.lexists(tmp):
                 with contextlib.suppress(OSError):  # never hide the error that got us here
                     os.remove(tmp)
+
+
+def write_json(path: PathLike, obj: object, *, overwrite: bool = False, indent: int = 1) -> None:
+    """``obj`` as JSON at ``path``, written atomically like the images (a hidden temporary file, flushed to disk,
+    then moved into place; temporaries of killed writers are removed). Without ``overwrite`` an existing
+    ``path`` is refused (:class:`FileExistsError`), also against a concurrent writer."""
+    name = os.fspath(path)
+    _remove_stale_temps(name)
+    tmp = _temp_path(name)
+    try:
+        with open(tmp, "w", encoding="utf-8") as f:
+            json.dump(obj, f, indent=indent)
+            f.flush()
+            os.fsync(f.fileno())
+        if overwrite:
+            os.replace(tmp, name)
+        else:
+            _publish_new(tmp, name)
+    finally:
+        if os.path.lexists(tmp):
+            with contextlib.suppress(OSError):
+                os.remove(tmp)
 
 
 def write_image(

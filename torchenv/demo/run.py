@@ -21,7 +21,6 @@ Existing outputs are refused (nothing is written) unless ``--overwrite``; each f
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from collections.abc import Callable
@@ -261,7 +260,9 @@ def run_demo(
         "stats": stats, "seconds": progress.times,
         "shade_view0": _shade_command(files, cam, env, env_size, fix_nonfinite),
     }
-    _write_json(files["summary"], summary)
+    from torchenv import io
+
+    io.write_json(files["summary"], summary, overwrite=True, indent=2)  # refused before any work if it existed
     progress.bar.close()
     return summary
 
@@ -325,16 +326,17 @@ def _shade_modes(shading_env: ShadingEnvironment, smooth: GBuffer, flat: GBuffer
                 frames[mode.name] = DeferredShading(shading_env, **mode.options)(g.normal, g.mask, rays)
             else:
                 layer = DeferredShading(shading_env, roughness_levels=PBR_LEVELS, **mode.options)
-                frames[mode.name] = layer(g.normal, g.mask, rays, **_material_buffers(mode.material, g))
+                frames[mode.name] = layer(g.normal, g.mask, rays, **_material_buffers(mode.material, g.normal))
         progress.lap(f"shade {mode.name}")
     progress.times["shade"] = round(sum(v for k, v in progress.times.items() if k.startswith("shade ")), 3)
     return frames
 
 
-def _material_buffers(material: dict, g: GBuffer) -> dict[str, Tensor | float]:
-    """The material of a :class:`DemoMode` as the shading's buffers: albedo ``(B, 3, h, w)``, numbers."""
-    albedo = torch.tensor(material["albedo"], dtype=g.normal.dtype).view(1, 3, 1, 1)
-    return dict(albedo=albedo.expand(g.normal.shape[0], 3, *g.normal.shape[-2:]), roughness=material["roughness"],
+def _material_buffers(material: dict, normal: Tensor) -> dict[str, Tensor | float]:
+    """A material (``albedo`` per channel, ``roughness``, ``metallic``) as the shading's buffers for the normals
+    ``(B, 3, h, w)``: albedo ``(B, 3, h, w)``, numbers."""
+    albedo = torch.tensor(material["albedo"], dtype=normal.dtype).view(1, 3, 1, 1)
+    return dict(albedo=albedo.expand(normal.shape[0], 3, *normal.shape[-2:]), roughness=material["roughness"],
                 metallic=material["metallic"])
 
 
@@ -345,12 +347,10 @@ def _monte_carlo_frame(shading_env: ShadingEnvironment, smooth: GBuffer, rays: T
 
     progress.start("monte carlo")
     equi = shading_env.radial_map()
-    m = PLASTIC
     normal, mask = smooth.normal[:1], smooth.mask[:1]
-    albedo = torch.tensor(m["albedo"], dtype=normal.dtype).view(1, 3, 1, 1).expand(1, 3, *normal.shape[-2:])
     with torch.no_grad():
-        frame = monte_carlo_shade(EnvironmentSampler(equi), equi, normal, mask, rays[:1], albedo=albedo,
-                                  roughness=m["roughness"], metallic=m["metallic"], samples=MONTE_CARLO_SAMPLES,
+        frame = monte_carlo_shade(EnvironmentSampler(equi), equi, normal, mask, rays[:1],
+                                  **_material_buffers(PLASTIC, normal), samples=MONTE_CARLO_SAMPLES,
                                   generator=torch.Generator().manual_seed(0))
     progress.lap("monte carlo")
     return frame
@@ -410,13 +410,6 @@ def _shade_command(files: dict[str, Path], cam: Camera, env: str | None, env_siz
             f"--eye {eye[0]:.6f} {eye[1]:.6f} {eye[2]:.6f} --fov {ORBIT['fov_y_deg']}"
             + ("" if env is None else f" --env {env}") + f" --env-size {env_size}"
             + (" --fix-nan" if fix_nonfinite and env is not None else ""))
-
-
-def _write_json(path: Path, obj: dict) -> None:
-    """``obj`` as indented JSON, written atomically (a temporary file renamed over ``path``)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, flat, n_levels: int, views: int,
