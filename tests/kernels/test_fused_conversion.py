@@ -141,3 +141,28 @@ def test_conversion_allocates_only_its_output(to):
                        text=True, timeout=120, check=True)
     grew, out_bytes = map(int, r.stdout.split())
     assert grew <= out_bytes + (16 << 20), (grew, out_bytes)
+
+
+def _vm_flags(address: int) -> list[str] | None:
+    """The VmFlags of this process's mapping that holds ``address`` (Linux ``/proc/self/smaps``)."""
+    inside = False
+    for line in Path("/proc/self/smaps").read_text().splitlines():
+        head = line.split()[0]
+        if "-" in head and ":" not in head:  # a mapping's first line: "start-end perms ..."
+            lo, hi = (int(x, 16) for x in head.split("-"))
+            inside = lo <= address < hi
+        elif inside and head == "VmFlags:":
+            return line.split()[1:]
+    return None
+
+
+@pytest.mark.skipif(not Path("/proc/self/smaps").exists(), reason="Linux only: /proc/self/smaps")
+def test_large_outputs_ask_for_huge_pages_small_ones_do_not():
+    # te_advise_huge marks a fresh large output MADV_HUGEPAGE ("hg") before the kernel writes it; a small one,
+    # which may share its pages with other allocations, is left alone.
+    big = ops.cube_to_equirect(torch.rand(1, 6, 3, 64, 64), 1024)  # 3 x 1024 x 2048 floats: 24 MiB
+    flags = _vm_flags(big.data_ptr() + big.numel() * 2)  # the middle of the output
+    assert flags is not None and "hg" in flags, flags
+    small = ops.cube_to_equirect(torch.rand(1, 6, 1, 4, 4), 8)
+    flags = _vm_flags(small.data_ptr())
+    assert flags is not None and "hg" not in flags, flags

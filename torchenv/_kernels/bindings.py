@@ -55,7 +55,7 @@ def _maps(a: Mapping[str, Any], per_map: int) -> int:
 
 
 def _work(a: Mapping[str, Any]) -> bool:
-    return a["q1"] > a["q0"]
+    return a.get("q1", 1) > a.get("q0", 0)  # an entry point without a range always works
 
 
 def _ptr(name: str, kind: str, span: Callable[[Mapping[str, Any]], int] | None = None, dense: int = 0,
@@ -74,6 +74,8 @@ def _n(name: str) -> Param:
 _RANGE = (_i("q0"), _i("q1"), _n("nt"))  # every kernel: the flattened (map, item) range and its threads
 
 SIGNATURES: dict[str, tuple[Param, ...]] = {
+    # void te_advise_huge(out, count): transparent huge pages for a fresh output, before it is written
+    "te_advise_huge": (_ptr("out", "f32*", lambda a: a["count"]), _i("count")),
     # void te_radial_f32(tex, tbs, channels, ah, aw, table, levels, dirs, dbs, lod, lbs, lps, lod_scalar, bias,
     #                    mode, out, obs, ocs, n, q0, q1, nt)
     "te_radial_f32": (

@@ -11,9 +11,13 @@
  * with -fopenmp the library shares the OpenMP runtime torch has loaded (same soname), so its threads are the
  * ones torch's own kernels just used, not a second pool competing for the cores.
  */
+#define _DEFAULT_SOURCE /* madvise and MADV_HUGEPAGE under -std=c11 */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#ifdef __linux__
+#include <sys/mman.h>
+#endif
 
 #define SPLIT(q0, q1, nt, CALL)                                                           \
     do {                                                                                  \
@@ -31,6 +35,20 @@
         }                                                                                 \
     } while (0)
 
+/* Ask for transparent huge pages for the 2 MiB pages inside [out, out + count floats), before anything writes
+ * there. A fresh output of hundreds of MB is otherwise faulted in 4 KiB at a time, which on a virtual machine
+ * costs as much as the conversion filling it (400 MB: 0.17 s in 4 KiB pages, 0.03 s in huge pages). Only a
+ * hint: nothing changes where THP is "never", or off Linux. */
+void te_advise_huge(float *out, int64_t count) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    const uintptr_t huge = (uintptr_t)1 << 21, a = ((uintptr_t)out + huge - 1) & ~(huge - 1),
+                    e = ((uintptr_t)(out + count)) & ~(huge - 1);
+    if (e > a) madvise((void *)a, e - a, MADV_HUGEPAGE);  /* a refusal changes nothing: ignored */
+#else
+    (void)out, (void)count;
+#endif
+}
+
 /* Whether the threads are real (OpenMP), else ops.py splits the work over Python threads. */
 int te_openmp(void) {
 #ifdef _OPENMP
@@ -43,6 +61,20 @@ int te_openmp(void) {
 #define CHUNK 256
 #define BAND 16
 #define PI 3.14159265358979323846
+
+/* The bilinear mixes load their taps one by one instead of with vector gathers: gathers are microcoded on AMD
+ * (Zen 3: the scalar loop is 1.2-1.4x faster) and slowed by the Downfall (GDS) microcode on Intel, where compilers
+ * now avoid them too. The loops around them (angles, placement) stay vectorised. */
+#if defined(__clang__)
+#define NO_GATHER __attribute__((noinline))
+#define SCALAR_LOOP _Pragma("clang loop vectorize(disable) interleave(disable)")
+#elif defined(__GNUC__)
+#define NO_GATHER __attribute__((noinline, optimize("no-tree-vectorize")))
+#define SCALAR_LOOP
+#else
+#define NO_GATHER
+#define SCALAR_LOOP
+#endif
 
 /* atan(t) for t in [0, 1]: Abramowitz & Stegun 4.4.49, |error| <= 2e-8 rad before float rounding.
  * Branch-free, so the loops that call it vectorise. */
@@ -192,7 +224,7 @@ static void coords(const float *restrict uq, const float *restrict ua, const flo
 
 /* out[c * ocs + i] = the bilinear mix of the taps k[i] + {0, 1, aw, aw + 1} (or the texel k[i] alone with
  * nearest) of channel plane c. Mixes are weighted sums, not a + f (b - a): infinite texels stay infinite. */
-static void mix(const float *restrict tex, int64_t plane, int channels, int64_t aw, const int32_t *restrict k,
+NO_GATHER static void mix(const float *restrict tex, int64_t plane, int channels, int64_t aw, const int32_t *restrict k,
                 const float *restrict fx, const float *restrict fy, int nearest, int64_t len, float *restrict out,
                 int64_t ocs) {
     const int32_t a = (int32_t)aw;
@@ -200,9 +232,11 @@ static void mix(const float *restrict tex, int64_t plane, int channels, int64_t 
         const float *restrict t = tex + c * plane;
         float *restrict o = out + c * ocs;
         if (nearest) {
+            SCALAR_LOOP
             for (int64_t i = 0; i < len; i++) o[i] = t[k[i]];
             continue;
         }
+        SCALAR_LOOP
         for (int64_t i = 0; i < len; i++) {
             int32_t j = k[i];
             float top = (1.0f - fx[i]) * t[j] + fx[i] * t[j + 1];
@@ -309,10 +343,11 @@ static void wrap_coords(const float *restrict uq, const float *restrict ua, cons
 }
 
 /* o[i] (=, or += with add) alpha * the bilinear mix of t at the four taps of each pixel. */
-static inline void mix4(const float *restrict t, const int32_t *restrict k00, const int32_t *restrict k01,
+NO_GATHER static void mix4(const float *restrict t, const int32_t *restrict k00, const int32_t *restrict k01,
                         const int32_t *restrict k10, const int32_t *restrict k11, const float *restrict fx,
                         const float *restrict fy, int64_t len, float *restrict o, float alpha, int add) {
 #define MIX4(STORE)                                                                   \
+    SCALAR_LOOP                                                                       \
     for (int64_t i = 0; i < len; i++) {                                               \
         float t00 = t[k00[i]], t01 = t[k01[i]], t10 = t[k10[i]], t11 = t[k11[i]];    \
         float top = (1.0f - fx[i]) * t00 + fx[i] * t01;                                        \
@@ -459,6 +494,18 @@ static inline float padded_value(const float *t, int n, const int32_t m[3]) {
     return n == 1 ? t[m[0]] : (t[m[0]] + t[m[1]] + t[m[2]]) / 3.0f;
 }
 
+/* o[k] = the bilinear mix of the taps base[k] + {0, 1, S, S + 1} of channel plane t (rows S apart). */
+NO_GATHER static void mix_rows(const float *restrict t, int32_t S, const int32_t *restrict base,
+                               const float *restrict fx, const float *restrict fy, int m, float *restrict o) {
+    SCALAR_LOOP
+    for (int k = 0; k < m; k++) {
+        const int32_t j = base[k];
+        float top = (1.0f - fx[k]) * t[j] + fx[k] * t[j + 1];
+        float bot = (1.0f - fx[k]) * t[j + S] + fx[k] * t[j + S + 1];
+        o[k] = (1.0f - fy[k]) * top + fy[k] * bot;
+    }
+}
+
 /* Cube maps (B, 6, C, S, S) -> equirect maps (B, C, H, 2H), bilinear (conversion._c2e_bilinear).
  *
  * cube: batch stride tbs (0: one map for the batch), face stride fs, channel stride cs, rows dense.
@@ -469,13 +516,27 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
     const int64_t n = (int64_t)H * W;
     int32_t base[CHUNK], slow[CHUNK];
     float fx[CHUNK], fy[CHUNK];
-    /* cos and sin of each column's longitude, in float64: W of them once per call, not per row (or, should
-     * that allocation fail, those of each chunk where it is used: slower, the same values) */
-    double *tab = malloc(2 * (size_t)W * sizeof(double)), ccos[CHUNK], csin[CHUNK];
-    for (int32_t j = 0; tab && j < W; j++) {
-        const double lon = ((j + 0.5) / W) * (2.0 * PI);
-        tab[j] = cos(lon), tab[W + j] = sin(lon);
-    }
+    /* Per column, in float64: cos and sin of its longitude, and what the side faces (+-X, +-Z) make of it.
+     * There the face coordinate s depends on the column alone and t is a row factor (cot colat) times a column
+     * factor (1 / max(|cos|, |sin|)); on the polar faces both are tan(colat) times cos or sin: each texel's
+     * placement is one or two multiply-adds, no division. W of each once per call (or, should that allocation
+     * fail, those of each chunk where they are used: slower, the same values). */
+    double *tab = malloc(5 * (size_t)W * sizeof(double)), ccol[5 * CHUNK];
+    int32_t *tside = malloc((size_t)W * sizeof(int32_t)), cside[CHUNK];
+    if (!tab || !tside) free(tab), free(tside), tab = NULL, tside = NULL;
+    const double K = 0.5 * S + 0.5;  /* padded texel index of face coordinate 0 (the face centre) */
+#define C2E_COLUMN(j, cj, sj, side, px, bt, ac)                                                  \
+    do {                                                                                      \
+        const double lon_ = (((j) + 0.5) / W) * (2.0 * PI);                                   \
+        const double c_ = cos(lon_), s_ = sin(lon_), a_ = fabs(c_), b_ = fabs(s_);            \
+        const int x_ = a_ >= b_; /* ties to x, as cube_face */                               \
+        const double m_ = x_ ? a_ : b_;                                                       \
+        (cj) = c_, (sj) = s_, (ac) = m_, (bt) = 0.5 * S / m_;                                 \
+        (side) = x_ ? (c_ > 0 ? 0 : 1) : (s_ > 0 ? 4 : 5);                                    \
+        (px) = (x_ ? (c_ > 0 ? -s_ : s_) : (s_ > 0 ? c_ : -c_)) * (0.5 * S / m_) + K;         \
+    } while (0)
+    for (int32_t j = 0; tab && j < W; j++)
+        C2E_COLUMN(j, tab[j], tab[W + j], tside[j], tab[2 * W + j], tab[3 * W + j], tab[4 * W + j]);
     /* Chunks of up to CHUNK texels within one row, visited in bands of BAND whole rows column chunk by column
      * chunk: the cube texels a band's chunk reads stay in cache for the next row (near the poles a whole row's
      * taps, circles across the polar faces, would not) */
@@ -489,28 +550,30 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
             rows = (int32_t)(r < BAND ? r : BAND), row_len = W;
         }
         for (int32_t j0 = jq; j0 < jq + row_len; j0 += CHUNK) {
+            const int64_t len = jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK;
+            const double *cj = tab ? tab + j0 : ccol, *sj = tab ? tab + W + j0 : ccol + CHUNK;
+            const double *pxs = tab ? tab + 2 * W + j0 : ccol + 2 * CHUNK, *bts = tab ? tab + 3 * W + j0 : ccol + 3 * CHUNK;
+            const double *acs = tab ? tab + 4 * W + j0 : ccol + 4 * CHUNK;
+            const int32_t *sides = tab ? tside + j0 : cside;
+            for (int64_t k = 0; !tab && k < len; k++)
+                C2E_COLUMN(j0 + k, ccol[k], ccol[CHUNK + k], cside[k], ccol[2 * CHUNK + k], ccol[3 * CHUNK + k],
+                           ccol[4 * CHUNK + k]);
             for (int32_t i = i0; i < i0 + rows; i++) {
-                const int64_t len = jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK;
                 /* the texel-centre directions of equirect_dirs, in float64 */
-                const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat);
-                const double *cj = tab ? tab + j0 : ccos, *sj = tab ? tab + W + j0 : csin;
-                for (int64_t k = 0; !tab && k < len; k++) {
-                    const double lon = ((j0 + k + 0.5) / W) * (2.0 * PI);
-                    ccos[k] = cos(lon), csin[k] = sin(lon);
-                }
-                /* branch-free (cube_face as selects), so that it vectorises */
+                const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat), ay = fabs(cr);
+                const double cot = -cr / sr, tn = 0.5 * S * sr / ay;  /* row factors */
+                const int polar_f = cr > 0 ? 2 : 3;
+                const double tsign = cr > 0 ? tn : -tn;
                 const int m = (int)len;
-                const double y = cr, ay = fabs(cr);
 #pragma omp simd
                 for (int k = 0; k < m; k++) {
-                    const double x = sr * cj[k], z = sr * sj[k], ax = fabs(x), az = fabs(z);
-                    const int is_x = (ax >= ay) & (ax >= az), is_y = !is_x & (ay >= az);
-                    const int f = is_x ? (x > 0 ? 0 : 1) : (is_y ? (y > 0 ? 2 : 3) : (z > 0 ? 4 : 5));
-                    const double ma = is_x ? ax : (is_y ? ay : az);
-                    const double sc = is_x ? (x > 0 ? -z : z) : (is_y ? x : (z > 0 ? x : -x));
-                    const double tc = is_y ? (y > 0 ? z : -z) : -y;
-                    const double h = 0.5 / ma;
-                    const double px = (sc * h + 0.5) * S + 0.5, py = (tc * h + 0.5) * S + 0.5;  /* padded face texels */
+                    /* a side face unless |y| is the largest component (ties to the side face's x, then to y
+                     * before z: cube_face's order) */
+                    const double am = sr * acs[k];
+                    const int side = sides[k] < 2 ? am >= ay : am > ay;
+                    const int f = side ? sides[k] : polar_f;
+                    const double px = side ? pxs[k] : cj[k] * tn + K;
+                    const double py = side ? cot * bts[k] + K : sj[k] * tsign + K;
                     const double x0 = floor(px), y0 = floor(py);
                     const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
                     const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
@@ -521,18 +584,8 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
                 }
                 const float *tb = cube + b * tbs;
                 float *ob = out + b * obs + (int64_t)i * W + j0;
-                for (int c = 0; c < channels; c++) {
-                    const float *restrict t = tb + (int64_t)c * cs;
-                    float *restrict o = ob + c * ocs;
-                    const int m2 = (int)len;
-#pragma omp simd
-                    for (int k = 0; k < m2; k++) {
-                        const int32_t j = base[k];
-                        float top = (1.0f - fx[k]) * t[j] + fx[k] * t[j + 1];
-                        float bot = (1.0f - fx[k]) * t[j + S] + fx[k] * t[j + S + 1];
-                        o[k] = (1.0f - fy[k]) * top + fy[k] * bot;
-                    }
-                }
+                for (int c = 0; c < channels; c++)
+                    mix_rows(tb + (int64_t)c * cs, S, base, fx, fy, m, ob + c * ocs);
                 for (int64_t k = 0; k < len; k++) {  /* taps on a face border: a few per cent of the texels */
                     if (!slow[k]) continue;
                     double s, t;
@@ -557,7 +610,8 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
         }
         q += rows * row_len;
     }
-    free(tab);
+#undef C2E_COLUMN
+    free(tab), free(tside);
 }
 
 /* Equirect maps (B, C, H, W) -> cube maps (B, 6, C, S, S), bilinear (conversion._e2c_bilinear): the lookup of
@@ -635,9 +689,18 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                         fx[k] = wx, fy[k] = wy;
                     }
                 }
-                for (int c = 0; c < channels; c++)
-                    mix4(equi + b * tbs + c * cs, k00, k01, k10, k11, fx, fy, m,
-                         out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0, 1.0f, 0);
+                /* taps k00 + {0, 1, W, W + 1} (all but the texels beside the seam or the poles) in one mix */
+                int plain = 1;
+                for (int k = 0; k < m; k++)
+                    plain &= (k01[k] == k00[k] + 1) & (k10[k] == k00[k] + W) & (k11[k] == k00[k] + W + 1);
+                for (int c = 0; c < channels; c++) {
+                    const float *t = equi + b * tbs + c * cs;
+                    float *o = out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0;
+                    if (plain)
+                        mix_rows(t, W, k00, fx, fy, m, o);
+                    else
+                        mix4(t, k00, k01, k10, k11, fx, fy, m, o, 1.0f, 0);
+                }
             }
         }
         q += rows * row_len;

@@ -74,6 +74,18 @@ def _parallel(lib: Library, fn: Callable[[int, int, int], None], total: int, gra
         f.result()
 
 
+_HUGE_OUTPUT = 1 << 20  # floats (4 MiB) from which an output asks for huge pages
+
+
+def _output(like: Tensor, shape: tuple[int, ...]) -> Tensor:
+    """A new output of ``shape`` for a kernel; a large one backed by transparent huge pages where the system
+    offers them (``te_advise_huge``: its first writes then fault in 2 MiB pages, not 4 KiB ones)."""
+    out = like.new_empty(shape)
+    if out.numel() >= _HUGE_OUTPUT:
+        _library().te_advise_huge(out=out, count=out.numel())
+    return out
+
+
 # --------------------------------------------------------------------------------------------- checks
 
 
@@ -152,7 +164,7 @@ def equirect_sample(tex: Tensor, dirs: Tensor, mode: str) -> Tensor:
     """Level-0 lookup of an unpadded equirect map ``(B or 1, C, H, W)`` along ``(B or 1, h, w, 3)``
     directions, ``nearest`` or ``bilinear``: ``(B, C, h, w)`` (``te_equirect_f32``; it reads the wrapped
     columns and the rows across the poles where they are, with no padded copy)."""
-    out = tex.new_empty(_equirect_shape(tex, dirs, mode))
+    out = _output(tex, _equirect_shape(tex, dirs, mode))
     _equirect(tex, dirs, mode == "nearest", None, out, 1.0, False)
     return out
 
@@ -177,7 +189,7 @@ def equirect_rotate(tex: Tensor, rot: Tensor, mode: str, strata: str, key: list[
     ``rot (B or 1, 3, 3)``, where ``d = tables.get(strata, key)`` ``(K, H, W, 3)`` are directions in each
     output texel (its centre, or the strata of an area estimate): ``(B, C, H, W)`` (``te_equirect_f32``)."""
     op = "equirect_rotate"
-    out = tex.new_empty(_rotate_shape(tex, rot, mode))
+    out = _output(tex, _rotate_shape(tex, rot, mode))
     dirs = tables.get(strata, key)
     _require(isinstance(dirs, Tensor) and dirs.dtype == torch.float32 and dirs.dim() == 4
              and tuple(dirs.shape[1:]) == (*tex.shape[-2:], 3), op,
@@ -219,7 +231,7 @@ def atlas_sample(atlas: Tensor, table: Tensor, dirs: Tensor, mode: str, lod: Ten
     ``lod_value``; ``bias`` is added, NaN gives level 0, then the level is clamped to the pyramid.
     """
     lib = _library()
-    out = atlas.new_empty(_atlas_shape(atlas, table, dirs, mode, lod))
+    out = _output(atlas, _atlas_shape(atlas, table, dirs, mode, lod))
     b, c, h, w = out.shape
     n = h * w
     atlas, dirs, table = _maps_dense(atlas), _maps_dense(dirs), table.contiguous()
@@ -274,7 +286,7 @@ def cube_to_equirect(cube: Tensor, height: int) -> Tensor:
     texel's taps found on the fly (``te_c2e_f32``): nothing is built or allocated but the output."""
     op = "cube_to_equirect"
     lib = _library()
-    out = cube.new_empty(_fused_shape(op, cube, height, True))
+    out = _output(cube, _fused_shape(op, cube, height, True))
     cube = _rows_dense(cube)
     b, c = out.shape[:2]
     n = 2 * height * height
@@ -298,7 +310,7 @@ def equirect_to_cube(equi: Tensor, face_size: int) -> Tensor:
     each texel's taps found on the fly (``te_e2c_f32``): nothing is built or allocated but the output."""
     op = "equirect_to_cube"
     lib = _library()
-    out = equi.new_empty(_fused_shape(op, equi, face_size, False))
+    out = _output(equi, _fused_shape(op, equi, face_size, False))
     equi = _rows_dense(equi)
     b, _, c, s, _ = out.shape
 
@@ -337,7 +349,7 @@ def convert_rows(src: Tensor, table: str, key: list[int], shape: list[int]) -> T
     the sizes ``key``: ``(B, *shape)``, each output texel a weighted sum of source texels (``te_csr_f32``)."""
     op = "convert_rows"
     lib = _library()
-    out = src.new_empty(_convert_shape(op, src, shape))
+    out = _output(src, _convert_shape(op, src, shape))
     t = _table(op, tables.RowTable, src, table, key, shape)
     src = _maps_dense(src)
     b, rows = out.shape[0], t.pos.shape[0]
@@ -378,7 +390,7 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
     xy, xx - zz)`` (the first ``K``: the SH basis of order <= 2 with its normalisation folded into the
     coefficients, :mod:`torchenv.light.sh`), at ``(B or 1, h, w, 3)`` directions of any length; zero and
     non-finite ones evaluate as +Y (``te_sh2_f32``)."""
-    out = coeffs.new_empty(_sh_shape(coeffs, dirs))
+    out = _output(coeffs, _sh_shape(coeffs, dirs))
     b, c, h, w = out.shape
     n = h * w
     if n == 0 or b == 0:
