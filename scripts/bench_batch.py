@@ -15,6 +15,9 @@ round by round (the machine is shared, so load comes and goes; figures are media
   per task;
 * ``cluster, 2 nodes x 1 CPU``: a two-node ``ray.cluster_utils.Cluster`` joined with ``--address``.
 
+The Ray runs keep their journal in the output directory, as the CLI does, so the files go in groups, each one
+Ray task (:func:`torchenv.batch.group_sizes`; ``ray_tasks`` and ``max_files_per_ray_task`` in the report).
+
 For each: files/s over the whole job (start-up and shut-down of Ray included, as a user sees it), files/s of the
 steady part (first task start to last task end), and Ray's fixed overhead (whole job minus steady part). The
 whole script runs in a network namespace with only loopback (``unshare -n``, re-executed here when possible), so
@@ -76,7 +79,7 @@ def run_once(config: str, tasks: list[dict], out: Path) -> dict:
         oiio.attribute("threads", threads)
         oiio.attribute("exr_threads", threads)
     elif config.startswith("ray"):
-        kwargs = {"engine": "ray", "num_cpus": 2 if "2 CPUs" in config else 1}
+        kwargs = {"engine": "ray", "num_cpus": 2 if "2 CPUs" in config else 1, "journal": str(out)}
     else:
         from ray.cluster_utils import Cluster
 
@@ -85,7 +88,7 @@ def run_once(config: str, tasks: list[dict], out: Path) -> dict:
         cluster.add_node(num_cpus=1)
         cluster.wait_for_nodes()
         cluster_start = time.perf_counter() - t
-        kwargs = {"engine": "ray", "address": cluster.address}
+        kwargs = {"engine": "ray", "address": cluster.address, "journal": str(out)}
     load = os.getloadavg()[0]  # others share this machine: a high load before a run explains a slow one
     try:
         t0 = time.time()
@@ -106,6 +109,12 @@ def run_once(config: str, tasks: list[dict], out: Path) -> dict:
            "load_before": load}
     if cluster is not None:
         got["cluster_start_s"] = cluster_start
+    if "engine" in kwargs:  # the CPUs the job's tasks share: those of Ray started here, or the cluster's two
+        sizes = batch.group_sizes(len(tasks), kwargs.get("num_cpus", 2))
+        got["ray_tasks"], got["max_files_per_ray_task"] = len(sizes), max(sizes)
+        leftover = sorted(set(os.listdir(out)) - {Path(t["dst"]).name for t in tasks})
+        if leftover:  # the journal is the job's own bookkeeping: gone when the job ends
+            raise RuntimeError(f"{config}: left in the output directory: {leftover}")
     return got
 
 
@@ -184,6 +193,7 @@ def main() -> None:
                         "best_files_per_s_steady": n / min(x["steady_s"] for x in rs),
                         "best_overhead_s": min(x["overhead_s"] for x in rs),
                         "overhead_s": med["overhead_s"], "nodes": rs[0]["nodes"], "task_s_median": med["task_s_median"],
+                        **({k: med[k] for k in ("ray_tasks", "max_files_per_ray_task") if k in med}),
                         **({"cluster_start_s": med["cluster_start_s"]} if "cluster_start_s" in med else {}),
                         "rounds": rs}
     steady = {c: rows[c]["files_per_s_steady"] for c in rows}

@@ -6,25 +6,41 @@ top-level function ``fn(task) -> dict`` that does one task and returns a JSON-ab
 :func:`run_tasks` runs them:
 
 - ``engine='local'``: one after the other in this process (the default; the CLI's progress bar and summary);
-- ``engine='ray'``: with Ray Data, ``ray.data.from_items(tasks).map(...)``, one block (so one Ray task) per
-  input, on a Ray cluster started here (``address=None``) or joined (``address='auto'``, ``'host:port'``,
-  ``'ray://host:port'``). Ray is imported only then (``pip install -e ".[ray]"``).
+- ``engine='ray'``: with Ray Data, ``ray.data.from_items(groups).flat_map(...)``, on a Ray cluster started here
+  (``address=None``) or joined (``address='auto'``, ``'host:port'``, ``'ray://host:port'``). Ray is imported
+  only then (``pip install -e ".[ray]"``). With a ``journal`` directory the tasks go in small groups, one block
+  (so one Ray task) per group, since Ray Data's cost per Ray task (scheduling, a round trip through the driver:
+  measured at about 0.15 s per task with both of 2 cores busy) is then paid per group instead of per input. The
+  groups shrink towards the end of the job (:func:`group_sizes`), so that the CPUs finish together. Without a
+  journal, one Ray task per input.
 
 Either way every task gives one :class:`TaskResult`, in task order. A task whose function raises fails alone
-(its one-line error is in its result); a Ray worker that dies (killed, out of memory) is retried by Ray up to
-``max_retries`` times, then that task fails alone too. ``fn`` must therefore be safe to run again: the
-commands write each output atomically (a temporary file, then a link), so a rerun finds either nothing or a
-complete file. On a cluster every node must see the inputs and outputs at the same paths (a shared
-filesystem) and have torchenv installed.
+(its one-line error is in its result); a Ray worker that dies (killed, out of memory) is retried by Ray, and a
+task whose worker died ``max_retries + 1`` times fails alone too. ``fn`` must be safe to run again after a
+kill: the commands write each output atomically (a temporary file, then a link), so a rerun finds either
+nothing or a complete file.
+
+Reruns with groups: Ray reruns a whole group, whose earlier tasks may have published outputs that a second run
+would refuse to overwrite. So a grouped job keeps a journal, a fresh directory inside ``journal`` (removed at
+the end of the job): each task's result record is written there atomically right after the task, with the count
+of its attempts written just before; a rerun returns a recorded result instead of running the task again, and
+fails a task (alone) whose attempts are used up instead of dying on it again. The window that remains: a worker
+killed after a task published its output and before its record was written runs that task again, which then
+meets its own output (``refusing to overwrite``, the task's error). On a cluster every node must see the inputs,
+the outputs and the journal at the same paths (a shared filesystem) and have torchenv installed.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import math
 import os
+import shutil
 import socket
 import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -35,6 +51,12 @@ ENGINES = ("local", "ray")
 RAY_EXTRA = 'pip install -e ".[ray]"'
 CONNECT_TIMEOUT_S = 10.0  # an --address that does not answer the handshake within this long is refused
 DEFAULT_MAX_RETRIES = 3  # reruns of a task whose Ray worker died, before that task fails
+# Grouping on Ray (group_sizes): each group takes 1 / (GROUP_SHARE * CPUs) of the tasks not yet grouped, at
+# most MAX_GROUP of them: big groups while there is much left (Ray's cost per task paid rarely), single tasks at
+# the end (the CPUs, or a cluster's nodes, finish together); MAX_GROUP bounds how long one Ray task runs.
+GROUP_SHARE = 2
+MAX_GROUP = 8
+JOURNAL_PREFIX = ".torchenv-journal-"  # the journal's directory inside the ``journal`` given to run_tasks
 
 
 class EngineError(Exception):
@@ -105,6 +127,7 @@ def run_tasks(
     max_retries: int = DEFAULT_MAX_RETRIES,
     connect_timeout: float = CONNECT_TIMEOUT_S,
     on_result: Callable[[TaskResult], None] | None = None,
+    journal: str | os.PathLike[str] | None = None,
 ) -> list[TaskResult]:
     """Run ``fn`` on every task with ``engine``; one :class:`TaskResult` per task, in task order.
 
@@ -119,7 +142,12 @@ def run_tasks(
         num_cpus: Ray only: the CPUs of the Ray started here, or the most tasks at once on a joined cluster.
             Each Ray task takes one CPU and runs torch with one thread.
         max_retries: Ray only: reruns of a task whose worker died, before it fails.
-        on_result: called in this process with each result as it arrives (completion order for Ray).
+        on_result: called in this process with each result as it arrives (completion order for Ray, a group's
+            results together when its Ray task ends).
+        journal: Ray only (the local engine runs each task once and ignores it): an existing directory that
+            every node sees at this path, e.g. the job's output directory. The job's journal is made inside it
+            and removed at the end, and the tasks then run in groups (see the module docstring); without it,
+            one Ray task per task.
 
     Raises:
         ValueError: an unknown engine, or Ray options with the local engine. EngineError: Ray is not installed,
@@ -146,7 +174,7 @@ def run_tasks(
             if on_result is not None:
                 on_result(results[-1])
         return results
-    return _run_ray(tasks, fn, address, num_cpus, max_retries, connect_timeout, on_result)
+    return _run_ray(tasks, fn, address, num_cpus, max_retries, connect_timeout, on_result, journal)
 
 
 def _square(task: dict) -> dict:  # the doctest's task function
@@ -220,8 +248,90 @@ def check_reachable(address: str, timeout: float = CONNECT_TIMEOUT_S) -> None:
                           "Ray Client's 10001 with ray://)")
 
 
-def _ray_row(row: dict, fn: Callable, threads: int) -> dict:
-    """One Ray Data row: the task in, its result out, both as JSON (no Arrow schema to agree on)."""
+def group_sizes(n: int, cpus: float) -> list[int]:
+    """How many of ``n`` tasks each Ray task runs, in order, on ``cpus`` CPUs: each group takes
+    ``1 / (GROUP_SHARE * cpus)`` of the tasks not yet grouped, rounded up, at most :data:`MAX_GROUP`.
+
+    Guided scheduling: the groups shrink as the job goes on, down to single tasks at its end, so a CPU that
+    finishes its group while another still runs one finds small groups left, and the CPUs finish within about
+    one task of each other, however many groups there are.
+
+    Example:
+        >>> group_sizes(64, 2)
+        [8, 8, 8, 8, 8, 6, 5, 4, 3, 2, 1, 1, 1, 1]
+        >>> group_sizes(8, 2), group_sizes(3, 16), group_sizes(0, 2)
+        ([2, 2, 1, 1, 1, 1], [1, 1, 1], [])
+    """
+    sizes, left = [], n
+    while left > 0:
+        sizes.append(max(1, min(MAX_GROUP, math.ceil(left / (GROUP_SHARE * max(1.0, cpus))))))
+        left -= sizes[-1]
+    return sizes
+
+
+def _recorded(journal: str, index: int) -> TaskResult | None:
+    """The result of task ``index`` recorded in the job's ``journal``, if an earlier attempt finished it."""
+    try:
+        with open(os.path.join(journal, f"{index}.json")) as f:
+            return TaskResult(**json.load(f))
+    except FileNotFoundError:
+        return None
+
+
+def _attempts(journal: str, index: int) -> int:
+    """How many attempts at task ``index`` began (the journal's count; 0 when none did)."""
+    try:
+        with open(os.path.join(journal, f"{index}.tries")) as f:
+            return int(json.load(f))
+    except FileNotFoundError:
+        return 0
+
+
+def _died_error(attempts: int, why: str) -> str:
+    return f"its Ray task failed {attempts} times: {why}"
+
+
+WORKER_DIED = "its Ray worker died (killed, or out of memory?); see the Ray logs"
+
+
+def run_group(items: Sequence[tuple[int, dict]], fn: Callable[[dict], Mapping], journal: str | None,
+              max_tries: int, node: str = "local") -> list[TaskResult]:
+    """Run one group of ``(index, task)`` one after another; one :class:`TaskResult` each, warnings in its notes.
+
+    With a ``journal`` (the job's journal directory) this is safe to rerun after the process died: a task whose
+    result is recorded there is not run again (its record is returned); the others count an attempt, run, and
+    record their result; a task whose ``max_tries`` attempts all began without finishing (each killed its
+    process) fails without another. Without a journal every task just runs.
+    """
+    from torchenv.io import write_json  # the one atomic JSON writer (temporary file, fsync, rename)
+
+    results = []
+    for index, task in items:
+        done = _recorded(journal, index) if journal is not None else None
+        if done is not None:
+            results.append(done)
+            continue
+        if journal is not None:
+            tries = _attempts(journal, index)
+            if tries >= max_tries:  # every attempt so far died in this task: it fails alone, the group goes on
+                res = TaskResult(index, False, error=_died_error(tries, WORKER_DIED), node=node, pid=os.getpid(),
+                                 start=time.time())
+                write_json(os.path.join(journal, f"{index}.json"), asdict(res), overwrite=True)
+                results.append(res)
+                continue
+            write_json(os.path.join(journal, f"{index}.tries"), tries + 1, overwrite=True)  # before: a kill counts
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            res = _call(fn, index, task, node=node)
+        res.notes = [str(w.message) for w in caught]
+        if journal is not None:
+            write_json(os.path.join(journal, f"{index}.json"), asdict(res), overwrite=True)
+        results.append(res)
+    return results
+
+
+def _ray_group(row: dict, fn: Callable, threads: int, journal: str | None, max_tries: int) -> list[dict]:
+    """One Ray Data row, a group of tasks in (as JSON: no Arrow schema to agree on), a row per result out."""
     import OpenImageIO as oiio
     import ray
     import torch
@@ -232,11 +342,11 @@ def _ray_row(row: dict, fn: Callable, threads: int) -> dict:
     oiio.attribute("threads", threads)
     oiio.attribute("exr_threads", threads)
     node = ray.get_runtime_context().get_node_id()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        result = _call(fn, int(row["index"]), json.loads(row["task"]), node=node)
-    result.notes = [str(w.message) for w in caught]
-    return {"index": result.index, "result": json.dumps(asdict(result))}
+    if journal is not None and not os.path.isdir(journal):
+        raise EngineError(f"the job's journal {journal} is not on node {node}: every node must see the outputs "
+                          "at the same paths (a shared filesystem)")
+    items = [(int(i), t) for i, t in json.loads(row["group"])]
+    return [{"index": r.index, "result": json.dumps(asdict(r))} for r in run_group(items, fn, journal, max_tries, node)]
 
 
 def _target(address: str) -> str:
@@ -293,30 +403,51 @@ def _connect(ray: Any, address: str | None, num_cpus: int | None, timeout: float
     return True
 
 
+def _cpus(ray: Any, address: str | None, num_cpus: int | None) -> float:
+    """The CPUs the job's tasks share: the Ray cluster's, capped by ``num_cpus`` on a joined cluster."""
+    total = float(ray.cluster_resources().get("CPU", 1))
+    return min(total, num_cpus) if address is not None and num_cpus is not None else total
+
+
 def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | None, num_cpus: int | None,
-             max_retries: int, timeout: float, on_result: Callable[[TaskResult], None] | None) -> list[TaskResult]:
+             max_retries: int, timeout: float, on_result: Callable[[TaskResult], None] | None,
+             journal: str | os.PathLike[str] | None) -> list[TaskResult]:
     ray = _import_ray()
-    rows = [{"index": i, "task": json.dumps(dict(t))} for i, t in enumerate(tasks)]
-    if not rows:
+    items = [(i, dict(t)) for i, t in enumerate(tasks)]
+    if not items:
         return []
     started = _connect(ray, address, num_cpus, timeout)
     ctx = ray.data.DataContext.get_current()
     # The CLI shows its own progress; a task that fails for good is reported as failed, the others go on.
     ours = {"enable_progress_bars": False, "print_on_execution_start": False, "max_errored_blocks": -1}
     saved = {k: getattr(ctx, k) for k in ours}
+    jdir = None
+    got: dict[int, TaskResult] = {}
+    late: dict[int, TaskResult | None] = {}  # from the journal: the tasks of groups Ray dropped
+    tries: dict[int, int] = {}
+    dropped = _DroppedBlocks()
     try:
-        for k, v in ours.items():
-            setattr(ctx, k, v)
-        ds = ray.data.from_items(rows, override_num_blocks=len(rows))  # one block, so one Ray task, per input
+        for key, v in ours.items():
+            setattr(ctx, key, v)
+        sizes = group_sizes(len(items), _cpus(ray, address, num_cpus)) if journal is not None else [1] * len(items)
+        if journal is not None:
+            jdir = tempfile.mkdtemp(prefix=JOURNAL_PREFIX, dir=os.fspath(journal))
+            # Each death of a group's worker uses up an attempt of one of its tasks (the one running), so this
+            # many reruns let every task have its max_retries + 1 attempts.
+            ray_retries = max(sizes) * (max_retries + 1)
+        else:
+            ray_retries = max_retries
+        ends = list(itertools.accumulate(sizes))
+        groups = [{"group": json.dumps(items[end - k:end])} for k, end in zip(sizes, ends, strict=True)]
+        ds = ray.data.from_items(groups, override_num_blocks=len(groups))  # one block, so one Ray task, per group
         with warnings.catch_warnings():
             # Ray 2.61 deprecates passing Ray's task options through map() without offering max_retries by name
             warnings.filterwarnings("ignore", message=".*ray_remote_args.* is deprecated")
-            ds = ds.map(_ray_row, fn_kwargs={"fn": fn, "threads": 1}, num_cpus=1, max_retries=max_retries,
-                        concurrency=num_cpus if address is not None else None)
-        got: dict[int, TaskResult] = {}
+            ds = ds.flat_map(_ray_group, fn_kwargs={"fn": fn, "threads": 1, "journal": jdir,
+                                                    "max_tries": max_retries + 1},
+                             num_cpus=1, max_retries=ray_retries, concurrency=num_cpus if address is not None else None)
         # Ray Data logs each dropped block with its traceback: keep the errors (for the tasks that never gave a
         # result), print nothing (the result of each task says it in one line).
-        dropped = _DroppedBlocks()
         # Ray Data's console handlers (its session log files keep everything)
         consoles = [h for h in logging.getLogger("ray.data").handlers if type(h) is not logging.FileHandler
                     and isinstance(h, logging.StreamHandler) and "File" not in type(h).__name__]
@@ -325,6 +456,8 @@ def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | No
         try:
             for row in ds.iter_rows():
                 res = TaskResult(**json.loads(row["result"]))
+                if res.index in got:  # never expected (a group's rows come out together, once); kept first
+                    continue
                 got[res.index] = res
                 if on_result is not None:
                     on_result(res)
@@ -332,15 +465,24 @@ def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | No
             for h in consoles:
                 h.removeFilter(dropped)
     finally:
-        for k, v in saved.items():  # the caller's settings, for a Ray session that outlives the job
-            setattr(ctx, k, v)
+        for key, v in saved.items():  # the caller's settings, for a Ray session that outlives the job
+            setattr(ctx, key, v)
         if started:
             ray.shutdown()
+        if jdir is not None:
+            # A group Ray dropped (all its reruns used up) may still have finished some of its tasks.
+            late = {i: _recorded(jdir, i) for i, _ in items if i not in got}
+            tries = {i: _attempts(jdir, i) for i in late}
+            shutil.rmtree(jdir, ignore_errors=True)  # nothing of the job's bookkeeping left beside its outputs
     results = []
-    for i in range(len(rows)):
-        if i not in got:  # its Ray task failed on every try (Ray Data dropped the block)
-            got[i] = TaskResult(i, False, error=f"its Ray task failed {max_retries + 1} times: {dropped.why()}",
-                                node="")
+    for i, _ in items:
+        if i not in got:
+            res = late.get(i)
+            if res is None:  # its Ray task failed on every try (Ray Data dropped the block)
+                n = max_retries + 1 if jdir is None else tries.get(i, 0)  # the journal counts the real ones
+                error = _died_error(n, dropped.why()) if n else f"its Ray task failed: {dropped.why()}"
+                res = TaskResult(i, False, error=error, node="")
+            got[i] = res
             if on_result is not None:
                 on_result(got[i])
         results.append(got[i])
@@ -353,8 +495,9 @@ def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | No
 def add_engine_options(p: Any) -> None:
     """The engine options of every directory command (an ``argparse`` parser ``p``); see :func:`run_job`."""
     p.add_argument("--engine", choices=ENGINES, default="local",
-                   help="local (default: one input after another in this process) or ray (Ray Data: every input "
-                   f"a Ray task, on this machine or on the cluster of --address; needs {RAY_EXTRA})")
+                   help="local (default: one input after another in this process) or ray (Ray Data: the inputs in "
+                   "small groups, each group a Ray task, on this machine or on the cluster of --address; needs "
+                   f"{RAY_EXTRA})")
     p.add_argument("--address", metavar="ADDR",
                    help="with --engine ray, join this running Ray cluster: auto (the one `ray start` runs here, "
                    "or $RAY_ADDRESS), HOST:PORT (the head's GCS port, 6379 by default) or ray://HOST:PORT (Ray "
@@ -408,13 +551,15 @@ def run_job(
     verb: str,
     many: bool,
     skipped: Sequence[str] = (),
+    journal: str | os.PathLike[str] | None = None,
 ) -> tuple[int, list[TaskResult]]:
     """Run a command's tasks with ``args.engine`` and print what the CLI prints; ``(exit status, results)``.
 
     Each task's record may hold ``'message'``, printed as ``NAME: MESSAGE`` unless ``args.quiet``; a failed task
     prints ``torchenv COMMAND: error: NAME: ERROR``. With ``many`` (a directory of inputs) there is a progress
     bar and a last line ``VERB K of N`` (``N`` counts the ``skipped`` inputs too), naming any failed inputs.
-    The status is 1 if any task failed, else 0.
+    The status is 1 if any task failed, else 0. ``journal`` goes to :func:`run_tasks` (the command's output
+    directory: with Ray, the tasks then run in groups, their journal kept there while the job runs).
     """
     from tqdm import tqdm
 
@@ -433,7 +578,7 @@ def run_job(
 
     try:
         results = run_tasks(tasks, fn, engine=args.engine, address=getattr(args, "address", None),
-                            num_cpus=getattr(args, "num_cpus", None), on_result=show)
+                            num_cpus=getattr(args, "num_cpus", None), on_result=show, journal=journal)
     finally:
         bar.close()
     failed = [names[r.index] for r in results if not r.ok]

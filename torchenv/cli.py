@@ -308,8 +308,9 @@ def _run_batch(command: str, args: argparse.Namespace, plan_fn: Callable[[argpar
     plan = plan_fn(args)
     if plan.out_dir is not None:
         plan.out_dir.mkdir(parents=True, exist_ok=True)
+    # the output directory holds the Ray engine's journal while the job runs (its tasks then go in groups)
     code, _ = batch.run_job(command, plan.tasks, task_fn, args, names=plan.names, verb=verb,
-                            many=plan.out_dir is not None, skipped=plan.skipped)
+                            many=plan.out_dir is not None, skipped=plan.skipped, journal=plan.out_dir)
     return code
 
 

@@ -2,11 +2,16 @@
 namespace that has only loopback (``unshare -n``), so that Ray binds to 127.0.0.1 and nothing leaves the machine.
 
 Scenarios (each writes WORKDIR/SCENARIO.json for the test to check):
-- ``embedded``: ``torchenv convert DIR --engine ray --num-cpus 2`` with Ray started here; one input is not an
-  image, and the worker converting another one SIGKILLs itself once, between writing its temporary file and
-  publishing it; the worker converting ``e4.exr`` dies on every attempt.
-- ``cluster``: a two-node ``ray.cluster_utils.Cluster`` (one CPU each), joined with ``--address``; then the
-  same job again with ``--resume``; then ``torchenv bake`` of a directory on the cluster.
+- ``embedded``: ``torchenv convert DIR --engine ray --num-cpus 2`` with Ray started here, in two groups of four
+  inputs (one group per CPU); one input is not an image, and the worker converting ``e3.exr`` (after ``e2.exr``
+  in its group, already published) SIGKILLs itself once, between writing its temporary file and publishing it;
+  the worker converting ``e4.exr`` (before ``e5.exr``) dies on every attempt. Every attempt at a task is logged
+  (WORKDIR/attempts.jsonl: input, process, Ray task, the journal seen in the output directory).
+- ``cluster``: a two-node ``ray.cluster_utils.Cluster`` (one CPU each), joined with ``--address`` (the groups
+  of :func:`torchenv.batch.group_sizes`: 2, 2, 1, 1, 1, 1); then the same job again with ``--resume``; then
+  ``torchenv bake`` of a directory on the cluster.
+
+The CLI keeps each job's journal in its output directory (``run_job(..., journal=plan.out_dir)``).
 """
 
 from __future__ import annotations
@@ -21,18 +26,27 @@ import time
 
 
 def killed_once_convert(task: dict) -> dict:
-    """``convert_task``, except that for ``e2.exr`` the first attempt's worker dies just before publishing, and
-    for ``e4.exr`` every attempt's worker dies at once.
+    """``convert_task``, except that for ``e3.exr`` the first attempt's worker dies just before publishing, and
+    for ``e4.exr`` every attempt's worker dies at once; each attempt is logged first.
 
     Defined in ``__main__``, so Ray pickles it by value to the workers; the marker file says whether this is
     the first attempt (the retry runs in a new worker process).
     """
+    import ray
+
     from torchenv import cli
 
-    marker = os.path.join(os.environ["TORCHENV_TEST_WORKDIR"], "killed.marker")
+    work = os.environ["TORCHENV_TEST_WORKDIR"]
+    out = os.path.dirname(task["dst"])
+    line = {"input": os.path.basename(task["src"]), "pid": os.getpid(),
+            "ray_task": ray.get_runtime_context().get_task_id(),
+            "journal": sorted(n for n in os.listdir(out) if n.startswith(".torchenv-journal-"))}
+    with open(os.path.join(work, "attempts.jsonl"), "a") as f:  # one short append per attempt
+        f.write(json.dumps(line) + "\n")
+    marker = os.path.join(work, "killed.marker")
     if task["src"].endswith("e4.exr"):
         os.kill(os.getpid(), signal.SIGKILL)
-    if task["src"].endswith("e2.exr") and not os.path.exists(marker):
+    if task["src"].endswith("e3.exr") and not os.path.exists(marker):
         real_link = os.link
 
         def die(*args, **kwargs):  # the temporary output is complete on disk: a kill here leaves it behind
@@ -61,13 +75,17 @@ def _run_cli(argv: list[str]) -> dict:
 
 
 def embedded(work: str) -> dict:
-    from torchenv import cli
+    from torchenv import batch, cli
 
     cli.convert_task = killed_once_convert  # cmd_convert looks it up at call time
+    # Two groups of four (the plan is made in this process): [bad c e0 e1] [e2 e3 e4 e5]
+    batch.group_sizes = lambda n, cpus: [4, n - 4]
     got = _run_cli(["convert", os.path.join(work, "in"), os.path.join(work, "out_ray"), "--engine", "ray",
                     "--num-cpus", "2", "--quiet"])
     got["killed_pid"] = open(os.path.join(work, "killed.marker")).read() if os.path.exists(
         os.path.join(work, "killed.marker")) else None
+    with open(os.path.join(work, "attempts.jsonl")) as f:
+        got["attempts"] = [json.loads(line) for line in f]
     return got
 
 

@@ -8,6 +8,7 @@ import socket
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 
 import pytest
@@ -83,6 +84,99 @@ def test_run_tasks_refuses_unknown_engines_and_ray_options_on_the_local_engine()
         batch.run_tasks([], _double, address="auto")
     with pytest.raises(ValueError, match="num_cpus must be >= 1, got 0"):
         batch.run_tasks([], _double, engine="ray", num_cpus=0)
+
+
+def test_group_sizes_shrink_to_single_tasks_and_cover_every_task_once():
+    assert batch.group_sizes(64, 2) == [8, 8, 8, 8, 8, 6, 5, 4, 3, 2, 1, 1, 1, 1]  # the benchmark's job
+    # test_ray's cluster job: its first two groups go to the two nodes at once
+    assert batch.group_sizes(8, 2) == [2, 2, 1, 1, 1, 1]
+    assert batch.group_sizes(0, 2) == [] and batch.group_sizes(5, 0.5) == [3, 1, 1]  # a fraction of a CPU: one
+    for n in range(1, 300):
+        for cpus in (1, 2, 3, 16):
+            sizes = batch.group_sizes(n, cpus)
+            assert sum(sizes) == n and sizes == sorted(sizes, reverse=True), (n, cpus)
+            assert 1 <= min(sizes) and max(sizes) <= batch.MAX_GROUP
+            # a job that fits GROUP_SHARE tasks per CPU goes one task per Ray task; a bigger one ends with at least
+            # GROUP_SHARE * cpus - 1 single tasks (the CPUs finish together)
+            share = batch.GROUP_SHARE * cpus
+            tail = n if n <= share else share - 1
+            assert sizes[-tail:] == [1] * tail, (n, cpus)
+
+
+def _publish(task: dict) -> dict:
+    """Write the task's output as the commands do: refusing an existing one; die first where the task says so."""
+    import signal
+
+    if task.get("die") and not os.path.exists(task["die"]):
+        Path(task["die"]).write_text("")
+        os.kill(os.getpid(), signal.SIGKILL)
+    with open(task["out"], "x") as f:  # "x": an existing output is refused, as without --overwrite
+        f.write(str(task["x"]))
+    if task["x"] < 0:
+        raise ValueError(f"negative x {task['x']}")
+    return {"y": 2 * task["x"]}
+
+
+def test_a_group_rerun_after_its_process_was_killed_runs_only_what_did_not_finish(tmp_path: Path):
+    import multiprocessing
+
+    journal = tmp_path / "journal"
+    journal.mkdir()
+    items = [(0, {"x": 1, "out": str(tmp_path / "0")}), (1, {"x": -1, "out": str(tmp_path / "1")}),
+             (2, {"x": 3, "out": str(tmp_path / "2"), "die": str(tmp_path / "died")}),
+             (3, {"x": 4, "out": str(tmp_path / "3")})]
+    # The first attempt dies (SIGKILL) in task 2, after tasks 0 and 1 published their outputs.
+    child = multiprocessing.get_context("fork").Process(target=batch.run_group, args=(items, _publish, str(journal), 4))
+    child.start()
+    child.join(60)
+    assert child.exitcode == -9 and (tmp_path / "died").exists() and not (tmp_path / "3").exists()
+    got = batch.run_group(items, _publish, str(journal), 4)  # the rerun, as Ray makes it
+    assert [(r.index, r.ok, r.record, r.error) for r in got] == [
+        (0, True, {"y": 2}, ""), (1, False, {}, "negative x -1"), (2, True, {"y": 6}, ""), (3, True, {"y": 8}, "")]
+    # tasks 0 and 1 were not run again (they would have met their own outputs): their results are the first run's
+    assert got[0].pid == got[1].pid == child.pid != got[2].pid == got[3].pid == os.getpid()
+    assert [(tmp_path / str(i)).read_text() for i in range(4)] == ["1", "-1", "3", "4"]
+    assert batch.run_group(items, _never, str(journal), 4) == got  # a third run: everything recorded
+
+
+def _never(task: dict) -> dict:
+    raise AssertionError(f"ran {task} again")
+
+
+def test_a_task_whose_attempts_all_died_fails_alone_without_another_and_the_group_goes_on(tmp_path: Path):
+    (tmp_path / "0.tries").write_text("4")  # four attempts began, none finished: each killed its process
+    (tmp_path / "1.tries").write_text("1")  # one began and died: it runs again
+    ran = []
+
+    def fn(task: dict) -> dict:
+        ran.append(task["x"])
+        warnings.warn(f"x is {task['x']}", stacklevel=1)
+        return {"y": task["x"]}
+
+    got = batch.run_group([(0, {"x": 0}), (1, {"x": 1}), (2, {"x": 2})], fn, str(tmp_path), 4)
+    assert ran == [1, 2] and [r.ok for r in got] == [False, True, True]
+    assert got[0].error == "its Ray task failed 4 times: " + batch.WORKER_DIED
+    assert [r.notes for r in got] == [[], ["x is 1"], ["x is 2"]]  # a task's warnings travel in its result
+    assert (tmp_path / "1.tries").read_text() == "2" and (tmp_path / "2.tries").read_text() == "1"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["0.json", "0.tries", "1.json", "1.tries", "2.json",
+                                                          "2.tries"]  # no temporary file left
+    assert batch.run_group([(0, {"x": 0})], fn, None, 4)[0].ok and ran == [1, 2, 0]  # no journal: it just runs
+
+
+def test_the_local_engine_runs_each_task_once_and_leaves_the_journal_directory_alone(tmp_path: Path, monkeypatch):
+    got = batch.run_tasks([{"x": 1}, {"x": -1}], _double, journal=tmp_path)
+    assert [r.ok for r in got] == [True, False] and list(tmp_path.iterdir()) == []
+    seen = {}
+
+    def fake(tasks, fn, **kwargs):
+        seen.update(kwargs)
+        return []
+
+    monkeypatch.setattr(batch, "run_tasks", fake)
+    args = type("Args", (), {"engine": "ray", "address": None, "num_cpus": 2, "quiet": True})()
+    assert batch.run_job("convert", [], _double, args, names=[], verb="converted", many=False,
+                         journal=tmp_path) == (0, [])
+    assert seen["journal"] == tmp_path and seen["engine"] == "ray"  # run_job hands it on
 
 
 def test_an_interrupt_stops_the_local_engine():

@@ -87,12 +87,14 @@ def _same_as_local(jobs: dict, out: str, missing: tuple[str, ...] = ()) -> None:
     work = jobs["work"]
     local, ray_out = _tree(work / "out_local"), _tree(work / out)
     assert sorted(local) == _names()
-    assert sorted(ray_out) == [n for n in _names() if n not in missing]  # no temporary file left behind
+    # no temporary file, and no journal (a hidden directory while the job runs), left behind
+    assert sorted(p.name for p in (work / out).iterdir()) == [n for n in _names() if n not in missing]
     for name in ray_out:
         assert ray_out[name] == local[name], name  # byte for byte
 
 
 def test_ray_outputs_are_byte_identical_a_killed_worker_is_retried_and_failures_stay_their_own(jobs: dict):
+    """Two groups of four: [bad c e0 e1] and [e2 e3 e4 e5]; e3's worker dies once, e4's on every attempt."""
     got = jobs["embedded"]
     summary = got["stderr"].strip().splitlines()[-1]
     assert got["code"] == 1 and summary.startswith(f"converted {N_EQUI} of {N_EQUI + 2}; failed: ")
@@ -102,10 +104,28 @@ def test_ray_outputs_are_byte_identical_a_killed_worker_is_retried_and_failures_
     assert not bad["ok"] and "cannot open" in bad["error"]  # its own one-line error
     assert not e4["ok"] and e4["error"].startswith("its Ray task failed 4 times: ") and "died" in e4["error"]
     assert sum(r["ok"] for r in got["results"]) == N_EQUI and len(got["results"]) == N_EQUI + 2
-    # The worker of e2.exr died (SIGKILL, its temporary file written); Ray ran the task again in another one.
+    by_input = {n: [r for r in got["results"] if r["index"] == inputs.index(n)][0] for n in inputs}
+    attempts = {n: [a for a in got["attempts"] if a["input"] == n] for n in inputs}
+    # One Ray task per group: the first attempts of a group's inputs share its Ray task, the groups do not.
+    first_task = {n: a[0]["ray_task"] for n, a in attempts.items()}
+    assert len({first_task[n] for n in ("bad.exr", "c.exr", "e0.exr", "e1.exr")}) == 1
+    assert first_task["e2.exr"] == first_task["e3.exr"] != first_task["c.exr"]
+    # The worker of e3.exr died (SIGKILL, its temporary file written) after e2.exr was published; Ray reran the
+    # group in another worker, where the journal gave e2.exr's recorded result instead of a second run (which
+    # would have refused to overwrite e2.exr's output) and e3.exr ran again.
     assert got["killed_pid"] is not None
-    (e2,) = [r for r in got["results"] if r["index"] == inputs.index("e2.exr")]
-    assert e2["ok"] and e2["pid"] != int(got["killed_pid"])
+    killed = int(got["killed_pid"])
+    assert [a["pid"] for a in attempts["e2.exr"]] == [killed] and by_input["e2.exr"]["pid"] == killed
+    assert [a["pid"] for a in attempts["e3.exr"]][0] == killed and len(attempts["e3.exr"]) == 2
+    e3 = by_input["e3.exr"]
+    assert e3["ok"] and e3["pid"] != killed
+    # e4.exr killed its worker on each of its 4 attempts, then failed alone: e5.exr, after it in its group, ran once.
+    assert len(attempts["e4.exr"]) == 4 and len({a["pid"] for a in attempts["e4.exr"]}) == 4
+    assert by_input["e5.exr"]["ok"] and len(attempts["e5.exr"]) == 1
+    assert all(len(attempts[n]) == 1 for n in ("bad.exr", "c.exr", "e0.exr", "e1.exr"))
+    # The journal was in the output directory while the tasks ran (one for the job), and is gone now.
+    assert {tuple(a["journal"]) for a in got["attempts"]} == {tuple(got["attempts"][0]["journal"])}
+    assert len(got["attempts"][0]["journal"]) == 1
     _same_as_local(jobs, "out_ray", missing=("e4.exr",))
     assert (_tree(jobs["work"] / "in"), _stat(jobs["work"] / "in")) == jobs["before"]  # inputs untouched
 
@@ -129,6 +149,7 @@ def test_bake_runs_on_the_cluster_too_with_the_local_engines_results(jobs: dict)
     got = jobs["cluster"]["bake"]
     assert got["code"] == 0 and len(got["results"]) == 2 and all(r["ok"] for r in got["results"])
     work = jobs["work"]
+    assert sorted(p.name for p in (work / "bake_cluster").iterdir()) == ["c", "e0"]  # no journal left behind
     for stem in ("c", "e0"):
         local, ray_out = work / "bake_local" / stem, work / "bake_cluster" / stem
         assert sorted(p.name for p in ray_out.iterdir()) == sorted(p.name for p in local.iterdir())
