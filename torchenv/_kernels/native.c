@@ -506,6 +506,53 @@ NO_GATHER static void mix_rows(const float *restrict t, int32_t S, const int32_t
     }
 }
 
+/* Prefetch the cache lines of m placed taps k (and the row below, dy further) in each channel plane: placing
+ * row i + 1 and prefetching its taps before mixing row i hides the memory latency of the source, which is what
+ * large conversions wait on (1.1-1.5x faster here). Every 8th texel: neighbours share their lines. */
+static inline void prefetch_taps(const float *t, int64_t cs, int channels, const int32_t *k, int m, int32_t dy) {
+    for (int c = 0; c < channels; c++, t += cs)
+        for (int j = 0; j < m; j += 8) __builtin_prefetch(t + k[j]), __builtin_prefetch(t + k[j] + dy);
+}
+
+/* One row chunk of c2e_range placed: each texel's top-left tap (channel-0 offset) and weights, and whether it
+ * needs the border path; the row's colatitude terms for that path. */
+typedef struct {
+    int32_t base[CHUNK], slow[CHUNK];
+    float fx[CHUNK], fy[CHUNK];
+    double sr, cr;
+} c2e_row;
+
+/* Place row i of a chunk of m columns (their per-column terms: cj, sj, pxs, bts, acs, sides; see c2e_range). */
+static inline void c2e_place(c2e_row *restrict r, int32_t i, int m, int32_t H, int32_t S, int32_t fs, double K,
+                             const double *restrict cj, const double *restrict sj, const double *restrict pxs,
+                             const double *restrict bts, const double *restrict acs, const int32_t *restrict sides) {
+    /* the texel-centre directions of equirect_dirs, in float64 */
+    const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat), ay = fabs(cr);
+    const double cot = -cr / sr, tn = 0.5 * S * sr / ay;  /* row factors */
+    const int polar_f = cr > 0 ? 2 : 3;
+    const double tsign = cr > 0 ? tn : -tn;
+    int32_t *restrict base = r->base, *restrict slow = r->slow;
+    float *restrict fx = r->fx, *restrict fy = r->fy;
+    r->sr = sr, r->cr = cr;
+#pragma omp simd
+    for (int k = 0; k < m; k++) {
+        /* a side face unless |y| is the largest component (ties to the side face's x, then to y before z:
+         * cube_face's order) */
+        const double am = sr * acs[k];
+        const int side = sides[k] < 2 ? am >= ay : am > ay;
+        const int f = side ? sides[k] : polar_f;
+        const double px = side ? pxs[k] : cj[k] * tn + K;
+        const double py = side ? cot * bts[k] + K : sj[k] * tsign + K;
+        const double x0 = floor(px), y0 = floor(py);
+        const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
+        const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
+        base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;  /* else texel 0 (inside the map), */
+        fx[k] = fast ? (float)(px - x0) : 0.0f;                  /* written again by the border path */
+        fy[k] = fast ? (float)(py - y0) : 0.0f;
+        slow[k] = !fast;
+    }
+}
+
 /* Cube maps (B, 6, C, S, S) -> equirect maps (B, C, H, 2H), bilinear (conversion._c2e_bilinear).
  *
  * cube: batch stride tbs (0: one map for the batch), face stride fs, channel stride cs, rows dense.
@@ -514,8 +561,6 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
                       float *out, int64_t obs, int64_t ocs, int64_t q0, int64_t q1) {
     const int32_t W = 2 * H;
     const int64_t n = (int64_t)H * W;
-    int32_t base[CHUNK], slow[CHUNK];
-    float fx[CHUNK], fy[CHUNK];
     /* Per column, in float64: cos and sin of its longitude, and what the side faces (+-X, +-Z) make of it.
      * There the face coordinate s depends on the column alone and t is a row factor (cot colat) times a column
      * factor (1 / max(|cos|, |sin|)); on the polar faces both are tan(colat) times cos or sin: each texel's
@@ -558,34 +603,22 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
             for (int64_t k = 0; !tab && k < len; k++)
                 C2E_COLUMN(j0 + k, ccol[k], ccol[CHUNK + k], cside[k], ccol[2 * CHUNK + k], ccol[3 * CHUNK + k],
                            ccol[4 * CHUNK + k]);
+            const int m = (int)len;
+            const float *tb = cube + b * tbs;
+            c2e_row placed[2];  /* row i, and row i + 1 placed (and its taps prefetched) before row i is mixed */
+            c2e_place(&placed[0], i0, m, H, S, fs, K, cj, sj, pxs, bts, acs, sides);
             for (int32_t i = i0; i < i0 + rows; i++) {
-                /* the texel-centre directions of equirect_dirs, in float64 */
-                const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat), ay = fabs(cr);
-                const double cot = -cr / sr, tn = 0.5 * S * sr / ay;  /* row factors */
-                const int polar_f = cr > 0 ? 2 : 3;
-                const double tsign = cr > 0 ? tn : -tn;
-                const int m = (int)len;
-#pragma omp simd
-                for (int k = 0; k < m; k++) {
-                    /* a side face unless |y| is the largest component (ties to the side face's x, then to y
-                     * before z: cube_face's order) */
-                    const double am = sr * acs[k];
-                    const int side = sides[k] < 2 ? am >= ay : am > ay;
-                    const int f = side ? sides[k] : polar_f;
-                    const double px = side ? pxs[k] : cj[k] * tn + K;
-                    const double py = side ? cot * bts[k] + K : sj[k] * tsign + K;
-                    const double x0 = floor(px), y0 = floor(py);
-                    const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
-                    const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
-                    base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;  /* else texel 0 (inside the map), */
-                    fx[k] = fast ? (float)(px - x0) : 0.0f;                  /* written again below */
-                    fy[k] = fast ? (float)(py - y0) : 0.0f;
-                    slow[k] = !fast;
+                const c2e_row *r = &placed[(i - i0) & 1];
+                if (i + 1 < i0 + rows) {
+                    c2e_row *next = &placed[(i + 1 - i0) & 1];
+                    c2e_place(next, i + 1, m, H, S, fs, K, cj, sj, pxs, bts, acs, sides);
+                    prefetch_taps(tb, cs, channels, next->base, m, S);
                 }
-                const float *tb = cube + b * tbs;
+                const double sr = r->sr, cr = r->cr;
+                const int32_t *slow = r->slow;
                 float *ob = out + b * obs + (int64_t)i * W + j0;
                 for (int c = 0; c < channels; c++)
-                    mix_rows(tb + (int64_t)c * cs, S, base, fx, fy, m, ob + c * ocs);
+                    mix_rows(tb + (int64_t)c * cs, S, r->base, r->fx, r->fy, m, ob + c * ocs);
                 for (int64_t k = 0; k < len; k++) {  /* taps on a face border: a few per cent of the texels */
                     if (!slow[k]) continue;
                     double s, t;
@@ -614,6 +647,56 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
     free(tab), free(tside);
 }
 
+/* One row chunk of e2c_range placed: each texel's four taps (wrap1's, flat indices in a channel plane) and
+ * weights; plain when every texel's taps are k00 + {0, 1, W, W + 1} (none beside the seam or a pole). */
+typedef struct {
+    int32_t k00[CHUNK], k01[CHUNK], k10[CHUNK], k11[CHUNK];
+    float fx[CHUNK], fy[CHUNK];
+    int plain;
+} e2c_row;
+
+/* Place row i, columns j0 .. j0 + m of face f (a side face: its columns' longitude taps cx, cw and |(x, z)| cr,
+ * computed once per chunk). */
+static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, int m, int side,
+                             const int32_t *restrict cx, const float *restrict cw, const float *restrict cr,
+                             int32_t S, int32_t H, int32_t W) {
+    const double tc = ((i + 0.5) / S) * 2 - 1;
+    const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2], s0 = (float)S;
+    const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]), oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
+                oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
+    int32_t *restrict k00 = r->k00, *restrict k01 = r->k01, *restrict k10 = r->k10, *restrict k11 = r->k11;
+    float *restrict fx = r->fx, *restrict fy = r->fy;
+    /* loops that vectorise: angles, taps (wrap1's, kept in registers until stored) */
+    if (side) {
+#pragma omp simd
+        for (int k = 0; k < m; k++) {
+            float v0, v1, wy;
+            colat_part(cr[k], oy, 1, &v0, &v1);
+            const int32_t ix = cx[k], iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+            k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
+            k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+            fx[k] = cw[k], fy[k] = wy;
+        }
+    } else {
+#pragma omp simd
+        for (int k = 0; k < m; k++) {
+            const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
+            float u0, u1, v0, v1, wx, wy, rr;
+            lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &rr);
+            colat_part(rr, oy + sc * ay, 1, &v0, &v1);
+            const int32_t ix = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
+            const int32_t iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+            k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
+            k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+            fx[k] = wx, fy[k] = wy;
+        }
+    }
+    int plain = 1;
+    for (int k = 0; k < m; k++)
+        plain &= (k01[k] == k00[k] + 1) & (k10[k] == k00[k] + W) & (k11[k] == k00[k] + W + 1);
+    r->plain = plain;
+}
+
 /* Equirect maps (B, C, H, W) -> cube maps (B, 6, C, S, S), bilinear (conversion._e2c_bilinear): the lookup of
  * te_equirect_f32 along the cube texel-centre directions, made here instead of read.
  *
@@ -623,8 +706,6 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
 static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, int32_t H, int32_t W, int32_t S,
                       float *out, int64_t obs, int64_t ofs, int64_t ocs, int64_t q0, int64_t q1) {
     const int64_t s2 = (int64_t)S * S, n = 6 * s2;
-    float fx[CHUNK], fy[CHUNK];
-    int32_t k00[CHUNK], k01[CHUNK], k10[CHUNK], k11[CHUNK];
     float cw[CHUNK], cr[CHUNK];
     int32_t cx[CHUNK];
     /* chunks within one face row, whole rows in bands of BAND column chunk by column chunk (as c2e_range: the
@@ -643,12 +724,12 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
          * +-1 (|sc|, |tc| < 1), so they need no scaling before lon_part and colat_part. In float32 (the
          * position then rounds about as the torch path's float32 grid does; the face axes are 0 or +-1, and the
          * centre column of an odd face is exactly sc = 0, so the seam and the poles are hit exactly) */
-        const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2];
-        const float s0 = (float)S;
         const int side = f != 2 && f != 3;  /* t along -y: x, z and so u depend on the column alone */
+        const float *tb = equi + b * tbs;
         for (int32_t j0 = jq; j0 < jq + row_len; j0 += CHUNK) {
             const int m = (int)(jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK);
             if (side) {  /* the column's longitude taps and |(x, z)|, once for the band's rows */
+                const float ax = (float)FACE_S[f][0], az = (float)FACE_S[f][2], s0 = (float)S;
                 const float ox = (float)FACE_O[f][0], oz = (float)FACE_O[f][2];
 #pragma omp simd
                 for (int k = 0; k < m; k++) {
@@ -659,47 +740,22 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                     cw[k] = wx, cr[k] = r;
                 }
             }
+            e2c_row placed[2];  /* row i, and row i + 1 placed (and its taps prefetched) before row i is mixed */
+            e2c_place(&placed[0], f, i0, j0, m, side, cx, cw, cr, S, H, W);
             for (int32_t i = i0; i < i0 + rows; i++) {
-                const double tc = ((i + 0.5) / S) * 2 - 1;
-                const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]),
-                            oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
-                            oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
-                /* loops that vectorise: angles, taps (wrap1's, kept in registers until stored) */
-                if (side) {
-#pragma omp simd
-                    for (int k = 0; k < m; k++) {
-                        float v0, v1, wy;
-                        colat_part(cr[k], oy, 1, &v0, &v1);
-                        const int32_t ix = cx[k], iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
-                        k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
-                        k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
-                        fx[k] = cw[k], fy[k] = wy;
-                    }
-                } else {
-#pragma omp simd
-                    for (int k = 0; k < m; k++) {
-                        const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
-                        float u0, u1, v0, v1, wx, wy, r;
-                        lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &r);
-                        colat_part(r, oy + sc * ay, 1, &v0, &v1);
-                        const int32_t ix = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
-                        const int32_t iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
-                        k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
-                        k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
-                        fx[k] = wx, fy[k] = wy;
-                    }
+                const e2c_row *r = &placed[(i - i0) & 1];
+                if (i + 1 < i0 + rows) {
+                    e2c_row *next = &placed[(i + 1 - i0) & 1];
+                    e2c_place(next, f, i + 1, j0, m, side, cx, cw, cr, S, H, W);
+                    prefetch_taps(tb, cs, channels, next->k00, m, W);
                 }
-                /* taps k00 + {0, 1, W, W + 1} (all but the texels beside the seam or the poles) in one mix */
-                int plain = 1;
-                for (int k = 0; k < m; k++)
-                    plain &= (k01[k] == k00[k] + 1) & (k10[k] == k00[k] + W) & (k11[k] == k00[k] + W + 1);
-                for (int c = 0; c < channels; c++) {
-                    const float *t = equi + b * tbs + c * cs;
+                for (int c = 0; c < channels; c++) {  /* plain rows: the taps in one row mix */
+                    const float *t = tb + c * cs;
                     float *o = out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0;
-                    if (plain)
-                        mix_rows(t, W, k00, fx, fy, m, o);
+                    if (r->plain)
+                        mix_rows(t, W, r->k00, r->fx, r->fy, m, o);
                     else
-                        mix4(t, k00, k01, k10, k11, fx, fy, m, o, 1.0f, 0);
+                        mix4(t, r->k00, r->k01, r->k10, r->k11, r->fx, r->fy, m, o, 1.0f, 0);
                 }
             }
         }
