@@ -21,9 +21,10 @@ kill: the commands write each output atomically (a temporary file, then a link),
 nothing or a complete file.
 
 Reruns with groups: Ray reruns a whole group, whose earlier tasks may have published outputs that a second run
-would refuse to overwrite. So a grouped job keeps a journal, a fresh directory inside ``journal`` (removed at
-the end of the job): each task's result record is written there atomically right after the task, with the count
-of its attempts written just before; a rerun returns a recorded result instead of running the task again, and
+would refuse to overwrite. So a grouped job keeps a journal, a fresh directory ``.torchenv-journal-*`` inside
+``journal``, removed at the end of the job (one whose driver was killed stays behind; delete it): each task's
+result record is written there atomically right after the task, with the count of its attempts written just
+before; a rerun returns a recorded result instead of running the task again, and
 fails a task (alone) whose attempts are used up instead of dying on it again. The window that remains: a worker
 killed after a task published its output and before its record was written runs that task again, which then
 meets its own output (``refusing to overwrite``, the task's error). On a cluster every node must see the inputs,
@@ -37,10 +38,10 @@ import json
 import logging
 import math
 import os
+import secrets
 import shutil
 import socket
 import sys
-import tempfile
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -164,6 +165,8 @@ def run_tasks(
         raise ValueError(f"unknown engine {engine!r}; use one of {', '.join(ENGINES)}")
     if num_cpus is not None and num_cpus < 1:
         raise ValueError(f"num_cpus must be >= 1, got {num_cpus}")
+    if isinstance(max_retries, bool) or not isinstance(max_retries, int) or max_retries < 0:
+        raise ValueError(f"max_retries must be an int >= 0, got {max_retries!r}")
     if engine == "local":
         if address is not None or num_cpus is not None:
             raise ValueError("address and num_cpus are options of the ray engine (engine='ray')")
@@ -269,6 +272,19 @@ def group_sizes(n: int, cpus: float) -> list[int]:
     return sizes
 
 
+def _journal_write(path: str, obj: object) -> None:
+    """``obj`` as JSON at ``path`` through a temporary file and a rename: a reader sees all of it or nothing.
+
+    Not :func:`torchenv.io.write_json`: the journal only has to survive a killed worker, not a power cut (no
+    fsync), and it lives in a directory of its own that the job removes, so there are no stale temporaries of
+    other writers to look for (that scan of the directory on every write would make a job of N files O(N^2)).
+    """
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f)
+    os.replace(tmp, path)
+
+
 def _recorded(journal: str, index: int) -> TaskResult | None:
     """The result of task ``index`` recorded in the job's ``journal``, if an earlier attempt finished it."""
     try:
@@ -303,8 +319,6 @@ def run_group(items: Sequence[tuple[int, dict]], fn: Callable[[dict], Mapping], 
     record their result; a task whose ``max_tries`` attempts all began without finishing (each killed its
     process) fails without another. Without a journal every task just runs.
     """
-    from torchenv.io import write_json  # the one atomic JSON writer (temporary file, fsync, rename)
-
     results = []
     for index, task in items:
         done = _recorded(journal, index) if journal is not None else None
@@ -316,16 +330,16 @@ def run_group(items: Sequence[tuple[int, dict]], fn: Callable[[dict], Mapping], 
             if tries >= max_tries:  # every attempt so far died in this task: it fails alone, the group goes on
                 res = TaskResult(index, False, error=_died_error(tries, WORKER_DIED), node=node, pid=os.getpid(),
                                  start=time.time())
-                write_json(os.path.join(journal, f"{index}.json"), asdict(res), overwrite=True)
+                _journal_write(os.path.join(journal, f"{index}.json"), asdict(res))
                 results.append(res)
                 continue
-            write_json(os.path.join(journal, f"{index}.tries"), tries + 1, overwrite=True)  # before: a kill counts
+            _journal_write(os.path.join(journal, f"{index}.tries"), tries + 1)  # before: a kill counts
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             res = _call(fn, index, task, node=node)
         res.notes = [str(w.message) for w in caught]
         if journal is not None:
-            write_json(os.path.join(journal, f"{index}.json"), asdict(res), overwrite=True)
+            _journal_write(os.path.join(journal, f"{index}.json"), asdict(res))
         results.append(res)
     return results
 
@@ -431,7 +445,9 @@ def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | No
             setattr(ctx, key, v)
         sizes = group_sizes(len(items), _cpus(ray, address, num_cpus)) if journal is not None else [1] * len(items)
         if journal is not None:
-            jdir = tempfile.mkdtemp(prefix=JOURNAL_PREFIX, dir=os.fspath(journal))
+            # Not mkdtemp: its 0700 would shut out workers that run as another user on a shared filesystem.
+            jdir = os.path.join(os.path.abspath(journal), JOURNAL_PREFIX + secrets.token_hex(8))
+            os.mkdir(jdir)
             # Each death of a group's worker uses up an attempt of one of its tasks (the one running), so this
             # many reruns let every task have its max_retries + 1 attempts.
             ray_retries = max(sizes) * (max_retries + 1)
@@ -470,10 +486,11 @@ def _run_ray(tasks: Sequence[Mapping[str, Any]], fn: Callable, address: str | No
         if started:
             ray.shutdown()
         if jdir is not None:
-            # A group Ray dropped (all its reruns used up) may still have finished some of its tasks.
-            late = {i: _recorded(jdir, i) for i, _ in items if i not in got}
-            tries = {i: _attempts(jdir, i) for i in late}
-            shutil.rmtree(jdir, ignore_errors=True)  # nothing of the job's bookkeeping left beside its outputs
+            try:  # a group Ray dropped (all its reruns used up) may still have finished some of its tasks
+                late = {i: _recorded(jdir, i) for i, _ in items if i not in got}
+                tries = {i: _attempts(jdir, i) for i in late}
+            finally:
+                shutil.rmtree(jdir, ignore_errors=True)  # nothing of the job's bookkeeping left beside its outputs
     results = []
     for i, _ in items:
         if i not in got:

@@ -84,6 +84,8 @@ def test_run_tasks_refuses_unknown_engines_and_ray_options_on_the_local_engine()
         batch.run_tasks([], _double, address="auto")
     with pytest.raises(ValueError, match="num_cpus must be >= 1, got 0"):
         batch.run_tasks([], _double, engine="ray", num_cpus=0)
+    with pytest.raises(ValueError, match="max_retries must be an int >= 0, got -1"):  # not Ray's "forever"
+        batch.run_tasks([], _double, engine="ray", max_retries=-1)
 
 
 def test_group_sizes_shrink_to_single_tasks_and_cover_every_task_once():

@@ -156,13 +156,16 @@ def _vm_flags(address: int) -> list[str] | None:
     return None
 
 
-@pytest.mark.skipif(not Path("/proc/self/smaps").exists(), reason="Linux only: /proc/self/smaps")
+@pytest.mark.skipif(not Path("/sys/kernel/mm/transparent_hugepage/enabled").exists(),
+                    reason="no transparent huge pages (Linux with THP only)")
 def test_large_outputs_ask_for_huge_pages_small_ones_do_not():
-    # te_advise_huge marks a fresh large output MADV_HUGEPAGE ("hg") before the kernel writes it; a small one,
-    # which may share its pages with other allocations, is left alone.
-    big = ops.cube_to_equirect(torch.rand(1, 6, 3, 64, 64), 1024)  # 3 x 1024 x 2048 floats: 24 MiB
+    # te_advise_huge marks a fresh large output MADV_HUGEPAGE ("hg" in its mapping's VmFlags) before the
+    # kernel writes it; a small one, which may share its pages with other allocations, is not advised.
+    advise = native.library().functions["te_advise_huge"]
+    before = advise.calls
+    big = ops.cube_to_equirect(torch.rand(1, 6, 3, 64, 64), 2048)  # 3 x 2048 x 4096 floats: 96 MiB, mmapped
+    assert advise.calls == before + 1
     flags = _vm_flags(big.data_ptr() + big.numel() * 2)  # the middle of the output
     assert flags is not None and "hg" in flags, flags
-    small = ops.cube_to_equirect(torch.rand(1, 6, 1, 4, 4), 8)
-    flags = _vm_flags(small.data_ptr())
-    assert flags is not None and "hg" not in flags, flags
+    ops.cube_to_equirect(torch.rand(1, 6, 1, 4, 4), 8)
+    assert advise.calls == before + 1

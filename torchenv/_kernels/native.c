@@ -506,12 +506,21 @@ NO_GATHER static void mix_rows(const float *restrict t, int32_t S, const int32_t
     }
 }
 
-/* Prefetch the cache lines of m placed taps k (and the row below, dy further) in each channel plane: placing
- * row i + 1 and prefetching its taps before mixing row i hides the memory latency of the source, which is what
- * large conversions wait on (1.1-1.5x faster here). Every 8th texel: neighbours share their lines. */
-static inline void prefetch_taps(const float *t, int64_t cs, int channels, const int32_t *k, int m, int32_t dy) {
-    for (int c = 0; c < channels; c++, t += cs)
-        for (int j = 0; j < m; j += 8) __builtin_prefetch(t + k[j]), __builtin_prefetch(t + k[j] + dy);
+/* Prefetch the cache lines of m placed taps k0 and k1 + d1 (the row below) in each channel plane: placing row
+ * i + 1 and prefetching its taps before mixing row i hides the memory latency of the source, which is what
+ * large conversions wait on (1.1-1.5x faster here). Every 8th texel: neighbours share their lines. Every tap
+ * lies in its plane; a hint only where the compiler has none. */
+#if defined(__GNUC__) || defined(__clang__)
+#define PREFETCH(p) __builtin_prefetch(p)
+#else
+#define PREFETCH(p) ((void)(p))
+#endif
+static inline void prefetch_taps(const float *t, int64_t cs, int channels, const int32_t *k0, const int32_t *k1,
+                                 int32_t d1, int m) {
+    for (int c = 0; c < channels; c++) {
+        const float *p = t + c * cs;
+        for (int j = 0; j < m; j += 8) PREFETCH(p + k0[j]), PREFETCH(p + k1[j] + d1);
+    }
 }
 
 /* One row chunk of c2e_range placed: each texel's top-left tap (channel-0 offset) and weights, and whether it
@@ -612,7 +621,7 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
                 if (i + 1 < i0 + rows) {
                     c2e_row *next = &placed[(i + 1 - i0) & 1];
                     c2e_place(next, i + 1, m, H, S, fs, K, cj, sj, pxs, bts, acs, sides);
-                    prefetch_taps(tb, cs, channels, next->base, m, S);
+                    prefetch_taps(tb, cs, channels, next->base, next->base, S, m);
                 }
                 const double sr = r->sr, cr = r->cr;
                 const int32_t *slow = r->slow;
@@ -747,7 +756,7 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                 if (i + 1 < i0 + rows) {
                     e2c_row *next = &placed[(i + 1 - i0) & 1];
                     e2c_place(next, f, i + 1, j0, m, side, cx, cw, cr, S, H, W);
-                    prefetch_taps(tb, cs, channels, next->k00, m, W);
+                    prefetch_taps(tb, cs, channels, next->k00, next->k10, 0, m);
                 }
                 for (int c = 0; c < channels; c++) {  /* plain rows: the taps in one row mix */
                     const float *t = tb + c * cs;

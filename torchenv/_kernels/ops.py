@@ -79,7 +79,9 @@ _HUGE_OUTPUT = 1 << 20  # floats (4 MiB) from which an output asks for huge page
 
 def _output(like: Tensor, shape: tuple[int, ...]) -> Tensor:
     """A new output of ``shape`` for a kernel; a large one backed by transparent huge pages where the system
-    offers them (``te_advise_huge``: its first writes then fault in 2 MiB pages, not 4 KiB ones)."""
+    offers them (``te_advise_huge``: its first writes then fault in 2 MiB pages, not 4 KiB ones). Outputs below
+    glibc's largest mmap threshold (32 MiB) may lie in the heap, whose advised range then keeps the hint for
+    later allocations there: at most a few MiB more resident, no other effect."""
     out = like.new_empty(shape)
     if out.numel() >= _HUGE_OUTPUT:
         _library().te_advise_huge(out=out, count=out.numel())

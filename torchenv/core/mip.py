@@ -534,9 +534,11 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
         hk = height >> k
         if hk <= _DENSE:
             # Small levels in one dense step from a level of <= 64 rows: no recursion error where every texel
-            # is a large part of the sphere.
-            m = _dense(int(base.shape[-2]), hk, _kappa_step(height, j, k, sigma), x.device, x.dtype)
-            x = (base.reshape(b * c, -1) @ m).view(b * c, hk, 2 * hk)
+            # is a large part of the sphere. Each output sums thousands of texels: in float64, so that a
+            # constant stays constant to the output's rounding whatever order the BLAS sums in (float32 sums
+            # drifted by 2e-5 on one CPU).
+            m = _dense(int(base.shape[-2]), hk, _kappa_step(height, j, k, sigma), x.device, torch.float64)
+            x = (base.reshape(b * c, -1).to(torch.float64) @ m).to(x.dtype).view(b * c, hk, 2 * hk)
         else:
             x = _step(x, _kappa_step(height, k - 1, k, sigma))
             if hk >= _DENSE_SRC:
