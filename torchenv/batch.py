@@ -389,7 +389,7 @@ class _DroppedBlocks(logging.Filter):
 
     def why(self) -> str:
         if not self.errors:
-            return "its Ray worker died (killed, or out of memory?); see the Ray logs"
+            return WORKER_DIED
         common = max(set(self.errors), key=self.errors.count)
         return common if len(common) < 300 else common[:297] + "..."
 

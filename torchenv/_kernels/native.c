@@ -494,18 +494,6 @@ static inline float padded_value(const float *t, int n, const int32_t m[3]) {
     return n == 1 ? t[m[0]] : (t[m[0]] + t[m[1]] + t[m[2]]) / 3.0f;
 }
 
-/* o[k] = the bilinear mix of the taps base[k] + {0, 1, S, S + 1} of channel plane t (rows S apart). */
-NO_GATHER static void mix_rows(const float *restrict t, int32_t S, const int32_t *restrict base,
-                               const float *restrict fx, const float *restrict fy, int m, float *restrict o) {
-    SCALAR_LOOP
-    for (int k = 0; k < m; k++) {
-        const int32_t j = base[k];
-        float top = (1.0f - fx[k]) * t[j] + fx[k] * t[j + 1];
-        float bot = (1.0f - fx[k]) * t[j + S] + fx[k] * t[j + S + 1];
-        o[k] = (1.0f - fy[k]) * top + fy[k] * bot;
-    }
-}
-
 /* Prefetch the cache lines of m placed taps k0 and k1 + d1 (the row below) in each channel plane: placing row
  * i + 1 and prefetching its taps before mixing row i hides the memory latency of the source, which is what
  * large conversions wait on (1.1-1.5x faster here). Every 8th texel: neighbours share their lines. Every tap
@@ -626,8 +614,7 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
                 const double sr = r->sr, cr = r->cr;
                 const int32_t *slow = r->slow;
                 float *ob = out + b * obs + (int64_t)i * W + j0;
-                for (int c = 0; c < channels; c++)
-                    mix_rows(tb + (int64_t)c * cs, S, r->base, r->fx, r->fy, m, ob + c * ocs);
+                mix(tb, cs, channels, S, r->base, r->fx, r->fy, 0, m, ob, ocs);
                 for (int64_t k = 0; k < len; k++) {  /* taps on a face border: a few per cent of the texels */
                     if (!slow[k]) continue;
                     double s, t;
@@ -758,14 +745,12 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                     e2c_place(next, f, i + 1, j0, m, side, cx, cw, cr, S, H, W);
                     prefetch_taps(tb, cs, channels, next->k00, next->k10, 0, m);
                 }
-                for (int c = 0; c < channels; c++) {  /* plain rows: the taps in one row mix */
-                    const float *t = tb + c * cs;
-                    float *o = out + b * obs + f * ofs + c * ocs + (int64_t)i * S + j0;
-                    if (r->plain)
-                        mix_rows(t, W, r->k00, r->fx, r->fy, m, o);
-                    else
-                        mix4(t, r->k00, r->k01, r->k10, r->k11, r->fx, r->fy, m, o, 1.0f, 0);
-                }
+                float *o = out + b * obs + f * ofs + (int64_t)i * S + j0;
+                if (r->plain)  /* the taps k00 + {0, 1, W, W + 1}: mix's, as for an atlas */
+                    mix(tb, cs, channels, W, r->k00, r->fx, r->fy, 0, m, o, ocs);
+                else
+                    for (int c = 0; c < channels; c++)
+                        mix4(tb + c * cs, r->k00, r->k01, r->k10, r->k11, r->fx, r->fy, m, o + c * ocs, 1.0f, 0);
             }
         }
         q += rows * row_len;
