@@ -15,6 +15,9 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#ifdef __AVX2__
+#include <immintrin.h>
+#endif
 #ifdef __linux__
 #include <sys/mman.h>
 #endif
@@ -59,12 +62,19 @@ int te_openmp(void) {
 }
 
 #define CHUNK 256
-#define BAND 16
+/* The fused conversions visit whole rows in bands of BAND rows, column chunk by column chunk, and the polar
+ * faces of e2c in chunks of POLAR_CHUNK columns: the source texels of a chunk stay in cache for its next row,
+ * and a band's first row, placed without its taps prefetched, is rare (4096x8192 on Zen 3: 1.2x faster than
+ * bands of 16 rows; polar faces 1.25x faster than in chunks of 256, whose arcs reach further) */
+#define BAND 128
+#define POLAR_CHUNK 64
 #define PI 3.14159265358979323846
 
-/* The bilinear mixes load their taps one by one instead of with vector gathers: gathers are microcoded on AMD
- * (Zen 3: the scalar loop is 1.2-1.4x faster) and slowed by the Downfall (GDS) microcode on Intel, where compilers
- * now avoid them too. The loops around them (angles, placement) stay vectorised. */
+/* The bilinear mixes load their taps without vector gathers: gathers are microcoded on AMD (Zen 3: scalar loads
+ * are 1.2-1.4x faster) and slowed by the Downfall (GDS) microcode on Intel, where compilers now avoid them too.
+ * With AVX2, mix() loads each pair of neighbouring taps in one 64-bit load (pairs4) and does its arithmetic on
+ * eight texels at a time; elsewhere the taps are loaded one by one. The loops around them (angles, placement)
+ * stay vectorised. */
 #if defined(__clang__)
 #define NO_GATHER __attribute__((noinline))
 #define SCALAR_LOOP _Pragma("clang loop vectorize(disable) interleave(disable)")
@@ -222,6 +232,17 @@ static void coords(const float *restrict uq, const float *restrict ua, const flo
     }
 }
 
+#ifdef __AVX2__
+/* Texels (j, j + 1) of t at four taps as one vector (j0, j0 + 1, j1, j1 + 1 | j2, j2 + 1, j3, j3 + 1): one
+ * 64-bit load per pair, where scalar loads take two and a gather (microcoded on AMD) is slower still. The
+ * shuffles of mix() then split the pairs into left and right taps of eight texels in order. */
+static inline __m256 pairs4(const float *t, int32_t j0, int32_t j1, int32_t j2, int32_t j3) {
+    const __m128 lo = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64((const __m128i *)(t + j0))), (const __m64 *)(t + j1));
+    const __m128 hi = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64((const __m128i *)(t + j2))), (const __m64 *)(t + j3));
+    return _mm256_insertf128_ps(_mm256_castps128_ps256(lo), hi, 1);
+}
+#endif
+
 /* out[c * ocs + i] = the bilinear mix of the taps k[i] + {0, 1, aw, aw + 1} (or the texel k[i] alone with
  * nearest) of channel plane c. Mixes are weighted sums, not a + f (b - a): infinite texels stay infinite. */
 NO_GATHER static void mix(const float *restrict tex, int64_t plane, int channels, int64_t aw, const int32_t *restrict k,
@@ -236,8 +257,23 @@ NO_GATHER static void mix(const float *restrict tex, int64_t plane, int channels
             for (int64_t i = 0; i < len; i++) o[i] = t[k[i]];
             continue;
         }
+        int64_t i = 0;
+#ifdef __AVX2__
+        for (; i + 8 <= len; i += 8) {  /* eight texels at a time, the same arithmetic */
+            const int32_t *kk = k + i;
+            const __m256 one = _mm256_set1_ps(1.0f), x1 = _mm256_loadu_ps(fx + i), y1 = _mm256_loadu_ps(fy + i);
+            const __m256 x0 = _mm256_sub_ps(one, x1), y0 = _mm256_sub_ps(one, y1);
+            const __m256 p = pairs4(t, kk[0], kk[1], kk[4], kk[5]), q = pairs4(t, kk[2], kk[3], kk[6], kk[7]);
+            const __m256 r = pairs4(t + a, kk[0], kk[1], kk[4], kk[5]), s = pairs4(t + a, kk[2], kk[3], kk[6], kk[7]);
+            const __m256 t00 = _mm256_shuffle_ps(p, q, 0x88), t01 = _mm256_shuffle_ps(p, q, 0xdd);
+            const __m256 t10 = _mm256_shuffle_ps(r, s, 0x88), t11 = _mm256_shuffle_ps(r, s, 0xdd);
+            const __m256 top = _mm256_add_ps(_mm256_mul_ps(x0, t00), _mm256_mul_ps(x1, t01));
+            const __m256 bot = _mm256_add_ps(_mm256_mul_ps(x0, t10), _mm256_mul_ps(x1, t11));
+            _mm256_storeu_ps(o + i, _mm256_add_ps(_mm256_mul_ps(y0, top), _mm256_mul_ps(y1, bot)));
+        }
+#endif
         SCALAR_LOOP
-        for (int64_t i = 0; i < len; i++) {
+        for (; i < len; i++) {
             int32_t j = k[i];
             float top = (1.0f - fx[i]) * t[j] + fx[i] * t[j + 1];
             float bot = (1.0f - fx[i]) * t[j + a] + fx[i] * t[j + a + 1];
@@ -722,8 +758,9 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
          * centre column of an odd face is exactly sc = 0, so the seam and the poles are hit exactly) */
         const int side = f != 2 && f != 3;  /* t along -y: x, z and so u depend on the column alone */
         const float *tb = equi + b * tbs;
-        for (int32_t j0 = jq; j0 < jq + row_len; j0 += CHUNK) {
-            const int m = (int)(jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK);
+        const int32_t step = side ? CHUNK : POLAR_CHUNK;
+        for (int32_t j0 = jq; j0 < jq + row_len; j0 += step) {
+            const int m = (int)(jq + row_len - j0 < step ? jq + row_len - j0 : step);
             if (side) {  /* the column's longitude taps and |(x, z)|, once for the band's rows */
                 const float ax = (float)FACE_S[f][0], az = (float)FACE_S[f][2], s0 = (float)S;
                 const float ox = (float)FACE_O[f][0], oz = (float)FACE_O[f][2];
