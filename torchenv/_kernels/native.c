@@ -679,8 +679,8 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
     free(tab), free(tside);
 }
 
-/* One row chunk of e2c_range placed: each texel's four taps (wrap1's, flat indices in a channel plane) and
- * weights; plain when every texel's taps are k00 + {0, 1, W, W + 1} (none beside the seam or a pole). */
+/* One row chunk of e2c_range placed: each texel's weights and top-left tap k00 (a flat index in a channel plane);
+ * plain when every texel's taps are k00 + {0, 1, W, W + 1}, else also the other three (wrap1's). */
 typedef struct {
     int32_t k00[CHUNK], k01[CHUNK], k10[CHUNK], k11[CHUNK];
     float fx[CHUNK], fy[CHUNK];
@@ -688,7 +688,9 @@ typedef struct {
 } e2c_row;
 
 /* Place row i, columns j0 .. j0 + m of face f (a side face: its columns' longitude taps cx, cw and |(x, z)| cr,
- * computed once per chunk). */
+ * computed once per chunk). First only each texel's top-left tap, which is all mix() needs where the row is
+ * plain (its taps inside the map, none beside the seam or a pole: nearly every row); the four taps of wrap1's
+ * padding only where it is not. */
 static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, int m, int side,
                              const int32_t *restrict cx, const float *restrict cw, const float *restrict cr,
                              int32_t S, int32_t H, int32_t W) {
@@ -698,35 +700,40 @@ static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, 
                 oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
     int32_t *restrict k00 = r->k00, *restrict k01 = r->k01, *restrict k10 = r->k10, *restrict k11 = r->k11;
     float *restrict fx = r->fx, *restrict fy = r->fy;
-    /* loops that vectorise: angles, taps (wrap1's, kept in registers until stored) */
+    int32_t *restrict ix = r->k01, *restrict iy = r->k10;  /* the integer taps, kept for the padded case */
+    int inside = 1;
+    /* loops that vectorise: angles, taps */
     if (side) {
-#pragma omp simd
+#pragma omp simd reduction(& : inside)
         for (int k = 0; k < m; k++) {
             float v0, v1, wy;
             colat_part(cr[k], oy, 1, &v0, &v1);
-            const int32_t ix = cx[k], iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
-            k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
-            k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+            const int32_t y = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+            inside &= (y >= 0) & (y <= H - 2) & (cx[k] >= 0) & (cx[k] <= W - 2);
+            k00[k] = y * W + cx[k], ix[k] = cx[k], iy[k] = y;
             fx[k] = cw[k], fy[k] = wy;
         }
     } else {
-#pragma omp simd
+#pragma omp simd reduction(& : inside)
         for (int k = 0; k < m; k++) {
             const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
             float u0, u1, v0, v1, wx, wy, rr;
             lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &rr);
             colat_part(rr, oy + sc * ay, 1, &v0, &v1);
-            const int32_t ix = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
-            const int32_t iy = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
-            k00[k] = texel(iy, ix, W, H), k01[k] = texel(iy, ix + 1, W, H);
-            k10[k] = texel(iy + 1, ix, W, H), k11[k] = texel(iy + 1, ix + 1, W, H);
+            const int32_t x = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
+            const int32_t y = split(0.5f, v0, v1, (float)H, 0, &wy) - 1;
+            inside &= (y >= 0) & (y <= H - 2) & (x >= 0) & (x <= W - 2);
+            k00[k] = y * W + x, ix[k] = x, iy[k] = y;
             fx[k] = wx, fy[k] = wy;
         }
     }
-    int plain = 1;
-    for (int k = 0; k < m; k++)
-        plain &= (k01[k] == k00[k] + 1) & (k10[k] == k00[k] + W) & (k11[k] == k00[k] + W + 1);
-    r->plain = plain;
+    r->plain = inside;
+    if (inside) return;
+    for (int k = 0; k < m; k++) {  /* wrap1's taps in the padded layout (reading ix, iy before they go) */
+        const int32_t x = ix[k], y = iy[k];
+        k00[k] = texel(y, x, W, H), k01[k] = texel(y, x + 1, W, H);
+        k10[k] = texel(y + 1, x, W, H), k11[k] = texel(y + 1, x + 1, W, H);
+    }
 }
 
 /* Equirect maps (B, C, H, W) -> cube maps (B, 6, C, S, S), bilinear (conversion._e2c_bilinear): the lookup of
@@ -780,7 +787,7 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                 if (i + 1 < i0 + rows) {
                     e2c_row *next = &placed[(i + 1 - i0) & 1];
                     e2c_place(next, f, i + 1, j0, m, side, cx, cw, cr, S, H, W);
-                    prefetch_taps(tb, cs, channels, next->k00, next->k10, 0, m);
+                    prefetch_taps(tb, cs, channels, next->k00, next->plain ? next->k00 : next->k10, next->plain ? W : 0, m);
                 }
                 float *o = out + b * obs + f * ofs + (int64_t)i * S + j0;
                 if (r->plain)  /* the taps k00 + {0, 1, W, W + 1}: mix's, as for an atlas */
