@@ -555,18 +555,77 @@ typedef struct {
     double sr, cr;
 } c2e_row;
 
-/* Place row i of a chunk of m columns (their per-column terms: cj, sj, pxs, bts, acs, sides; see c2e_range). */
+/* The per-column terms of one chunk of m columns (see c2e_range): cos and sin of the longitude, the side face
+ * it lies on, its coordinate px there and factor bt, the larger of |cos| and |sin| (ac) and their least and
+ * greatest over the chunk; and on that side face what px alone decides: the column's tap offset, weight and
+ * whether it is clear of the face border. */
+typedef struct {
+    const double *cj, *sj, *pxs, *bts, *acs;
+    const int32_t *sides;
+    double amin, amax;
+    int32_t cbase[CHUNK], cok[CHUNK];
+    float cfx[CHUNK];
+} c2e_cols;
+
+static void c2e_columns(c2e_cols *restrict c, int m, int32_t S, int32_t fs) {
+    c->amin = INFINITY, c->amax = 0.0;
+    for (int k = 0; k < m; k++) {
+        const double x0 = floor(c->pxs[k]);
+        const int32_t ix = (int32_t)x0;
+        c->cok[k] = (ix >= 1) & (ix <= S - 1);
+        c->cbase[k] = c->sides[k] * fs + (ix - 1) - S;  /* + iy S: the tap of padded row iy */
+        c->cfx[k] = (float)(c->pxs[k] - x0);
+        c->amin = c->acs[k] < c->amin ? c->acs[k] : c->amin;
+        c->amax = c->acs[k] > c->amax ? c->acs[k] : c->amax;
+    }
+}
+
+/* Place row i of a chunk of m columns. Rows of a chunk that lie on side faces alone (|y| below every column's
+ * larger horizontal component, strictly: no ties) or on the polar face alone take the loop of their case, the
+ * same arithmetic without the other case's; the others, where the chunk crosses the polar face's border, the
+ * loop that decides per texel. */
 static inline void c2e_place(c2e_row *restrict r, int32_t i, int m, int32_t H, int32_t S, int32_t fs, double K,
-                             const double *restrict cj, const double *restrict sj, const double *restrict pxs,
-                             const double *restrict bts, const double *restrict acs, const int32_t *restrict sides) {
+                             const c2e_cols *restrict c) {
     /* the texel-centre directions of equirect_dirs, in float64 */
     const double colat = ((i + 0.5) / H) * PI, sr = sin(colat), cr = cos(colat), ay = fabs(cr);
     const double cot = -cr / sr, tn = 0.5 * S * sr / ay;  /* row factors */
     const int polar_f = cr > 0 ? 2 : 3;
     const double tsign = cr > 0 ? tn : -tn;
+    const double *restrict cj = c->cj, *restrict sj = c->sj, *restrict pxs = c->pxs, *restrict bts = c->bts;
+    const double *restrict acs = c->acs;
+    const int32_t *restrict sides = c->sides, *restrict cbase = c->cbase, *restrict cok = c->cok;
+    const float *restrict cfx = c->cfx;
     int32_t *restrict base = r->base, *restrict slow = r->slow;
     float *restrict fx = r->fx, *restrict fy = r->fy;
     r->sr = sr, r->cr = cr;
+    if (sr * c->amin > ay) {  /* side faces only: px, and so the column's tap and weight, are the column's */
+#pragma omp simd
+        for (int k = 0; k < m; k++) {
+            const double py = cot * bts[k] + K, y0 = floor(py);
+            const int32_t iy = (int32_t)y0;
+            const int fast = cok[k] & (iy >= 1) & (iy <= S - 1);
+            base[k] = fast ? cbase[k] + iy * S : 0;
+            fx[k] = fast ? cfx[k] : 0.0f;
+            fy[k] = fast ? (float)(py - y0) : 0.0f;
+            slow[k] = !fast;
+        }
+        return;
+    }
+    if (sr * c->amax < ay) {  /* the polar face only */
+        const int32_t fb = polar_f * fs - S - 1;
+#pragma omp simd
+        for (int k = 0; k < m; k++) {
+            const double px = cj[k] * tn + K, py = sj[k] * tsign + K;
+            const double x0 = floor(px), y0 = floor(py);
+            const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
+            const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
+            base[k] = fast ? fb + iy * S + ix : 0;
+            fx[k] = fast ? (float)(px - x0) : 0.0f;
+            fy[k] = fast ? (float)(py - y0) : 0.0f;
+            slow[k] = !fast;
+        }
+        return;
+    }
 #pragma omp simd
     for (int k = 0; k < m; k++) {
         /* a side face unless |y| is the largest component (ties to the side face's x, then to y before z:
@@ -629,22 +688,24 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
         }
         for (int32_t j0 = jq; j0 < jq + row_len; j0 += CHUNK) {
             const int64_t len = jq + row_len - j0 < CHUNK ? jq + row_len - j0 : CHUNK;
-            const double *cj = tab ? tab + j0 : ccol, *sj = tab ? tab + W + j0 : ccol + CHUNK;
-            const double *pxs = tab ? tab + 2 * W + j0 : ccol + 2 * CHUNK, *bts = tab ? tab + 3 * W + j0 : ccol + 3 * CHUNK;
-            const double *acs = tab ? tab + 4 * W + j0 : ccol + 4 * CHUNK;
-            const int32_t *sides = tab ? tside + j0 : cside;
+            c2e_cols cols;
+            const double *cj = cols.cj = tab ? tab + j0 : ccol, *sj = cols.sj = tab ? tab + W + j0 : ccol + CHUNK;
+            cols.pxs = tab ? tab + 2 * W + j0 : ccol + 2 * CHUNK, cols.bts = tab ? tab + 3 * W + j0 : ccol + 3 * CHUNK;
+            cols.acs = tab ? tab + 4 * W + j0 : ccol + 4 * CHUNK;
+            cols.sides = tab ? tside + j0 : cside;
             for (int64_t k = 0; !tab && k < len; k++)
                 C2E_COLUMN(j0 + k, ccol[k], ccol[CHUNK + k], cside[k], ccol[2 * CHUNK + k], ccol[3 * CHUNK + k],
                            ccol[4 * CHUNK + k]);
             const int m = (int)len;
+            c2e_columns(&cols, m, S, fs);
             const float *tb = cube + b * tbs;
             c2e_row placed[2];  /* row i, and row i + 1 placed (and its taps prefetched) before row i is mixed */
-            c2e_place(&placed[0], i0, m, H, S, fs, K, cj, sj, pxs, bts, acs, sides);
+            c2e_place(&placed[0], i0, m, H, S, fs, K, &cols);
             for (int32_t i = i0; i < i0 + rows; i++) {
                 const c2e_row *r = &placed[(i - i0) & 1];
                 if (i + 1 < i0 + rows) {
                     c2e_row *next = &placed[(i + 1 - i0) & 1];
-                    c2e_place(next, i + 1, m, H, S, fs, K, cj, sj, pxs, bts, acs, sides);
+                    c2e_place(next, i + 1, m, H, S, fs, K, &cols);
                     prefetch_taps(tb, cs, channels, next->base, next->base, S, m);
                 }
                 const double sr = r->sr, cr = r->cr;
