@@ -307,6 +307,7 @@ import json, statistics, sys, time
 import numpy as np, torch
 sys.path.insert(0, sys.argv[1])
 who, to, s, h, reps = sys.argv[2], sys.argv[3], int(sys.argv[4]), int(sys.argv[5]), int(sys.argv[6])
+IDLE = float(sys.argv[8])
 g = torch.Generator().manual_seed(0)
 if who == "ours":
     from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
@@ -331,15 +332,35 @@ for _ in range(1 + reps):
     out = fn()
     times.append(time.perf_counter() - t0)
     del out
-print(json.dumps({"first_s": times[0], "repeated_s": statistics.median(times[1:]) if reps else None}))
+res = {"first_s": times[0], "repeated_s": statistics.median(times[1:]) if reps else None}
+if who == "ours":
+    # A virtual machine may hand memory freed for a while back to its host (Linux free page reporting, after
+    # 2 s); the next first touch of that much memory then costs what a process's first call pays. One more call
+    # after an idle pause, and the first touch of fresh memory the size of the output alone, show that cost.
+    time.sleep(IDLE)
+    t0 = time.perf_counter()
+    out = fn()
+    res["after_idle_s"] = time.perf_counter() - t0
+    shape = out.shape
+    del out
+    time.sleep(IDLE)
+    from torchenv._kernels import ops
+    t0 = time.perf_counter()
+    ops._output(x, tuple(shape)).fill_(0)  # a fresh output as the kernels allocate it, huge pages advised
+    res["fresh_memory_s"] = time.perf_counter() - t0
+print(json.dumps(res))
 """
+IDLE = 3.0  # seconds: longer than the 2 s after which Linux reports freed memory to a hypervisor
 
 
 def conversion_scale(args) -> dict:
     """One-shot and repeated bilinear conversions at large sizes, ours against py360convert.
 
     Each measurement is a fresh process (the CLI's and a batch task's case): its first conversion, then the
-    median of ``reps`` more. Rounds alternate ours and py360convert, direction by direction.
+    median of ``reps`` more; for ours also one more call after an idle pause (``after_idle_s``) and the first
+    touch of fresh memory the output's size alone (``fresh_memory_s``): on a virtual machine that hands freed
+    memory back to its host, those show what a first call pays that is not the conversion's. Rounds alternate
+    ours and py360convert, direction by direction.
     """
     sizes = [(2048, 4096, 3, 3)] if not args.quick else [(512, 1024, 2, 3)]
     if not args.no_huge and not args.quick:
@@ -352,7 +373,8 @@ def conversion_scale(args) -> dict:
             for _ in range(rounds):
                 for who in got:
                     r = subprocess.run([sys.executable, "-c", _SCALE_CHILD, str(ROOT), who, to, str(s), str(h),
-                                        str(reps), str(args.peer_memory_gib)], capture_output=True, text=True)
+                                        str(reps), str(args.peer_memory_gib), str(IDLE)], capture_output=True,
+                                       text=True)
                     if r.returncode != 0:
                         got[who].append({"error": r.stderr.strip().splitlines()[-1] if r.stderr else "failed"})
                         continue
@@ -363,11 +385,11 @@ def conversion_scale(args) -> dict:
                 if not ok:
                     entry[who] = {"error": runs[0]["error"]}
                     continue
-                entry[who] = {"first_s": round(median([r["first_s"] for r in ok]), 3),
-                              "repeated_s": round(median([r["repeated_s"] for r in ok]), 3)}
+                entry[who] = {k: round(median([r[k] for r in ok]), 3) for k in ok[0]}
             o, p = entry["ours"], entry["py360convert"]
             if "first_s" in o:
                 o["first_over_repeated"] = round(o["first_s"] / o["repeated_s"], 2)
+                o["first_over_after_idle"] = round(o["first_s"] / o["after_idle_s"], 2)
                 if "first_s" in p:
                     entry["speedup_first"] = round(p["first_s"] / o["first_s"], 2)
                     entry["speedup_repeated"] = round(p["repeated_s"] / o["repeated_s"], 2)

@@ -748,15 +748,15 @@ typedef struct {
     int plain;
 } e2c_row;
 
-/* Place row i, columns j0 .. j0 + m of face f (a side face: its columns' longitude taps cx, cw and |(x, z)| cr,
- * computed once per chunk). First only each texel's top-left tap, which is all mix() needs where the row is
+/* Place row i, columns j0 .. j0 + m of face f (a side face: its columns' longitude taps cx, cw and |(x, z)| cr;
+ * a polar face: their face coordinates sc in cw; computed once per chunk). First only each texel's top-left tap, which is all mix() needs where the row is
  * plain (its taps inside the map, none beside the seam or a pole: nearly every row); the four taps of wrap1's
  * padding only where it is not. */
 static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, int m, int side,
                              const int32_t *restrict cx, const float *restrict cw, const float *restrict cr,
                              int32_t S, int32_t H, int32_t W) {
     const double tc = ((i + 0.5) / S) * 2 - 1;
-    const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2], s0 = (float)S;
+    const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2];
     const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]), oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
                 oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
     int32_t *restrict k00 = r->k00, *restrict k01 = r->k01, *restrict k10 = r->k10, *restrict k11 = r->k11;
@@ -777,7 +777,7 @@ static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, 
     } else {
 #pragma omp simd reduction(& : inside)
         for (int k = 0; k < m; k++) {
-            const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
+            const float sc = cw[k];
             float u0, u1, v0, v1, wx, wy, rr;
             lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &rr);
             colat_part(rr, oy + sc * ay, 1, &v0, &v1);
@@ -840,6 +840,9 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                     cx[k] = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
                     cw[k] = wx, cr[k] = r;
                 }
+            } else {  /* a polar face: the column's face coordinate */
+#pragma omp simd
+                for (int k = 0; k < m; k++) cw[k] = (2.0f * (float)(j0 + k) + 1.0f) / (float)S - 1.0f;
             }
             e2c_row placed[2];  /* row i, and row i + 1 placed (and its taps prefetched) before row i is mixed */
             e2c_place(&placed[0], f, i0, j0, m, side, cx, cw, cr, S, H, W);
