@@ -431,7 +431,7 @@ static void equirect_range(const float *tex, int64_t tbs, int64_t cs, int channe
 /* Sparse rows (CSR, the area filter of the conversions): out[b, c, pos[r]] = sum over k in [rowptr[r],
  * rowptr[r + 1]) of w[k] * tex[b, c, col[k]], over the flattened (map, row) range [q0, q1). Row pointers are
  * 64-bit (a table may hold more than 2^31 weights); columns are offsets in one map, 32-bit. */
-static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, const int64_t *rowptr,
+NO_GATHER static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, const int64_t *rowptr,
                       const int32_t *col, const float *w, const int32_t *pos, int64_t rows, float *out, int64_t obs,
                       int64_t ocs, int64_t q0, int64_t q1) {
     for (int64_t q = q0; q < q1; q++) {
@@ -442,21 +442,25 @@ static void csr_range(const float *tex, int64_t tbs, int channels, int64_t cs, c
         int c = 0;
         for (; c + 3 <= channels; c += 3) {  /* three channels per pass over the row: its taps are read once */
             const float *t0 = t + c * cs, *t1 = t0 + cs, *t2 = t1 + cs;
-            float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f;
-#pragma omp simd reduction(+ : a0, a1, a2)
-            for (int64_t k = k0; k < k1; k++) {
-                a0 += w[k] * t0[col[k]];
-                a1 += w[k] * t1[col[k]];
-                a2 += w[k] * t2[col[k]];
+            /* two sums per channel, even and odd weights: the adds of one chain wait on each other */
+            float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, b0 = 0.0f, b1 = 0.0f, b2 = 0.0f;
+            int64_t k = k0;
+            SCALAR_LOOP
+            for (; k + 2 <= k1; k += 2) {
+                const int32_t j = col[k], l = col[k + 1];
+                a0 += w[k] * t0[j], b0 += w[k + 1] * t0[l];
+                a1 += w[k] * t1[j], b1 += w[k + 1] * t1[l];
+                a2 += w[k] * t2[j], b2 += w[k + 1] * t2[l];
             }
-            o[c * ocs] = a0;
-            o[(c + 1) * ocs] = a1;
-            o[(c + 2) * ocs] = a2;
+            if (k < k1) a0 += w[k] * t0[col[k]], a1 += w[k] * t1[col[k]], a2 += w[k] * t2[col[k]];
+            o[c * ocs] = a0 + b0;
+            o[(c + 1) * ocs] = a1 + b1;
+            o[(c + 2) * ocs] = a2 + b2;
         }
         for (; c < channels; c++) {
             const float *tc = t + c * cs;
             float acc = 0.0f;
-#pragma omp simd reduction(+ : acc)
+            SCALAR_LOOP
             for (int64_t k = k0; k < k1; k++) acc += w[k] * tc[col[k]];
             o[c * ocs] = acc;
         }
