@@ -12,10 +12,15 @@
  * ones torch's own kernels just used, not a second pool competing for the cores.
  */
 #define _DEFAULT_SOURCE /* madvise and MADV_HUGEPAGE under -std=c11 */
+/* No fused multiply-adds: the vector and scalar mixes must round alike, whichever texels each one gets (gcc
+ * contracts nothing under -std=c11 and ignores the pragma; clang would contract within an expression) */
+#ifdef __clang__
+#pragma STDC FP_CONTRACT OFF
+#endif
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
-#ifdef __AVX2__
+#ifdef __AVX__
 #include <immintrin.h>
 #endif
 #ifdef __linux__
@@ -72,7 +77,7 @@ int te_openmp(void) {
 
 /* The bilinear mixes load their taps without vector gathers: gathers are microcoded on AMD (Zen 3: scalar loads
  * are 1.2-1.4x faster) and slowed by the Downfall (GDS) microcode on Intel, where compilers now avoid them too.
- * With AVX2, mix() loads each pair of neighbouring taps in one 64-bit load (pairs4) and does its arithmetic on
+ * With AVX, mix() loads each pair of neighbouring taps in one 64-bit load (pairs4) and does its arithmetic on
  * eight texels at a time; elsewhere the taps are loaded one by one. The loops around them (angles, placement)
  * stay vectorised. */
 #if defined(__clang__)
@@ -102,8 +107,8 @@ static inline float atan01(float t) {
 }
 
 /* u = atan2(z, x) / 2pi in [0, 1], v = acos(y / |d|) / pi, of n directions (x, y, z interleaved), rotated by
- * the row-major 3x3 m first when m is not NULL. Invalid directions (zero, infinite or NaN; any finite non-zero scale is valid) give (0, 0),
- * the +Y pole; directions on the y axis give u = 0.
+ * the row-major 3x3 m first when m is not NULL. Invalid directions (zero, infinite or NaN; any finite non-zero
+ * scale is valid) give (0, 0), the +Y pole; directions on the y axis give u = 0.
  *
  * Each coordinate comes as an exact quadrant part and a small rest, u = uq + ua, v = vq + va: uq in {0, 1/4, 1/2,
  * 3/4, 1} and |ua| <= 1/8 (the octant angle atan(min / max) / 2pi), vq in {0, 1/2, 1} and |va| <= 1/4. Texel
@@ -232,13 +237,14 @@ static void coords(const float *restrict uq, const float *restrict ua, const flo
     }
 }
 
-#ifdef __AVX2__
+#ifdef __AVX__
 /* Texels (j, j + 1) of t at four taps as one vector (j0, j0 + 1, j1, j1 + 1 | j2, j2 + 1, j3, j3 + 1): one
  * 64-bit load per pair, where scalar loads take two and a gather (microcoded on AMD) is slower still. The
  * shuffles of mix() then split the pairs into left and right taps of eight texels in order. */
 static inline __m256 pairs4(const float *t, int32_t j0, int32_t j1, int32_t j2, int32_t j3) {
-    const __m128 lo = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64((const __m128i *)(t + j0))), (const __m64 *)(t + j1));
-    const __m128 hi = _mm_loadh_pi(_mm_castsi128_ps(_mm_loadl_epi64((const __m128i *)(t + j2))), (const __m64 *)(t + j3));
+    const __m128 a = _mm_castsi128_ps(_mm_loadl_epi64((const __m128i *)(t + j0)));
+    const __m128 b = _mm_castsi128_ps(_mm_loadl_epi64((const __m128i *)(t + j2)));
+    const __m128 lo = _mm_loadh_pi(a, (const __m64 *)(t + j1)), hi = _mm_loadh_pi(b, (const __m64 *)(t + j3));
     return _mm256_insertf128_ps(_mm256_castps128_ps256(lo), hi, 1);
 }
 #endif
@@ -258,7 +264,7 @@ NO_GATHER static void mix(const float *restrict tex, int64_t plane, int channels
             continue;
         }
         int64_t i = 0;
-#ifdef __AVX2__
+#ifdef __AVX__
         for (; i + 8 <= len; i += 8) {  /* eight texels at a time, the same arithmetic */
             const int32_t *kk = k + i;
             const __m256 one = _mm256_set1_ps(1.0f), x1 = _mm256_loadu_ps(fx + i), y1 = _mm256_loadu_ps(fy + i);
@@ -442,7 +448,8 @@ NO_GATHER static void csr_range(const float *tex, int64_t tbs, int channels, int
         int c = 0;
         for (; c + 3 <= channels; c += 3) {  /* three channels per pass over the row: its taps are read once */
             const float *t0 = t + c * cs, *t1 = t0 + cs, *t2 = t1 + cs;
-            /* two sums per channel, even and odd weights: the adds of one chain wait on each other */
+            /* two sums per channel, of the even and the odd weights: each add waits on the one two back, not
+             * on the one before */
             float a0 = 0.0f, a1 = 0.0f, a2 = 0.0f, b0 = 0.0f, b1 = 0.0f, b2 = 0.0f;
             int64_t k = k0;
             SCALAR_LOOP
@@ -744,28 +751,29 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
     free(tab), free(tside);
 }
 
-/* One row chunk of e2c_range placed: each texel's weights and top-left tap k00 (a flat index in a channel plane);
- * plain when every texel's taps are k00 + {0, 1, W, W + 1}, else also the other three (wrap1's). */
+/* One row chunk of e2c_range placed: each texel's weights and top-left tap k00 (a flat index in a channel plane).
+ * Plain: every tap inside the map, so the taps are k00 + {0, 1, W, W + 1}; then k01 and k10 hold the integer
+ * x and y, and k11 is unset. Else k01, k10, k11 are the other three taps (wrap1's). */
 typedef struct {
     int32_t k00[CHUNK], k01[CHUNK], k10[CHUNK], k11[CHUNK];
     float fx[CHUNK], fy[CHUNK];
     int plain;
 } e2c_row;
 
-/* Place row i, columns j0 .. j0 + m of face f (a side face: its columns' longitude taps cx, cw and |(x, z)| cr;
- * a polar face: their face coordinates sc in cw; computed once per chunk). First only each texel's top-left tap, which is all mix() needs where the row is
- * plain (its taps inside the map, none beside the seam or a pole: nearly every row); the four taps of wrap1's
- * padding only where it is not. */
-static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, int m, int side,
+/* Place row i of a chunk of m columns of face f (a side face: its columns' longitude taps cx, cw and |(x, z)|
+ * cr; a polar face: their face coordinates sc in cw; computed once per chunk). First only each texel's top-left
+ * tap, which is all mix() needs where the row is plain (its taps inside the map, none beside the seam or a
+ * pole: nearly every row); the four taps of wrap1's padding only where it is not. */
+static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int m, int side,
                              const int32_t *restrict cx, const float *restrict cw, const float *restrict cr,
                              int32_t S, int32_t H, int32_t W) {
     const double tc = ((i + 0.5) / S) * 2 - 1;
     const float ax = (float)FACE_S[f][0], ay = (float)FACE_S[f][1], az = (float)FACE_S[f][2];
     const float ox = (float)(FACE_O[f][0] + tc * FACE_T[f][0]), oy = (float)(FACE_O[f][1] + tc * FACE_T[f][1]),
                 oz = (float)(FACE_O[f][2] + tc * FACE_T[f][2]);
-    int32_t *restrict k00 = r->k00, *restrict k01 = r->k01, *restrict k10 = r->k10, *restrict k11 = r->k11;
+    /* the integer taps kept in k01 (x) and k10 (y) for the padded case */
+    int32_t *restrict k00 = r->k00, *restrict ix = r->k01, *restrict iy = r->k10;
     float *restrict fx = r->fx, *restrict fy = r->fy;
-    int32_t *restrict ix = r->k01, *restrict iy = r->k10;  /* the integer taps, kept for the padded case */
     int inside = 1;
     /* loops that vectorise: angles, taps */
     if (side) {
@@ -794,10 +802,10 @@ static inline void e2c_place(e2c_row *restrict r, int f, int32_t i, int32_t j0, 
     }
     r->plain = inside;
     if (inside) return;
-    for (int k = 0; k < m; k++) {  /* wrap1's taps in the padded layout (reading ix, iy before they go) */
+    for (int k = 0; k < m; k++) {  /* wrap1's taps in the padded layout (x, y read before they go) */
         const int32_t x = ix[k], y = iy[k];
-        k00[k] = texel(y, x, W, H), k01[k] = texel(y, x + 1, W, H);
-        k10[k] = texel(y + 1, x, W, H), k11[k] = texel(y + 1, x + 1, W, H);
+        k00[k] = texel(y, x, W, H), ix[k] = texel(y, x + 1, W, H);
+        iy[k] = texel(y + 1, x, W, H), r->k11[k] = texel(y + 1, x + 1, W, H);
     }
 }
 
@@ -849,13 +857,14 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                 for (int k = 0; k < m; k++) cw[k] = (2.0f * (float)(j0 + k) + 1.0f) / (float)S - 1.0f;
             }
             e2c_row placed[2];  /* row i, and row i + 1 placed (and its taps prefetched) before row i is mixed */
-            e2c_place(&placed[0], f, i0, j0, m, side, cx, cw, cr, S, H, W);
+            e2c_place(&placed[0], f, i0, m, side, cx, cw, cr, S, H, W);
             for (int32_t i = i0; i < i0 + rows; i++) {
                 const e2c_row *r = &placed[(i - i0) & 1];
                 if (i + 1 < i0 + rows) {
                     e2c_row *next = &placed[(i + 1 - i0) & 1];
-                    e2c_place(next, f, i + 1, j0, m, side, cx, cw, cr, S, H, W);
-                    prefetch_taps(tb, cs, channels, next->k00, next->plain ? next->k00 : next->k10, next->plain ? W : 0, m);
+                    e2c_place(next, f, i + 1, m, side, cx, cw, cr, S, H, W);
+                    const int32_t *below = next->plain ? next->k00 : next->k10;  /* the taps' lower row */
+                    prefetch_taps(tb, cs, channels, next->k00, below, next->plain ? W : 0, m);
                 }
                 float *o = out + b * obs + f * ofs + (int64_t)i * S + j0;
                 if (r->plain)  /* the taps k00 + {0, 1, W, W + 1}: mix's, as for an atlas */
