@@ -591,6 +591,18 @@ static void c2e_columns(c2e_cols *restrict c, int m, int32_t S, int32_t fs) {
     }
 }
 
+/* Texel k of a placed row from its padded position (px, py) on face f: top-left tap and weights, or where a tap
+ * lies on the face border texel 0 and no weights (the border path writes that texel again). */
+static inline void c2e_tap(c2e_row *restrict r, int k, int f, double px, double py, int32_t S, int32_t fs) {
+    const double x0 = floor(px), y0 = floor(py);
+    const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
+    const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
+    r->base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;
+    r->fx[k] = fast ? (float)(px - x0) : 0.0f;
+    r->fy[k] = fast ? (float)(py - y0) : 0.0f;
+    r->slow[k] = !fast;
+}
+
 /* Place row i of a chunk of m columns. Rows of a chunk that lie on side faces alone (|y| below every column's
  * larger horizontal component, strictly: no ties) or on the polar face alone take the loop of their case, the
  * same arithmetic without the other case's; the others, where the chunk crosses the polar face's border, the
@@ -623,18 +635,8 @@ static inline void c2e_place(c2e_row *restrict r, int32_t i, int m, int32_t H, i
         return;
     }
     if (sr * c->amax < ay) {  /* the polar face only */
-        const int32_t fb = polar_f * fs - S - 1;
 #pragma omp simd
-        for (int k = 0; k < m; k++) {
-            const double px = cj[k] * tn + K, py = sj[k] * tsign + K;
-            const double x0 = floor(px), y0 = floor(py);
-            const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
-            const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
-            base[k] = fast ? fb + iy * S + ix : 0;
-            fx[k] = fast ? (float)(px - x0) : 0.0f;
-            fy[k] = fast ? (float)(py - y0) : 0.0f;
-            slow[k] = !fast;
-        }
+        for (int k = 0; k < m; k++) c2e_tap(r, k, polar_f, cj[k] * tn + K, sj[k] * tsign + K, S, fs);
         return;
     }
 #pragma omp simd
@@ -643,16 +645,8 @@ static inline void c2e_place(c2e_row *restrict r, int32_t i, int m, int32_t H, i
          * cube_face's order) */
         const double am = sr * acs[k];
         const int side = sides[k] < 2 ? am >= ay : am > ay;
-        const int f = side ? sides[k] : polar_f;
-        const double px = side ? pxs[k] : cj[k] * tn + K;
-        const double py = side ? cot * bts[k] + K : sj[k] * tsign + K;
-        const double x0 = floor(px), y0 = floor(py);
-        const int32_t ix = (int32_t)x0, iy = (int32_t)y0;
-        const int fast = (ix >= 1) & (ix <= S - 1) & (iy >= 1) & (iy <= S - 1);
-        base[k] = fast ? f * fs + (iy - 1) * S + (ix - 1) : 0;  /* else texel 0 (inside the map), */
-        fx[k] = fast ? (float)(px - x0) : 0.0f;                  /* written again by the border path */
-        fy[k] = fast ? (float)(py - y0) : 0.0f;
-        slow[k] = !fast;
+        c2e_tap(r, k, side ? sides[k] : polar_f, side ? pxs[k] : cj[k] * tn + K,
+                side ? cot * bts[k] + K : sj[k] * tsign + K, S, fs);
     }
 }
 
@@ -751,6 +745,9 @@ static void c2e_range(const float *cube, int64_t tbs, int32_t fs, int32_t cs, in
     free(tab), free(tside);
 }
 
+/* Face coordinate sc in (-1, 1) of the centre of column (or row) j of a face of size S, in float32. */
+static inline float face_coord(int32_t j, int32_t S) { return (2.0f * (float)j + 1.0f) / (float)S - 1.0f; }
+
 /* One row chunk of e2c_range placed: each texel's weights and top-left tap k00 (a flat index in a channel plane).
  * Plain: every tap inside the map, so the taps are k00 + {0, 1, W, W + 1}; then k01 and k10 hold the integer
  * x and y, and k11 is unset. Else k01, k10, k11 are the other three taps (wrap1's). */
@@ -842,11 +839,11 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
         for (int32_t j0 = jq; j0 < jq + row_len; j0 += step) {
             const int m = (int)(jq + row_len - j0 < step ? jq + row_len - j0 : step);
             if (side) {  /* the column's longitude taps and |(x, z)|, once for the band's rows */
-                const float ax = (float)FACE_S[f][0], az = (float)FACE_S[f][2], s0 = (float)S;
+                const float ax = (float)FACE_S[f][0], az = (float)FACE_S[f][2];
                 const float ox = (float)FACE_O[f][0], oz = (float)FACE_O[f][2];
 #pragma omp simd
                 for (int k = 0; k < m; k++) {
-                    const float sc = (2.0f * (float)(j0 + k) + 1.0f) / s0 - 1.0f;
+                    const float sc = face_coord(j0 + k, S);
                     float u0, u1, wx, r;
                     lon_part(ox + sc * ax, oz + sc * az, 1, &u0, &u1, &r);
                     cx[k] = split(0.5f, u0, u1, (float)W, 0, &wx) - 1;
@@ -854,7 +851,7 @@ static void e2c_range(const float *equi, int64_t tbs, int64_t cs, int channels, 
                 }
             } else {  /* a polar face: the column's face coordinate */
 #pragma omp simd
-                for (int k = 0; k < m; k++) cw[k] = (2.0f * (float)(j0 + k) + 1.0f) / (float)S - 1.0f;
+                for (int k = 0; k < m; k++) cw[k] = face_coord(j0 + k, S);
             }
             e2c_row placed[2];  /* row i, and row i + 1 placed (and its taps prefetched) before row i is mixed */
             e2c_place(&placed[0], f, i0, m, side, cx, cw, cr, S, H, W);
