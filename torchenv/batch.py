@@ -285,10 +285,15 @@ def _journal_write(path: str, obj: object) -> None:
     os.replace(tmp, path)
 
 
+def _entry(journal: str, index: int, kind: str) -> str:
+    """The journal's file of task ``index``: ``json`` its result record, ``tries`` the count of its attempts."""
+    return os.path.join(journal, f"{index}.{kind}")
+
+
 def _recorded(journal: str, index: int) -> TaskResult | None:
     """The result of task ``index`` recorded in the job's ``journal``, if an earlier attempt finished it."""
     try:
-        with open(os.path.join(journal, f"{index}.json")) as f:
+        with open(_entry(journal, index, "json")) as f:
             return TaskResult(**json.load(f))
     except FileNotFoundError:
         return None
@@ -297,7 +302,7 @@ def _recorded(journal: str, index: int) -> TaskResult | None:
 def _attempts(journal: str, index: int) -> int:
     """How many attempts at task ``index`` began (the journal's count; 0 when none did)."""
     try:
-        with open(os.path.join(journal, f"{index}.tries")) as f:
+        with open(_entry(journal, index, "tries")) as f:
             return int(json.load(f))
     except FileNotFoundError:
         return 0
@@ -330,16 +335,16 @@ def run_group(items: Sequence[tuple[int, dict]], fn: Callable[[dict], Mapping], 
             if tries >= max_tries:  # every attempt so far died in this task: it fails alone, the group goes on
                 res = TaskResult(index, False, error=_died_error(tries, WORKER_DIED), node=node, pid=os.getpid(),
                                  start=time.time())
-                _journal_write(os.path.join(journal, f"{index}.json"), asdict(res))
+                _journal_write(_entry(journal, index, "json"), asdict(res))
                 results.append(res)
                 continue
-            _journal_write(os.path.join(journal, f"{index}.tries"), tries + 1)  # before: a kill counts
+            _journal_write(_entry(journal, index, "tries"), tries + 1)  # before: a kill counts
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             res = _call(fn, index, task, node=node)
         res.notes = [str(w.message) for w in caught]
         if journal is not None:
-            _journal_write(os.path.join(journal, f"{index}.json"), asdict(res))
+            _journal_write(_entry(journal, index, "json"), asdict(res))
         results.append(res)
     return results
 
