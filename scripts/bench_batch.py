@@ -16,7 +16,7 @@ round by round (the machine is shared, so load comes and goes; figures are media
 * ``cluster, 2 nodes x 1 CPU``: a two-node ``ray.cluster_utils.Cluster`` joined with ``--address``.
 
 The Ray runs keep their journal in the output directory, as the CLI does, so the files go in groups, each one
-Ray task (:func:`torchenv.batch.group_sizes`; ``ray_tasks`` and ``max_files_per_ray_task`` in the report).
+Ray task (:func:`torchenv.app.ray.group_sizes`; ``ray_tasks`` and ``max_files_per_ray_task`` in the report).
 
 For each: files/s over the whole job (start-up and shut-down of Ray included, as a user sees it), files/s of the
 steady part (first task start to last task end), and Ray's fixed overhead (whole job minus steady part). The
@@ -45,7 +45,8 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from torchenv import batch, cli, io  # noqa: E402
+from torchenv import io  # noqa: E402
+from torchenv.app import cli, convert, engine, ray  # noqa: E402
 from torchenv.core.geometry import equirect_dirs  # noqa: E402
 from torchenv.core.procedural import sky  # noqa: E402
 
@@ -65,7 +66,7 @@ def make_maps(d: Path, n: int, height: int) -> None:
 def tasks_for(src: Path, out: Path, face: int) -> list[dict]:
     """The convert job's tasks, planned as ``torchenv convert SRC OUT --face-size FACE`` plans them."""
     args = cli.build_parser().parse_args(["convert", str(src), str(out), "--face-size", str(face)])
-    return cli.plan_convert(args).tasks
+    return convert.plan_convert(args).tasks
 
 
 def run_once(config: str, tasks: list[dict], out: Path) -> dict:
@@ -92,7 +93,7 @@ def run_once(config: str, tasks: list[dict], out: Path) -> dict:
     load = os.getloadavg()[0]  # others share this machine: a high load before a run explains a slow one
     try:
         t0 = time.time()
-        results = batch.run_tasks(tasks, cli.convert_task, **kwargs)
+        results = engine.run_tasks(tasks, convert.convert_task, **kwargs)
         total = time.time() - t0
     finally:
         if cluster is not None:
@@ -110,7 +111,7 @@ def run_once(config: str, tasks: list[dict], out: Path) -> dict:
     if cluster is not None:
         got["cluster_start_s"] = cluster_start
     if "engine" in kwargs:  # the CPUs the job's tasks share: those of Ray started here, or the cluster's two
-        sizes = batch.group_sizes(len(tasks), kwargs.get("num_cpus", 2))
+        sizes = ray.group_sizes(len(tasks), kwargs.get("num_cpus", 2))
         got["ray_tasks"], got["max_files_per_ray_task"] = len(sizes), max(sizes)
         leftover = sorted(set(os.listdir(out)) - {Path(t["dst"]).name for t in tasks})
         if leftover:  # the journal is the job's own bookkeeping: gone when the job ends

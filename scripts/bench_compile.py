@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench_mip import interleaved_times, median, paired_ratio  # noqa: E402
 
-from torchenv import native  # noqa: E402
+from torchenv._kernels import native  # noqa: E402
 from torchenv.core.geometry import dir_to_lonlat, sanitize_dirs  # noqa: E402
 from torchenv.core.sampling import RadialSample, equirect_grid, pad_equirect  # noqa: E402
 from torchenv.testing.reference import pinhole_dirs  # noqa: E402

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from bench_mip import interleaved_times, median, one_thread, paired_ratio  # noqa: E402
 
-from torchenv import native  # noqa: E402
+from torchenv._kernels import native  # noqa: E402
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube, _c2e_grid  # noqa: E402
 from torchenv.core.geometry import cube_dirs, dir_to_lonlat, equirect_dirs, sanitize_dirs  # noqa: E402
 from torchenv.core.sampling import (  # noqa: E402

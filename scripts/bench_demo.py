@@ -36,12 +36,12 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from torchenv.app.demo import DEMO_MODES, demo_camera  # noqa: E402
 from torchenv.core.conversion import cube_to_equirect  # noqa: E402
 from torchenv.core.geometry import equirect_dirs  # noqa: E402
 from torchenv.core.mip import cube_mip_chain, naive_pyramid, pole_aware_pyramid  # noqa: E402
 from torchenv.core.procedural import default_cube_map  # noqa: E402
 from torchenv.core.sampling import radial_sample  # noqa: E402
-from torchenv.demo.run import DEMO_MODES, demo_camera, tonemap  # noqa: E402
 from torchenv.render.mesh import default_horse, load_mesh, make_sphere, normalize_mesh, vertex_normals  # noqa: E402
 from torchenv.render.raster import Camera, rasterize  # noqa: E402
 from torchenv.render.shading import (  # noqa: E402
@@ -52,6 +52,7 @@ from torchenv.render.shading import (  # noqa: E402
     reflection_lod,
     shade,
 )
+from torchenv.render.tonemap import tonemap  # noqa: E402
 from torchenv.testing.reference import psnr, smooth_env, sphere_gbuffer  # noqa: E402
 
 SCAN = ROOT.parent / "shared" / "data" / "mesh" / "horse.ply"

@@ -1,7 +1,8 @@
 """torchenv: PyTorch/Kornia layers for radial (equirectangular) environment maps.
 
-The core layers are imported eagerly; the heavier stages (mips, level of detail, shading, augmentation, I/O,
-export) load on first use.
+The core layers are imported eagerly; the other layers' public names load on first use. The subpackages read
+as the pipeline (``core`` -> ``light`` | ``nn`` -> ``render`` -> ``augment`` -> ``io`` | ``export`` -> ``app``);
+the application (command line, OpenImageIO I/O, ONNX export, meshes, charts) needs the ``app`` extra.
 """
 
 from __future__ import annotations
@@ -76,31 +77,6 @@ _LAZY = {
     "PerspectiveToEquirect": "torchenv.nn",
     "rotation_from_angles": "torchenv.core.geometry",
 }
-# Modules by their short names (``torchenv.mip``, ``torchenv.native``, ...), as before the subpackages.
-_SUBMODULES = {
-    "geometry": "torchenv.core.geometry",
-    "sampling": "torchenv.core.sampling",
-    "conversion": "torchenv.core.conversion",
-    "mip": "torchenv.core.mip",
-    "lod": "torchenv.core.lod",
-    "finite": "torchenv.core.finite",
-    "procedural": "torchenv.core.procedural",
-    "mesh": "torchenv.render.mesh",
-    "raster": "torchenv.render.raster",
-    "shading": "torchenv.render.shading",
-    "native": "torchenv._kernels.native",
-    "reference": "torchenv.testing.reference",
-    "augment": "torchenv.augment",
-    "io": "torchenv.io",
-    "export": "torchenv.export",
-    "demo": "torchenv.demo",
-    "core": "torchenv.core",
-    "render": "torchenv.render",
-    "testing": "torchenv.testing",
-    "light": "torchenv.light",
-    "nn": "torchenv.nn",
-}
-
 __all__ = [
     "CubeToEquirect",
     "EquirectToCube",
@@ -130,6 +106,4 @@ __all__ = [
 def __getattr__(name: str):
     if name in _LAZY:
         return getattr(importlib.import_module(_LAZY[name]), name)
-    if name in _SUBMODULES:
-        return importlib.import_module(_SUBMODULES[name])
     raise AttributeError(f"module 'torchenv' has no attribute {name!r}")

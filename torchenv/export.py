@@ -21,9 +21,7 @@ Example:
 
 from __future__ import annotations
 
-import contextlib
 import os
-import uuid
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -32,6 +30,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+
+from torchenv._files import check_target, publish
 
 __all__ = ["DEFAULT_OPSET", "MIN_OPSET", "export_onnx", "run_onnx"]
 
@@ -54,7 +54,8 @@ def export_onnx(
 
     The module is exported in eval mode (its training flag is restored afterwards). The model is saved to a
     temporary file beside ``path`` and then renamed into place, so ``path`` never holds a partial model; all
-    constants are stored inside the file (ONNX's protobuf limit of 2 GiB applies).
+    constants are stored inside the file (ONNX's protobuf limit of 2 GiB applies). A missing directory of
+    ``path`` is created.
 
     Args:
         module: the layer, e.g. :class:`~torchenv.core.sampling.RadialSample` or
@@ -81,8 +82,8 @@ def export_onnx(
     if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
         raise ValueError(f"opset must be an int >= {MIN_OPSET} (the dynamo exporter's lowest), got {opset!r}")
     path = Path(path)
-    if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    check_target(path, overwrite)  # before the export's work
     was_training = module.training
     module.eval()
     try:
@@ -103,35 +104,10 @@ def export_onnx(
             )
     finally:
         module.train(was_training)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    # A fresh name beside the target (same file system, so the final rename is atomic), created by the save
-    # itself so that the file gets the usual permissions.
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
-    try:
-        program.save(tmp, external_data=False)
-        _move_into_place(tmp, path, overwrite)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
+    # Published like every file of the package: complete in a temporary file beside the target, then moved
+    # into place (exactly one of concurrent writers of a new path wins).
+    publish(path, lambda tmp: program.save(tmp, external_data=False), overwrite=overwrite)
     return path
-
-
-def _move_into_place(tmp: Path, path: Path, overwrite: bool) -> None:
-    """Rename ``tmp`` to ``path`` atomically; without ``overwrite``, never replace a file, even a new one."""
-    if overwrite:
-        os.replace(tmp, path)
-        return
-    try:
-        os.link(tmp, path)  # unlike a rename, fails if path exists
-    except FileExistsError:
-        raise FileExistsError(f"{path} exists; pass overwrite=True to replace it") from None
-    except OSError:  # no hard links on this file system: check, then rename
-        if path.exists():
-            raise FileExistsError(f"{path} exists; pass overwrite=True to replace it") from None
-        os.replace(tmp, path)
-        return
-    tmp.unlink()
 
 
 def run_onnx(path: str | os.PathLike, *arrays: np.ndarray | torch.Tensor) -> list[np.ndarray]:

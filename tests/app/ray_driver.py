@@ -8,7 +8,7 @@ Scenarios (each writes WORKDIR/SCENARIO.json for the test to check):
   the worker converting ``e4.exr`` (before ``e5.exr``) dies on every attempt. Every attempt at a task is logged
   (WORKDIR/attempts.jsonl: input, process, Ray task, the journal seen in the output directory).
 - ``cluster``: a two-node ``ray.cluster_utils.Cluster`` (one CPU each), joined with ``--address`` (the groups
-  of :func:`torchenv.batch.group_sizes`: 2, 2, 1, 1, 1, 1); then the same job again with ``--resume``; then
+  of :func:`torchenv.app.ray.group_sizes`: 2, 2, 1, 1, 1, 1); then the same job again with ``--resume``; then
   ``torchenv bake`` of a directory on the cluster.
 
 The CLI keeps each job's journal in its output directory (``run_job(..., journal=plan.out_dir)``).
@@ -34,7 +34,7 @@ def killed_once_convert(task: dict) -> dict:
     """
     import ray
 
-    from torchenv import cli
+    from torchenv.app import convert
 
     work = os.environ["TORCHENV_TEST_WORKDIR"]
     out = os.path.dirname(task["dst"])
@@ -56,12 +56,12 @@ def killed_once_convert(task: dict) -> dict:
             return real_link(*args, **kwargs)
 
         os.link = die
-    return cli.convert_task(task)
+    return convert.convert_task(task)
 
 
 def _run_cli(argv: list[str]) -> dict:
     """``torchenv`` in this process: its status, stderr, and the per-task results of its ``--report``."""
-    from torchenv import cli
+    from torchenv.app import cli
 
     report = os.path.join(os.environ["TORCHENV_TEST_WORKDIR"], "report.json")
     err = pyio.StringIO()
@@ -75,11 +75,11 @@ def _run_cli(argv: list[str]) -> dict:
 
 
 def embedded(work: str) -> dict:
-    from torchenv import batch, cli
+    from torchenv.app import convert, ray
 
-    cli.convert_task = killed_once_convert  # cmd_convert looks it up at call time
+    convert.convert_task = killed_once_convert  # cmd_convert looks it up at call time
     # Two groups of four (the plan is made in this process): [bad c e0 e1] [e2 e3 e4 e5]
-    batch.group_sizes = lambda n, cpus: [4, n - 4]
+    ray.group_sizes = lambda n, cpus: [4, n - 4]
     got = _run_cli(["convert", os.path.join(work, "in"), os.path.join(work, "out_ray"), "--engine", "ray",
                     "--num-cpus", "2", "--quiet"])
     got["killed_pid"] = open(os.path.join(work, "killed.marker")).read() if os.path.exists(

@@ -9,7 +9,7 @@ import threading
 import pytest
 import torch
 
-from torchenv.bake import SH_BASIS, bake, bake_paths, load_bake
+from torchenv.app.bake import SH_BASIS, bake, bake_paths, load_bake
 from torchenv.core.finite import NonFiniteError
 from torchenv.io import read_image
 from torchenv.light import brdf_lut, irradiance_sh, sh_project

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from torchenv import io
-from torchenv.bake import load_bake
-from torchenv.cli import main
+from torchenv.app.bake import load_bake
+from torchenv.app.cli import main
 from torchenv.light import irradiance_sh, sh_project
 
 FAST = ["--roughness", "0", "1", "--lut-size", "8", "--quiet"]

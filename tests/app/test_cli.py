@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from torchenv import io
-from torchenv.cli import main
+from torchenv.app.cli import main
 from torchenv.core.finite import NonFiniteError, fix_nonfinite
 
 
@@ -206,7 +206,7 @@ def _racing_writer(k: int, src: str, out: str, barrier, results) -> None:
     import io as pyio
 
     from torchenv import io as tio
-    from torchenv.cli import main as cli_main
+    from torchenv.app.cli import main as cli_main
 
     for r in range(ROUNDS):
         err = pyio.StringIO()
@@ -293,14 +293,14 @@ def test_next_write_removes_a_killed_writers_temporary_but_not_a_live_ones(tmp_p
 def test_a_face_set_that_loses_a_race_takes_back_what_it_published(tmp_path: Path, monkeypatch):
     import torchenv.io as tio
 
-    real = tio._oiio_write
+    real = tio.images._oiio_write
 
     def another_writer_takes_py(tmp, arr, dtype, name):
         real(tmp, arr, dtype, name)
         if name.endswith("_nz.exr"):  # after the existence check, before publishing: a concurrent writer
             real(str(tmp_path / "e_py.exr"), arr[..., :1] * 0 + 7, dtype, "e_py.exr")
 
-    monkeypatch.setattr(tio, "_oiio_write", another_writer_takes_py)
+    monkeypatch.setattr(tio.images, "_oiio_write", another_writer_takes_py)
     with pytest.raises(FileExistsError, match="e_py.exr"):
         io.write_cube(tmp_path / "e.exr", torch.ones(6, 3, 4, 4), layout="faces")
     assert sorted(os.listdir(tmp_path)) == ["e_py.exr"]  # px and nx taken back, nothing half written
@@ -321,14 +321,14 @@ def test_a_face_set_that_loses_a_race_takes_back_what_it_published(tmp_path: Pat
     ],
 )
 def test_any_error_is_one_line_and_a_nonzero_exit(tmp_path: Path, capsys, monkeypatch, exc, code, words):
+    import torchenv.app.demo
     import torchenv.core.conversion
-    import torchenv.demo.run
 
     def boom(*args, **kwargs):
         raise exc
 
     monkeypatch.setattr(torchenv.core.conversion, "equirect_to_cube", boom)
-    monkeypatch.setattr(torchenv.demo.run, "run_demo", boom)
+    monkeypatch.setattr(torchenv.app.demo, "run_demo", boom)
     io.write_equirect(tmp_path / "e.exr", _equi())
     got, err = _run(capsys, "convert", str(tmp_path / "e.exr"), str(tmp_path / "o.exr"), "--quiet")
     assert got == code and words in _one_error_line(err)

@@ -12,18 +12,17 @@ import pytest
 import torch
 
 from torchenv import io
-from torchenv.cli import main
-from torchenv.core.procedural import default_cube_map
-from torchenv.demo.run import (
+from torchenv.app.cli import main
+from torchenv.app.demo import (
     DEMO_MODES,
-    MODES,
     MONTE_CARLO,
     ORBIT,
     ROUGHNESS_SWEEP,
     demo_camera,
     load_environment,
-    tonemap,
 )
+from torchenv.core.procedural import default_cube_map
+from torchenv.render.tonemap import tonemap
 
 SMALL = ["--size", "64", "--views", "2", "--env-size", "128"]
 
@@ -92,7 +91,7 @@ def test_demo_modes_differ_as_documented(demo_dir: Path):
 def test_demo_refuses_to_overwrite(demo_dir: Path, capsys):
     sheet = demo_dir / "contact_sheet.png"
     before = sheet.stat().st_mtime_ns
-    assert main(["demo", "--out", str(demo_dir), *SMALL, "--quiet"]) == 1
+    assert main(["demo", "--out", str(demo_dir), *SMALL, "--quiet"]) == 2  # refused before any work
     assert "refusing to overwrite" in capsys.readouterr().err
     assert sheet.stat().st_mtime_ns == before
 
@@ -119,7 +118,7 @@ def test_shade_reproduces_the_demo_frame(demo_dir: Path, tmp_path: Path):
             "--env-size", "32", "--lod", "pixel", "--bias", "1", "--quiet"]
     assert main(args) == 0
     assert io.read_image(png).shape == (3, 64, 64)
-    assert main(args) == 1
+    assert main(args) == 2  # refused before any work
 
 
 def test_shade_with_an_env_file_and_a_camera(tmp_path: Path):
@@ -153,7 +152,7 @@ def _run(capsys, *args) -> tuple[int, str]:
 def test_bad_meshes(tmp_path: Path, capsys):
     base = ["demo", "--size", "16", "--views", "1", "--env-size", "16", "--quiet"]
     code, err = _run(capsys, *base, "--out", str(tmp_path / "a"), "--mesh", str(tmp_path / "missing.obj"))
-    assert code == 1 and "not found" in err
+    assert code == 2 and "--mesh input" in err and "does not exist" in err  # refused before any work
     junk = tmp_path / "junk.ply"
     junk.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 99\n\x00\x01garbage")
     code, err = _run(capsys, *base, "--out", str(tmp_path / "b"), "--mesh", str(junk))
@@ -222,7 +221,6 @@ def test_tonemap_and_cameras():
     el, az = math.radians(ORBIT["elevation_deg"]), math.radians(30.0)
     want = ORBIT["radius"] * torch.tensor([math.sin(az) * math.cos(el), math.sin(el), math.cos(az) * math.cos(el)])
     torch.testing.assert_close(cam.eye[1], want, rtol=0, atol=1e-6)
-    assert MODES is DEMO_MODES  # the public name before issue 10
 
 
 def test_load_environment_uses_three_channels(tmp_path: Path):

@@ -14,8 +14,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from torchenv import batch, io
-from torchenv.cli import main
+from torchenv import io
+from torchenv.app import engine
+from torchenv.app import journal as jn
+from torchenv.app import ray as rayeng
+from torchenv.app.cli import main
 
 
 def _equi(h=8, seed=0):
@@ -59,11 +62,11 @@ def _double(task: dict) -> dict:
 
 def test_run_tasks_local_gives_one_result_per_task_in_order_and_a_failure_stays_its_own():
     seen = []
-    got = batch.run_tasks([{"x": 1}, {"x": -1}, {"x": 3}], _double, on_result=seen.append)
+    got = engine.run_tasks([{"x": 1}, {"x": -1}, {"x": 3}], _double, on_result=seen.append)
     assert [(r.index, r.ok, r.record, r.error) for r in got] == [
         (0, True, {"y": 2}, ""), (1, False, {}, "negative x -1"), (2, True, {"y": 6}, "")]
     assert seen == got and {r.node for r in got} == {"local"} and {r.pid for r in got} == {os.getpid()}
-    assert batch.run_tasks([], _double) == []
+    assert engine.run_tasks([], _double) == []
 
 
 def _path_result(task: dict) -> dict:
@@ -72,35 +75,35 @@ def _path_result(task: dict) -> dict:
 
 def test_tasks_and_results_must_be_json_on_either_engine():
     with pytest.raises(TypeError, match="not JSON serializable"):
-        batch.run_tasks([{"x": Path("a")}], _double)  # refused before any task runs
-    (got,) = batch.run_tasks([{"x": "a"}], _path_result)
+        engine.run_tasks([{"x": Path("a")}], _double)  # refused before any task runs
+    (got,) = engine.run_tasks([{"x": "a"}], _path_result)
     assert not got.ok and "Path is not JSON serializable" in got.error
 
 
 def test_run_tasks_refuses_unknown_engines_and_ray_options_on_the_local_engine():
     with pytest.raises(ValueError, match="unknown engine 'spark'; use one of local, ray"):
-        batch.run_tasks([], _double, engine="spark")
+        engine.run_tasks([], _double, engine="spark")
     with pytest.raises(ValueError, match="options of the ray engine"):
-        batch.run_tasks([], _double, address="auto")
+        engine.run_tasks([], _double, address="auto")
     with pytest.raises(ValueError, match="num_cpus must be >= 1, got 0"):
-        batch.run_tasks([], _double, engine="ray", num_cpus=0)
+        engine.run_tasks([], _double, engine="ray", num_cpus=0)
     with pytest.raises(ValueError, match="max_retries must be an int >= 0, got -1"):  # not Ray's "forever"
-        batch.run_tasks([], _double, engine="ray", max_retries=-1)
+        engine.run_tasks([], _double, engine="ray", max_retries=-1)
 
 
 def test_group_sizes_shrink_to_single_tasks_and_cover_every_task_once():
-    assert batch.group_sizes(64, 2) == [8, 8, 8, 8, 8, 6, 5, 4, 3, 2, 1, 1, 1, 1]  # the benchmark's job
+    assert rayeng.group_sizes(64, 2) == [8, 8, 8, 8, 8, 6, 5, 4, 3, 2, 1, 1, 1, 1]  # the benchmark's job
     # test_ray's cluster job: its first two groups go to the two nodes at once
-    assert batch.group_sizes(8, 2) == [2, 2, 1, 1, 1, 1]
-    assert batch.group_sizes(0, 2) == [] and batch.group_sizes(5, 0.5) == [3, 1, 1]  # a fraction of a CPU: one
+    assert rayeng.group_sizes(8, 2) == [2, 2, 1, 1, 1, 1]
+    assert rayeng.group_sizes(0, 2) == [] and rayeng.group_sizes(5, 0.5) == [3, 1, 1]  # a fraction of a CPU: one
     for n in range(1, 300):
         for cpus in (1, 2, 3, 16):
-            sizes = batch.group_sizes(n, cpus)
+            sizes = rayeng.group_sizes(n, cpus)
             assert sum(sizes) == n and sizes == sorted(sizes, reverse=True), (n, cpus)
-            assert 1 <= min(sizes) and max(sizes) <= batch.MAX_GROUP
+            assert 1 <= min(sizes) and max(sizes) <= rayeng.MAX_GROUP
             # a job that fits GROUP_SHARE tasks per CPU goes one task per Ray task; a bigger one ends with at least
             # GROUP_SHARE * cpus - 1 single tasks (the CPUs finish together)
-            share = batch.GROUP_SHARE * cpus
+            share = rayeng.GROUP_SHARE * cpus
             tail = n if n <= share else share - 1
             assert sizes[-tail:] == [1] * tail, (n, cpus)
 
@@ -128,17 +131,18 @@ def test_a_group_rerun_after_its_process_was_killed_runs_only_what_did_not_finis
              (2, {"x": 3, "out": str(tmp_path / "2"), "die": str(tmp_path / "died")}),
              (3, {"x": 4, "out": str(tmp_path / "3")})]
     # The first attempt dies (SIGKILL) in task 2, after tasks 0 and 1 published their outputs.
-    child = multiprocessing.get_context("fork").Process(target=batch.run_group, args=(items, _publish, str(journal), 4))
+    child = multiprocessing.get_context("fork").Process(target=jn.run_group,
+                                                        args=(items, _publish, jn.Journal(str(journal)), 4))
     child.start()
     child.join(60)
     assert child.exitcode == -9 and (tmp_path / "died").exists() and not (tmp_path / "3").exists()
-    got = batch.run_group(items, _publish, str(journal), 4)  # the rerun, as Ray makes it
+    got = jn.run_group(items, _publish, jn.Journal(str(journal)), 4)  # the rerun, as Ray makes it
     assert [(r.index, r.ok, r.record, r.error) for r in got] == [
         (0, True, {"y": 2}, ""), (1, False, {}, "negative x -1"), (2, True, {"y": 6}, ""), (3, True, {"y": 8}, "")]
     # tasks 0 and 1 were not run again (they would have met their own outputs): their results are the first run's
     assert got[0].pid == got[1].pid == child.pid != got[2].pid == got[3].pid == os.getpid()
     assert [(tmp_path / str(i)).read_text() for i in range(4)] == ["1", "-1", "3", "4"]
-    assert batch.run_group(items, _never, str(journal), 4) == got  # a third run: everything recorded
+    assert jn.run_group(items, _never, jn.Journal(str(journal)), 4) == got  # a third run: everything recorded
 
 
 def _never(task: dict) -> dict:
@@ -155,18 +159,18 @@ def test_a_task_whose_attempts_all_died_fails_alone_without_another_and_the_grou
         warnings.warn(f"x is {task['x']}", stacklevel=1)
         return {"y": task["x"]}
 
-    got = batch.run_group([(0, {"x": 0}), (1, {"x": 1}), (2, {"x": 2})], fn, str(tmp_path), 4)
+    got = jn.run_group([(0, {"x": 0}), (1, {"x": 1}), (2, {"x": 2})], fn, jn.Journal(str(tmp_path)), 4)
     assert ran == [1, 2] and [r.ok for r in got] == [False, True, True]
-    assert got[0].error == "its Ray task failed 4 times: " + batch.WORKER_DIED
+    assert got[0].error == "its Ray task failed 4 times: " + jn.WORKER_DIED
     assert [r.notes for r in got] == [[], ["x is 1"], ["x is 2"]]  # a task's warnings travel in its result
     assert (tmp_path / "1.tries").read_text() == "2" and (tmp_path / "2.tries").read_text() == "1"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["0.json", "0.tries", "1.json", "1.tries", "2.json",
                                                           "2.tries"]  # no temporary file left
-    assert batch.run_group([(0, {"x": 0})], fn, None, 4)[0].ok and ran == [1, 2, 0]  # no journal: it just runs
+    assert jn.run_group([(0, {"x": 0})], fn, None, 4)[0].ok and ran == [1, 2, 0]  # no journal: it just runs
 
 
 def test_the_local_engine_runs_each_task_once_and_leaves_the_journal_directory_alone(tmp_path: Path, monkeypatch):
-    got = batch.run_tasks([{"x": 1}, {"x": -1}], _double, journal=tmp_path)
+    got = engine.run_tasks([{"x": 1}, {"x": -1}], _double, journal=tmp_path)
     assert [r.ok for r in got] == [True, False] and list(tmp_path.iterdir()) == []
     seen = {}
 
@@ -174,9 +178,9 @@ def test_the_local_engine_runs_each_task_once_and_leaves_the_journal_directory_a
         seen.update(kwargs)
         return []
 
-    monkeypatch.setattr(batch, "run_tasks", fake)
+    monkeypatch.setattr(engine, "run_tasks", fake)
     args = type("Args", (), {"engine": "ray", "address": None, "num_cpus": 2, "quiet": True})()
-    assert batch.run_job("convert", [], _double, args, names=[], verb="converted", many=False,
+    assert engine.run_job("convert", [], _double, args, names=[], verb="converted", many=False,
                          journal=tmp_path) == (0, [])
     assert seen["journal"] == tmp_path and seen["engine"] == "ray"  # run_job hands it on
 
@@ -186,7 +190,7 @@ def test_an_interrupt_stops_the_local_engine():
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        batch.run_tasks([{"x": 1}], interrupted)
+        engine.run_tasks([{"x": 1}], interrupted)
 
 
 @pytest.mark.parametrize("address, words", [
@@ -195,9 +199,9 @@ def test_an_interrupt_stops_the_local_engine():
     ("http://head:6379", "is not auto, host:port or ray://host:port"),
 ])
 def test_parse_address_refuses_malformed_addresses(address: str, words: str):
-    with pytest.raises(batch.EngineError, match=words):
-        batch.parse_address(address)
-    assert batch.parse_address("[::1]:6379") == ("", "::1", 6379)
+    with pytest.raises(engine.EngineError, match=words):
+        rayeng.parse_address(address)
+    assert rayeng.parse_address("[::1]:6379") == ("", "::1", 6379)
 
 
 # --------------------------------------------------------------------------------------------- convert, local
@@ -237,8 +241,8 @@ def test_resume_skips_complete_outputs_and_redoes_missing_and_incomplete_ones(ma
         assert torch.equal(io.read_cube(out / name), io.read_cube(fresh / name))
     assert torch.equal(io.read_equirect(out / "f.exr"), io.read_equirect(fresh / "f.exr"))
     assert sorted(os.listdir(out)) == sorted(os.listdir(fresh))  # no temporary files
-    # Without --resume an existing output is refused, as before; with it all is complete now.
-    assert main(["convert", str(maps), str(out), "--out-layout", "faces", "--quiet"]) == 1
+    # Without --resume an existing output is refused before any work; with it all is complete now.
+    assert main(["convert", str(maps), str(out), "--out-layout", "faces", "--quiet"]) == 2
     code, out_text, _ = _run(capsys, "convert", str(maps), str(out), "--out-layout", "faces", "--resume")
     assert code == 0 and "converted 4 of 4 (4 already complete)" in out_text
 
@@ -287,8 +291,8 @@ def test_unreadable_files_fail_only_their_own_task(maps: Path, tmp_path: Path, c
 def test_an_empty_directory_is_refused(tmp_path: Path, capsys):
     (tmp_path / "in").mkdir()
     (tmp_path / "in" / "notes.txt").write_text("no maps here")
-    for engine in ("local", "ray"):
-        code, _, err = _run(capsys, "convert", str(tmp_path / "in"), str(tmp_path / "out"), "--engine", engine)
+    for name in ("local", "ray"):
+        code, _, err = _run(capsys, "convert", str(tmp_path / "in"), str(tmp_path / "out"), "--engine", name)
         assert code == 2 and "no images (" in _error_line(err) and str(tmp_path / "in") in err
     assert not (tmp_path / "out").exists()
 
@@ -329,7 +333,7 @@ def test_a_missing_ray_is_a_clear_error_naming_the_extra(maps: Path, tmp_path: P
     monkeypatch.setitem(sys.modules, "ray", None)  # import ray raises ImportError
     code, _, err = _run(capsys, "convert", str(maps), str(tmp_path / "out"), "--engine", "ray")
     line = _error_line(err)
-    assert code == 1 and "--engine ray needs Ray Data" in line and 'pip install -e ".[ray]"' in line
+    assert code == 1 and "--engine ray needs Ray Data" in line and 'pip install "torchenv[ray]"' in line
     assert not (tmp_path / "out").exists()
     assert main(["convert", str(maps), str(tmp_path / "out"), "--quiet"]) == 0  # the local engine needs no Ray
 
@@ -341,7 +345,7 @@ def _free_port() -> int:
 
 
 def test_an_unreachable_address_is_a_clear_error_in_bounded_time(maps: Path, tmp_path: Path, capsys, monkeypatch):
-    monkeypatch.setattr(batch, "CONNECT_TIMEOUT_S", 0.5)
+    monkeypatch.setattr(rayeng, "CONNECT_TIMEOUT_S", 0.5)
     port = _free_port()  # nothing listens there: refused at once
     silent = socket.socket()  # accepts connections, never answers: ray.init would wait forever
     silent.bind(("127.0.0.1", 0))
@@ -386,8 +390,8 @@ def test_a_http_server_is_not_taken_for_a_ray_cluster(tmp_path: Path):
     t = threading.Thread(target=answer, daemon=True)
     t.start()
     try:
-        with pytest.raises(batch.EngineError, match="answered, but not as a Ray cluster"):
-            batch.check_reachable(f"127.0.0.1:{srv.getsockname()[1]}", timeout=5)
+        with pytest.raises(engine.EngineError, match="answered, but not as a Ray cluster"):
+            rayeng.check_reachable(f"127.0.0.1:{srv.getsockname()[1]}", timeout=5)
     finally:
         t.join(timeout=5)
         srv.close()

@@ -164,22 +164,22 @@ def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(OSError):
         write_image(tmp_path / "file" / "a.exr", _hdr(3))  # parent is a file
 
-    real = tio._oiio_write
+    real = tio.images._oiio_write
 
     def write_then_fail(tmp, *args):
         real(tmp, *args)
         assert os.path.exists(tmp) and os.path.basename(tmp).startswith(".a.tmp-") and tmp.endswith(".exr")
         raise RuntimeError("disk full")
 
-    monkeypatch.setattr(tio, "_oiio_write", write_then_fail)
+    monkeypatch.setattr(tio.images, "_oiio_write", write_then_fail)
     with pytest.raises(RuntimeError):
         write_image(tmp_path / "a.exr", _hdr(3))
     assert sorted(os.listdir(tmp_path)) == ["file"]
 
-    monkeypatch.setattr(tio, "_oiio_write", real)
+    monkeypatch.setattr(tio.images, "_oiio_write", real)
     write_image(tmp_path / "a.exr", _hdr(3))
     before = (tmp_path / "a.exr").read_bytes()
-    monkeypatch.setattr(tio, "_oiio_write", write_then_fail)
+    monkeypatch.setattr(tio.images, "_oiio_write", write_then_fail)
     with pytest.raises(RuntimeError):
         write_image(tmp_path / "a.exr", _hdr(3, seed=1), overwrite=True)
     assert (tmp_path / "a.exr").read_bytes() == before
@@ -188,7 +188,7 @@ def test_failed_write_leaves_nothing(tmp_path, monkeypatch):
 
 def test_faces_write_all_or_nothing(tmp_path, monkeypatch):
     calls = []
-    real = tio._oiio_write
+    real = tio.images._oiio_write
 
     def fail_fourth(tmp, *args):
         calls.append(tmp)
@@ -196,11 +196,11 @@ def test_faces_write_all_or_nothing(tmp_path, monkeypatch):
             raise OSError("disk full")
         real(tmp, *args)
 
-    monkeypatch.setattr(tio, "_oiio_write", fail_fourth)
+    monkeypatch.setattr(tio.images, "_oiio_write", fail_fourth)
     with pytest.raises(OSError, match="disk full"):
         write_cube(tmp_path / "env_{face}.exr", _cube(), layout="faces")
     assert os.listdir(tmp_path) == []
-    monkeypatch.setattr(tio, "_oiio_write", real)
+    monkeypatch.setattr(tio.images, "_oiio_write", real)
 
     (tmp_path / "env_nz.exr").write_text("keep")
     with pytest.raises(FileExistsError, match="env_nz.exr"):

@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from torchenv import io
-from torchenv.cli import main
+from torchenv.app.cli import main
 
 DRIVER = Path(__file__).with_name("ray_driver.py")
 N_EQUI = 6

@@ -3,7 +3,7 @@ import pytest
 import torch
 
 import torchenv.core.conversion as conv
-from torchenv import native
+from torchenv._kernels import native
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube
 from torchenv.core.geometry import cube_dirs, equirect_dirs
 from torchenv.testing.reference import (

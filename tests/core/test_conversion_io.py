@@ -22,7 +22,7 @@ def tiny_strips(monkeypatch):
 
 def _whole(path) -> np.ndarray:
     """The file's pixels ``(H, W, C)`` as OIIO reads them in one call (the reference)."""
-    inp = oiio.ImageInput.open(str(path), tio._alpha_as_stored())  # alpha as stored (PNG), as torchenv reads
+    inp = oiio.ImageInput.open(str(path), tio.images._alpha_as_stored())  # alpha as stored (PNG), as torchenv reads
     try:
         spec = inp.spec()
         return np.asarray(inp.read_image(0, 0, 0, spec.nchannels, "float")).reshape(spec.height, spec.width, -1)

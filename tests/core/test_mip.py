@@ -12,14 +12,13 @@ from torchenv.core.geometry import equirect_dirs
 from torchenv.core.mip import (
     CubeMipChain,
     PoleAwareMipPyramid,
-    brute_force_level,
     cube_mip_chain,
     naive_pyramid,
     pole_aware_pyramid,
     sin_weighted_pyramid,
 )
 from torchenv.core.sampling import CubeSample, RadialSample, cube_sample, radial_sample
-from torchenv.testing.reference import caps_env, disc_maps, psnr, second_moment, smooth_env
+from torchenv.testing.reference import brute_force_level, caps_env, disc_maps, psnr, second_moment, smooth_env
 
 PYRAMIDS = (pole_aware_pyramid, naive_pyramid, sin_weighted_pyramid)
 

@@ -9,7 +9,7 @@ import torch
 
 import torchenv
 import torchenv.core.sampling as sampling
-from torchenv import native
+from torchenv._kernels import native
 from torchenv.core.mip import cube_mip_chain, pole_aware_pyramid
 from torchenv.core.sampling import (
     MODES,

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from torchenv import native
+from torchenv._kernels import native
 from torchenv.core.geometry import cube_coords, cube_dirs, equirect_dirs
 from torchenv.core.sampling import CubeSample, RadialSample, cube_atlas, cube_sample, radial_sample
 from torchenv.testing import smooth_env

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from torchenv import native
+from torchenv._kernels import native
 
 needs_native = pytest.mark.skipif(not native.available(), reason="no C compiler: native kernels unavailable")
 

@@ -11,8 +11,7 @@ import warnings
 import pytest
 import torch
 
-from torchenv import native
-from torchenv._kernels import ops
+from torchenv._kernels import native, ops
 from torchenv.augment import rotate_equirect, rotation_from_angles
 from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
 from torchenv.core.sampling import RadialSample, pad_equirect, radial_sample

@@ -85,7 +85,7 @@ def test_background_is_the_view_lookup():
 
 def test_cube_vs_radial_psnr_grows_with_the_radial_size():
     from torchenv.core.procedural import default_cube_map
-    from torchenv.demo import tonemap
+    from torchenv.render.tonemap import tonemap
 
     cube = default_cube_map(64)
     normal, mask, rays, _ = sphere_gbuffer(CAM, 64)

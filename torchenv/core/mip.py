@@ -70,7 +70,6 @@ __all__ = [
     "sin_weighted_pyramid",
     "cube_mip_chain",
     "CubeMipChain",
-    "brute_force_level",  # noqa: F822 (served by __getattr__ from torchenv.testing.reference)
     "level_kappa",
 ]
 
@@ -605,15 +604,6 @@ def sin_weighted_pyramid(equi: Tensor, levels: int | None = None) -> list[Tensor
         x = F.avg_pool2d(x * s, 2) / F.avg_pool2d(s.view(1, 1, h, 1), (2, 1)).view(-1, 1)
         out.append(x.to(equi.dtype))
     return out
-
-
-def __getattr__(name: str):
-    # brute_force_level is a reference, not a layer: it lives in torchenv.testing.reference; the old name stays.
-    if name == "brute_force_level":
-        from torchenv.testing.reference import brute_force_level
-
-        return brute_force_level
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------------------------- cube maps

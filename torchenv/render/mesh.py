@@ -68,6 +68,17 @@ class Mesh:
         return Mesh(self.vertices.to(device), self.faces.to(device))
 
 
+def _trimesh():
+    """trimesh, which parses the mesh formats (the ``app`` extra); imported on first use, so that the rasterizer
+    and the shading run without it."""
+    try:
+        import trimesh
+    except ImportError as e:
+        raise ModuleNotFoundError('loading or making meshes needs trimesh, which comes with the app extra: '
+                                  'pip install "torchenv[app]"', name="trimesh") from e
+    return trimesh
+
+
 def load_mesh(path: str | Path) -> Mesh:
     """Load a triangle mesh (OBJ, PLY, glTF/GLB, STL, ... anything trimesh reads) as one :class:`Mesh`.
 
@@ -78,7 +89,7 @@ def load_mesh(path: str | Path) -> Mesh:
         FileNotFoundError: no file at ``path``.
         ValueError: the file does not load as a mesh, has non-finite vertices or has no non-degenerate face.
     """
-    import trimesh  # the only user of trimesh; keeps ``import torchenv`` light
+    trimesh = _trimesh()
 
     path = Path(path)
     if not path.is_file():
@@ -153,7 +164,7 @@ def default_horse() -> Mesh:
 
 def make_sphere(subdivisions: int = 3, radius: float = 1.0) -> Mesh:
     """Icosphere centred on the origin: ``20 * 4**subdivisions`` faces, vertices exactly on the sphere."""
-    import trimesh
+    trimesh = _trimesh()
 
     if subdivisions < 0:
         raise ValueError(f"subdivisions must be >= 0, got {subdivisions}")
@@ -165,7 +176,7 @@ def make_sphere(subdivisions: int = 3, radius: float = 1.0) -> Mesh:
 
 def make_cube(size: float = 2.0) -> Mesh:
     """Axis-aligned cube of edge ``size`` centred on the origin: 8 vertices, 12 outward faces."""
-    import trimesh
+    trimesh = _trimesh()
 
     tm = trimesh.creation.box(extents=(size, size, size))
     return Mesh(

@@ -1,4 +1,4 @@
-"""The deferred-shading demo (``torchenv demo``) and shading of saved G-buffers (``torchenv shade``).
+"""``torchenv demo``: the deferred-shading demo, the main job of the application.
 
 ``torchenv demo`` bakes the embedded procedural cube map (6 x 1024^2), converts it to a 2048 x 1024 equirect map
 at start-up as the original demo does, builds the pyramids once (pole-aware equirect, box equirect for the
@@ -15,7 +15,9 @@ is also rendered by brute-force Monte-Carlo with the environment's importance sa
 * ``contact_sheet.png``: the modes of view 0 side by side with labels, level-of-detail maps and all views;
 * ``summary.json``: timings, PSNRs between modes, the per-object levels, and the ``shade`` command of view 0.
 
-Existing outputs are refused (nothing is written) unless ``--overwrite``; each file is written atomically.
+Every output is planned before any work (:class:`torchenv._files.OutputPlan`): existing outputs are refused
+(nothing is written) unless ``--overwrite``, and an output that is an input (``--env``, ``--mesh``) always is;
+each file is published atomically.
 """
 
 from __future__ import annotations
@@ -30,20 +32,22 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from torchenv._files import OutputPlan
 from torchenv.core._checks import check_size
+from torchenv.core.metrics import psnr
 from torchenv.render.raster import Camera, GBuffer, orbit_cameras
 from torchenv.render.shading import DeferredShading, ShadingEnvironment, reflection_lod
-from torchenv.testing.reference import psnr
+from torchenv.render.tonemap import tonemap
 
 __all__ = [
     "DEMO_MODES",
-    "MODES",
     "DemoMode",
-    "tonemap",
+    "ORBIT",
+    "DEFAULT_ENV_SIZE",
     "demo_camera",
     "load_environment",
     "run_demo",
-    "add_demo_commands",
+    "add_parser",
 ]
 
 DEFAULT_OUT = "out/demo"
@@ -93,24 +97,10 @@ DEMO_MODES: tuple[DemoMode, ...] = (
       for r in ROUGHNESS_SWEEP),
     DemoMode("plastic", f"plastic, roughness {PLASTIC['roughness']:g}\n(split-sum)", material=PLASTIC),
 )
-# The public name before issue 10; ``torchenv.core.sampling.MODES`` are the samplers' filter modes.
-MODES = DEMO_MODES
 
 
 # --------------------------------------------------------------------------------------------- pieces
 
-
-def tonemap(x: Tensor, exposure: float = 1.0) -> Tensor:
-    r"""ACES filmic curve (Narkowicz's fit) of linear radiance, to ``[0, 1]`` (encode sRGB afterwards).
-
-    ``y = x (2.51 x + 0.03) / (x (2.43 x + 0.59) + 0.14)`` with ``x = exposure * radiance``, clamped; NaN -> 0.
-
-    Example:
-        >>> tonemap(torch.tensor([0.0, 1.0, 1e4]))
-        tensor([0.0000, 0.8038, 1.0000])
-    """
-    x = torch.nan_to_num(x * exposure, nan=0.0, posinf=1e6).clamp(min=0)
-    return (x * (2.51 * x + 0.03) / (x * (2.43 * x + 0.59) + 0.14)).clamp(0, 1)
 
 
 def load_environment(path: str | None, env_size: int = DEFAULT_ENV_SIZE, layout: str | None = None,
@@ -231,7 +221,8 @@ def run_demo(
     ``fix_nonfinite`` is that of :func:`load_environment`.
 
     Raises:
-        FileExistsError: an output exists and ``overwrite`` is False (checked before any work).
+        PlanError: an output exists and ``overwrite`` is False, an output is an input, or another refusal of
+            :class:`torchenv._files.OutputPlan` (all checked before any work).
         NonFiniteError: ``env`` has NaN/inf texels and ``fix_nonfinite`` is False (before any rendering).
         ValueError, OSError: a mesh or environment that does not load.
     """
@@ -240,8 +231,7 @@ def run_demo(
         check_size(v, name)
     out = Path(out)
     files = _outputs(out, views)
-    if not overwrite:
-        _refuse_existing(files, out)
+    plan = plan_demo(files, out, env, mesh, layout, overwrite)
     progress = _Progress(5 + len(DEMO_MODES) + 3, quiet)
     shading_env = _prepare_environment(env, env_size, layout, fix_nonfinite, progress)
     cam, rays, smooth, flat = _rasterize_views(mesh, views, size, progress)
@@ -249,6 +239,7 @@ def run_demo(
     # over the split-sum frame's background (the same lookup), so that the two differ on the horse only
     mc = _monte_carlo_frame(shading_env, smooth, rays, progress)
     frames[MONTE_CARLO] = mc + frames["plastic"][:1] * (smooth.mask[:1] <= 0.5)
+    plan.make_dirs()  # only now: a map refused while it is read leaves nothing behind
     shown = _write_frames(files, frames, smooth, views, overwrite, progress)
     stats = _contact_sheet_and_stats(files["sheet"], shading_env, shown, smooth, flat, rays, views, overwrite,
                                      progress)
@@ -262,16 +253,29 @@ def run_demo(
     }
     from torchenv import io
 
-    io.write_json(files["summary"], summary, overwrite=True, indent=2)  # refused before any work if it existed
+    io.write_json(files["summary"], summary, overwrite=overwrite, indent=2)
     progress.bar.close()
     return summary
 
 
-def _refuse_existing(files: dict[str, Path], out: Path) -> None:
-    existing = [str(p) for p in files.values() if os.path.lexists(p)]
-    if existing:
-        raise FileExistsError(f"refusing to overwrite {len(existing)} existing output(s) in {out} "
-                              f"(e.g. {existing[0]}); pass --overwrite")
+def plan_demo(files: dict[str, Path], out: Path, env: str | None, mesh: str | None, layout: str | None,
+              overwrite: bool) -> OutputPlan:
+    """The demo's files, checked before any work: the environment's and the mesh's files read, every frame, the
+    G-buffer, the contact sheet and the summary written (into ``out``, ``out/frames``, ``out/gbuffer``)."""
+    from torchenv import io
+
+    plan = OutputPlan(overwrite=overwrite)
+    for d in (out, out / "frames", out / "gbuffer"):
+        plan.directory(d)
+    if env is not None and env != io.DEFAULT_ENV:
+        for f in io.env_files(env, layout=layout):
+            plan.read(f, "--env")
+    if mesh is not None:
+        plan.read(mesh, "--mesh")
+    for f in files.values():
+        plan.write(f)
+    plan.check()
+    return plan
 
 
 def _prepare_environment(env: str | None, env_size: int, layout: str | None, fix_nonfinite: bool,
@@ -363,8 +367,6 @@ def _write_frames(files: dict[str, Path], frames: dict[str, Tensor], smooth: GBu
 
     progress.start("write frames")
     shown = {k: tonemap(v) for k, v in frames.items()}
-    for sub in ("frames", "gbuffer"):
-        (files["summary"].parent / sub).mkdir(parents=True, exist_ok=True)
     for name, img in frames.items():
         for k in range(img.shape[0]):  # every view; view 0 only of the Monte-Carlo frame
             io.write_image(files[f"v{k}_{name}.exr"], img[k], overwrite=overwrite)
@@ -414,14 +416,10 @@ def _shade_command(files: dict[str, Path], cam: Camera, env: str | None, env_siz
 
 def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, flat, n_levels: int, views: int,
                    stats: dict, overwrite: bool) -> None:
-    """Labelled grid of view 0's modes (matplotlib, Agg), written atomically through ``torchenv.io``."""
-    # The object API with an explicit Agg canvas: no pyplot state, whatever backend the caller has chosen.
+    """The labelled grid of view 0's modes, with level-of-detail maps and all views (:mod:`.contact_sheet`)."""
     import numpy as np
-    from matplotlib import colormaps
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
 
-    from torchenv import io
+    from torchenv.app.contact_sheet import lod_colours, write_contact_sheet
     from torchenv.io import linear_to_srgb
 
     def img(x: Tensor) -> np.ndarray:
@@ -431,9 +429,7 @@ def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, fla
         lvl = torch.as_tensor(lvl, dtype=torch.float32)
         lvl = lvl.view(-1, 1, 1).expand(mask.shape[0], *mask.shape[-2:]) if lvl.dim() <= 1 else lvl
         lvl = torch.nan_to_num(lvl[0], nan=0.0, neginf=0.0, posinf=n_levels - 1).clamp(0, n_levels - 1)
-        rgba = colormaps["magma"](lvl.numpy() / max(1, n_levels - 1))
-        rgba[..., :3] *= mask[0, 0].numpy()[..., None] > 0.5
-        return rgba
+        return lod_colours(lvl.numpy(), mask[0, 0].numpy() > 0.5, n_levels - 1)
 
     diff = ((shown["cube"][0] - shown["radial"][0]).abs() * 4).clamp(0, 1).permute(1, 2, 0).numpy()
     mc_diff = ((shown[MONTE_CARLO][0] - shown["plastic"][0]).abs() * 4).clamp(0, 1).permute(1, 2, 0).numpy()
@@ -462,98 +458,11 @@ def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, fla
                    f"{_db(stats['psnr_monte_carlo_vs_split_sum_object'])} on the horse")],
         [(img(shown["ours"][k]), f"view {k}: ours") for k in range(min(views, 5))],
     ]
-    cols = 5
-    fig = Figure(figsize=(cols * 2.6, len(grid) * 2.9), dpi=100)
-    canvas = FigureCanvasAgg(fig)
-    axes = fig.subplots(len(grid), cols, squeeze=False)
-    for r, row in enumerate(grid):
-        for c in range(cols):
-            ax = axes[r, c]
-            ax.set_axis_off()
-            if c < len(row):
-                ax.imshow(row[c][0], interpolation="nearest")
-                ax.set_title(row[c][1], fontsize=8)
-    fig.suptitle("torchenv deferred-shading demo: a mirror horse, cube vs radial, levels of detail "
-                 f"(levels 0..{n_levels - 1}, colour map magma), image-based PBR", fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.98))
-    canvas.draw()
-    rgba = np.asarray(canvas.buffer_rgba())[..., :3].astype(np.float32) / 255.0
-    io.write_image(path, torch.from_numpy(rgba).permute(2, 0, 1).contiguous(), overwrite=overwrite)
+    write_contact_sheet(path, grid, "torchenv deferred-shading demo: a mirror horse, cube vs radial, levels of "
+                        f"detail (levels 0..{n_levels - 1}, colour map magma), image-based PBR", overwrite=overwrite)
 
 
-# --------------------------------------------------------------------------------------------- shade
-
-
-def _read_normals(path: str) -> Tensor:
-    from torchenv import io
-
-    img = io.read_image(path)
-    if img.shape[0] < 3:
-        raise ValueError(f"normals {path!r} must have 3 channels (x, y, z), got {img.shape[0]}")
-    n = img[:3]
-    if Path(path).suffix.lower() in (".png", ".jpg", ".jpeg"):
-        n = n * 2 - 1  # 8/16-bit normal maps store (n + 1) / 2
-    return n
-
-
-def shade_files(
-    normals: str,
-    mask: str,
-    out: str,
-    env: str | None = None,
-    env_size: int = DEFAULT_ENV_SIZE,
-    layout: str | None = None,
-    eye=None,
-    target=(0.0, 0.0, 0.0),
-    up=(0.0, 1.0, 0.0),
-    fov: float = ORBIT["fov_y_deg"],
-    overwrite: bool = False,
-    exposure: float = 1.0,
-    fix_nonfinite: bool = False,
-    **options,
-) -> Tensor:
-    """Shade a saved G-buffer (``torchenv shade``) and write the image; returns it ``(1, 3, h, w)``.
-
-    The camera is a pinhole ``Camera.look_at(eye, target, up, fov)`` with square pixels; the default ``eye`` is
-    the demo's view 0, so the demo's ``gbuffer/`` files reproduce its frame. ``.exr``/``.tif``/``.hdr`` outputs
-    are linear; ``.png``/``.jpg`` are tone-mapped (:func:`tonemap`) and sRGB-encoded.
-
-    The environment is checked for NaN/inf once (``fix_nonfinite`` as in :func:`load_environment`). The normals
-    and the mask need no check: the shading gives a zero or non-finite normal ``R = V`` and takes a non-finite
-    mask value as 0, so neither can make a non-finite pixel.
-
-    Raises:
-        ValueError: normals and mask of different sizes (the message names both), bad options.
-        NonFiniteError: an environment file with NaN/inf texels, unless ``fix_nonfinite``.
-    """
-    from torchenv import io
-    from torchenv.render.raster import Camera
-
-    check_size(env_size, "env_size")
-    if os.path.lexists(out) and not overwrite:
-        raise FileExistsError(f"refusing to overwrite {out} (pass --overwrite)")
-    n = _read_normals(normals)
-    mk = io.read_image(mask)[:1]
-    if n.shape[-2:] != mk.shape[-2:]:
-        raise ValueError(f"normals {normals!r} are {tuple(n.shape[-2:])} (h, w) but the mask {mask!r} is "
-                         f"{tuple(mk.shape[-2:])}: the G-buffer sizes disagree")
-    h, w = n.shape[-2:]
-    if eye is None:
-        eye = demo_camera(1).eye[0].tolist()
-    cam = Camera.look_at(eye, target, up, fov, aspect=w / h)
-    shading_env = load_environment(env, env_size, layout, fix_nonfinite=fix_nonfinite)
-    with torch.no_grad():
-        img = DeferredShading(shading_env, **options)(n[None], mk[None], cam.rays(h, w))
-    ext = Path(out).suffix.lower()
-    Path(out).parent.mkdir(parents=True, exist_ok=True)
-    if ext in (".png", ".jpg", ".jpeg"):
-        io.write_image(out, tonemap(img[0], exposure), srgb=True, overwrite=overwrite)
-    else:
-        io.write_image(out, img[0], overwrite=overwrite)
-    return img
-
-
-# --------------------------------------------------------------------------------------------- CLI
+# --------------------------------------------------------------------------------------------- the command
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -567,52 +476,24 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_shade(args: argparse.Namespace) -> int:
-    shade_files(args.normals, args.mask, args.out, args.env, args.env_size, args.layout, args.eye,
-                args.target, args.up, args.fov, args.overwrite, args.exposure, args.fix_nan, source=args.source,
-                lod=args.lod, bias=args.bias, lookup=args.lookup, fresnel=args.fresnel)
-    if not args.quiet:
-        print(f"wrote {args.out}")
-    return 0
-
-
-def _common(p: argparse.ArgumentParser) -> None:
-    from torchenv.cli import add_fix_nan  # cli registers these commands, so import it only now
+def add_env_options(p: argparse.ArgumentParser) -> None:
+    """The environment options of the commands that shade (``demo``, ``shade``)."""
     p.add_argument("--env", help="environment file (equirect or cube layout; default: the embedded one)")
     p.add_argument("--env-size", type=int, default=DEFAULT_ENV_SIZE,
                    help=f"face size of the embedded cube map (default {DEFAULT_ENV_SIZE}; equirect map S x 2S)")
     p.add_argument("--layout", help="cube layout of --env when its aspect cannot tell "
                    "(equirect, hcross, vcross, strip-h, strip-v, 3x2, faces)")
-    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
-    add_fix_nan(p)
-    p.add_argument("--quiet", action="store_true", help="no progress bar or summary")
 
 
-def add_demo_commands(sub) -> None:
-    """Register ``demo`` and ``shade`` on the ``argparse`` subparsers of :mod:`torchenv.cli`."""
-    from torchenv.render.shading import LODS, LOOKUPS, SOURCES
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from torchenv.app.options import add_fix_nan, add_output_options
 
     d = sub.add_parser("demo", help="render the reflective horse in every shading mode, with a contact sheet")
     d.add_argument("--out", default=DEFAULT_OUT, help=f"output directory (default {DEFAULT_OUT})")
     d.add_argument("--size", type=int, default=DEFAULT_SIZE, help=f"image size (default {DEFAULT_SIZE})")
     d.add_argument("--views", type=int, default=DEFAULT_VIEWS, help=f"orbit views (default {DEFAULT_VIEWS})")
     d.add_argument("--mesh", help="OBJ/PLY/glTF mesh instead of the built-in horse")
-    _common(d)
+    add_env_options(d)
+    add_output_options(d)
+    add_fix_nan(d)
     d.set_defaults(func=cmd_demo)
-
-    s = sub.add_parser("shade", help="shade a saved G-buffer (normals + mask) with an environment map")
-    s.add_argument("--normals", required=True, help="world-space normals (EXR: raw; PNG: (n + 1) / 2)")
-    s.add_argument("--mask", required=True, help="coverage image (first channel, > 0.5 is inside)")
-    s.add_argument("--out", required=True, help="output image (.exr linear, .png tone-mapped)")
-    s.add_argument("--eye", type=float, nargs=3, help="camera position (default: the demo's view 0)")
-    s.add_argument("--target", type=float, nargs=3, default=(0.0, 0.0, 0.0), help="look-at point (default 0 0 0)")
-    s.add_argument("--up", type=float, nargs=3, default=(0.0, 1.0, 0.0), help="up vector (default 0 1 0)")
-    s.add_argument("--fov", type=float, default=ORBIT["fov_y_deg"], help="vertical field of view in degrees")
-    s.add_argument("--source", choices=SOURCES, default="radial")
-    s.add_argument("--lod", choices=LODS, default="none")
-    s.add_argument("--bias", type=float, default=0.0)
-    s.add_argument("--lookup", choices=LOOKUPS, default="ours")
-    s.add_argument("--fresnel", action="store_true")
-    s.add_argument("--exposure", type=float, default=1.0, help="exposure before tone mapping (PNG outputs)")
-    _common(s)
-    s.set_defaults(func=cmd_shade)

@@ -7,6 +7,7 @@ The bottom of the package (imports torch only). Every cache of constants in the 
 from __future__ import annotations
 
 import functools
+import sys
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
@@ -16,6 +17,8 @@ from typing import Any, NamedTuple, TypeVar
 
 import torch
 from torch import Tensor
+
+from torchenv._runtime import registry
 
 __all__ = ["capturing_graph", "constant_cache", "clear_caches", "CacheInfo", "caches"]
 
@@ -80,8 +83,9 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
     * under ``torch.export`` (and so ``torch.onnx.export``) the value is built afresh outside the tracer
       (:func:`_outside_export`): real tensors, which enter the exported program as constants;
     * under ``torch.compile`` it is computed when the graph is traced and enters it as a constant
-      (``torch.compiler.assume_constant_result``); while another graph is captured (``capturing()``: jit
-      tracing, a module's own switch) it is built afresh, in the graph;
+      (``torch.compiler.assume_constant_result``, applied on the first cached call inside a trace by
+      :mod:`~torchenv._runtime.compile_marks`, so that importing torchenv does not import Dynamo); while another
+      graph is captured (``capturing()``: jit tracing, a module's own switch) it is built afresh, in the graph;
 
     and nothing is stored while a graph is captured (the tracer's tensors must not outlive it). The cache is
     registered for :func:`clear_caches`; the wrapper has ``cache_info()`` and ``cache_clear()``.
@@ -98,12 +102,14 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
 
         # Under torch.compile the value is computed when the graph is traced and enters it as a constant, as
         # an eager call would build it: index tables made with data-dependent ops (``nonzero``) cannot be traced.
-        traced_constant = torch.compiler.assume_constant_result(functools.wraps(fn)(lambda *a: fn(*a)))
+        index = _register(fn)
 
         @functools.wraps(fn)
         def wrapper(*args):
             if torch.compiler.is_dynamo_compiling():  # torch.compile (or a strict export)
-                return traced_constant(*args)
+                from torchenv._runtime import compile_marks  # noqa: F401  (marks the functions: see there)
+
+                return registry.MARKED[index](*args)
             if torch.compiler.is_exporting():
                 # On the builder's own thread (nested cached calls) build directly; else step out first.
                 return fn(*args) if getattr(_builder, "active", False) else _outside_export(fn, args)
@@ -141,6 +147,16 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
         return wrapper
 
     return decorate
+
+
+def _register(fn: Callable) -> int:
+    """Register ``fn`` for marking; marked at once where the marks were made already (Dynamo is loaded)."""
+    with registry.LOCK:
+        registry.SOURCES.append(fn)
+        mark = getattr(sys.modules.get("torchenv._runtime.compile_marks"), "mark", None)
+        if mark is not None:  # the marks were made: mark the newcomers too (the lists stay aligned by index)
+            registry.MARKED.extend(mark(f) for f in registry.SOURCES[len(registry.MARKED):])
+        return len(registry.SOURCES) - 1
 
 
 def caches() -> tuple[Callable, ...]:

@@ -1,0 +1,58 @@
+"""Environment maps and images in files (OpenImageIO; the ``app`` extra): :mod:`~torchenv.io.images` reads and
+writes images, :mod:`~torchenv.io.maps` equirect and cube maps in every layout. Writes are published through
+:mod:`torchenv._files`, the package's one file writer.
+
+May import: the library layers and :mod:`torchenv._files`; never the application.
+"""
+
+from torchenv._files import write_json
+from torchenv.io.images import (
+    IMAGE_EXTS,
+    linear_to_srgb,
+    read_image,
+    srgb_to_linear,
+    verify_image,
+    write_image,
+    write_images,
+)
+from torchenv.io.maps import (
+    CUBE_LAYOUTS,
+    DEFAULT_ENV,
+    FixedNonFiniteWarning,
+    cube_files,
+    env_files,
+    layout_grid,
+    load_env,
+    peek_env,
+    read_cube,
+    read_env,
+    read_equirect,
+    verify_map,
+    write_cube,
+    write_equirect,
+)
+
+__all__ = [
+    "IMAGE_EXTS",
+    "CUBE_LAYOUTS",
+    "DEFAULT_ENV",
+    "FixedNonFiniteWarning",
+    "cube_files",
+    "env_files",
+    "layout_grid",
+    "linear_to_srgb",
+    "load_env",
+    "peek_env",
+    "read_cube",
+    "read_env",
+    "read_equirect",
+    "read_image",
+    "srgb_to_linear",
+    "verify_image",
+    "verify_map",
+    "write_cube",
+    "write_equirect",
+    "write_image",
+    "write_images",
+    "write_json",
+]
