@@ -9,14 +9,39 @@ conversions as precomputed sparse rows. The torch code stays the definition: it 
 float64, ONNX export and jit tracing, and the tests pin the kernels to it.
 
 The kernels are compiled on first use with the system C compiler (``$CC``, else ``cc``/``gcc``/``clang``) into
-``$TORCHENV_CACHE`` (default ``~/.cache/torchenv``), a second or so once per machine. Each cached library has
-its size and sha256 beside it (``native-*.so.sha256``) and is checked before it is loaded: a truncated or
-damaged one (a full disk, a killed copy), or one without that record, is built again instead of crashing the
-process. The whole build, every flag set tried, is bounded by ``$TORCHENV_BUILD_TIMEOUT`` seconds (default 60,
-:data:`BUILD_TIMEOUT`); a compiler still running then is killed with its children. Without a compiler, or when
-the build fails or runs out of time, a warning says so and everything runs on the torch paths, only slower.
-``TORCHENV_NATIVE=0`` is the user's own choice of those paths and is silent; :func:`disabled` chooses them
-for a block of code in one thread.
+``$TORCHENV_CACHE`` (default ``~/.cache/torchenv``), a second or so once per machine. The whole build, every
+flag set tried, is bounded by ``$TORCHENV_BUILD_TIMEOUT`` seconds (default 60, :data:`BUILD_TIMEOUT`); a
+compiler still running then is killed with its children. Without a compiler, or when the build fails or runs out
+of time, a warning says so and everything runs on the torch paths, only slower. ``TORCHENV_NATIVE=0`` is the
+user's own choice of those paths and is silent; :func:`disabled` chooses them for a block of code in one thread.
+
+Loading a library runs its code (its constructors run inside ``dlopen``), so only a library that no one but this
+user (or root) can have written is loaded:
+
+* The cache directory must be owned by this user and writable by no one else, and every directory above it owned
+  by root or this user and writable by no one else unless sticky (``/tmp``): any other directory on the way
+  lets someone else swap the entries below it. The path is walked from ``/`` one directory at a time with
+  ``O_NOFOLLOW`` and each opened directory checked with ``fstat``; everything after works on the opened
+  directory, not on its name. A cache directory shared with others (owned by another user, or group- or
+  world-writable, like a shared ``1777`` cache) is not used itself: this user's builds go to its subdirectory
+  ``<uid>``, created ``0700``. (A name in a shared directory can be swapped, but the subdirectory is held open
+  and checked from then on, so a swap only makes the check fail.) Where none of this holds, one warning says
+  why and the torch paths run.
+* The library and its record are opened with ``O_NOFOLLOW`` (a symbolic link is never followed) and must be
+  regular files owned by this user and writable by no one else; the library is hashed through that
+  descriptor and loaded through it too (``/proc/self/fd/N``; elsewhere from a private copy of the bytes
+  checked), so what is loaded is what was checked.
+* Each cached library has its size and sha256 beside it (``native-*.so.sha256``). The record is an *integrity*
+  check: a truncated or damaged library (a full disk, a killed copy), or one without its record, is built again
+  instead of crashing the process (a truncated library is a SIGBUS, not an error). It is no proof of *origin*:
+  whoever writes a library can write its record. The origin is proven by ownership (the checks above: only
+  this user's own processes can have put either file there), and what was built by the name: the file name
+  is a hash of the source, the compiler, the CPU's features and the flags, so a library of another source or
+  for another CPU has another name. Binding the same inputs into the record as well would prove nothing more
+  (the same writer writes both).
+
+Builds are compiled in a private temporary directory and published into the cache (library and record each
+written beside its place, synced, then renamed), mode ``0644`` whatever the umask.
 
 Threads come from the OpenMP runtime torch uses, so the kernels share torch's fork rules: forked
 ``DataLoader`` workers run one thread (and no parallel region at all); a forked child that raises its thread
@@ -34,6 +59,7 @@ import os
 import platform
 import shutil
 import signal
+import stat
 import subprocess
 import tempfile
 import threading
@@ -124,55 +150,156 @@ def _compiler() -> str | None:
     return None
 
 
-def _record(lib: Path) -> Path:
+_DIR = os.O_RDONLY | getattr(os, "O_DIRECTORY", 0) | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+# O_NONBLOCK: a FIFO planted under a library's name must not block the open (no effect on regular files)
+_FILE = os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NONBLOCK", 0)
+
+
+class _NotPrivate(Exception):
+    """The cache cannot be made private to this user: the message says which directory and why."""
+
+
+def _record(name: str) -> str:
     """The file beside a cached library that holds its size and sha256."""
-    return lib.with_name(lib.name + ".sha256")
+    return name + ".sha256"
 
 
-def _digest(path: Path) -> str:
-    data = path.read_bytes()
+def _digest(data: bytes) -> str:
     return f"{len(data)} {hashlib.sha256(data).hexdigest()}"
 
 
-def _intact(lib: Path) -> bool:
-    """Whether ``lib`` is the complete file its build recorded: loading a truncated library is a SIGBUS, not an
-    error that could be caught, so it is checked first (a missing or unreadable record counts as damage)."""
-    try:
-        want = _record(lib).read_text().strip()
-        size = lib.stat().st_size
-    except OSError:
-        return False
-    if want.split(" ")[0] != str(size):  # the cheap test first
-        return False
-    try:
-        return _digest(lib) == want
-    except OSError:
-        return False
+def _writable(st: os.stat_result) -> str:
+    who = " and ".join(w for w, bit in (("its group", 0o020), ("others", 0o002)) if st.st_mode & bit)
+    return f"writable by {who} (mode {stat.S_IMODE(st.st_mode):o})"
 
 
-def _write_atomic(path: Path, data: str) -> None:
-    # not mkstemp: its 0600 would hide the record from the other users of a shared cache (the umask applies)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{os.urandom(4).hex()}")
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+def _foreign(st: os.stat_result) -> str | None:
+    """Why a file or directory may hold what another user wrote (``None``: only this user, or root, can have)."""
+    if st.st_uid != os.geteuid():
+        return f"owned by uid {st.st_uid}"
+    if st.st_mode & 0o022:
+        return _writable(st)
+    return None
+
+
+def _swappable(st: os.stat_result) -> str | None:
+    """Why another user could replace the entries of a directory above the cache (``None``: no one could)."""
+    if st.st_uid not in (0, os.geteuid()):
+        return f"owned by uid {st.st_uid}"
+    if st.st_mode & 0o022 and not st.st_mode & stat.S_ISVTX:  # sticky: others cannot rename what is not theirs
+        return _writable(st)
+    return None
+
+
+def _open_dir(name: str, parent: int) -> int:
+    """Open (created ``0700`` if missing) the directory ``name`` in ``parent``, never through a symbolic link."""
     try:
-        with os.fdopen(fd, "w") as f:
+        return os.open(name, _DIR, dir_fd=parent)
+    except FileNotFoundError:
+        with contextlib.suppress(FileExistsError):  # another first use created it meanwhile
+            os.mkdir(name, 0o700, dir_fd=parent)
+        return os.open(name, _DIR, dir_fd=parent)
+
+
+def _private_dir(cache: Path) -> tuple[int, Path]:
+    """A descriptor of the directory this user's builds live in, and its path: ``cache`` itself where it is
+    private, else its subdirectory ``<uid>``; a :class:`_NotPrivate` where neither can be trusted.
+
+    Symbolic links in the configured path are resolved first (a link is judged by the directories it leads
+    through); the resolved path is then walked with ``O_NOFOLLOW``, so a link planted after that is refused,
+    not followed.
+    """
+    path = Path(os.path.realpath(cache))
+    fd = os.open(path.anchor, _DIR)
+    try:
+        for i, name in enumerate(path.parts[1:], 1):
+            why = _swappable(os.fstat(fd))
+            if why is not None:
+                raise _NotPrivate(f"{Path(*path.parts[:i])} is {why}")
+            sub = _open_dir(name, fd)
+            os.close(fd)
+            fd = sub
+        if _foreign(os.fstat(fd)) is None:
+            return fd, path
+        sub = _open_dir(str(os.geteuid()), fd)
+        os.close(fd)
+        fd = sub
+        why = _foreign(os.fstat(fd))
+        if why is not None:
+            raise _NotPrivate(f"{path} is shared, and its per-user directory {path / str(os.geteuid())} is {why}")
+        return fd, path / str(os.geteuid())
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _read(fd: int) -> bytes:
+    with os.fdopen(os.dup(fd), "rb") as f:
+        f.seek(0)
+        return f.read()
+
+
+def _open_checked(folder: int, name: str) -> int | None:
+    """A descriptor of the library ``name`` in ``folder`` if it and its record are this user's own regular files
+    and the library is the complete file its record describes; ``None`` otherwise (built again then).
+
+    Loading a truncated library is a SIGBUS, not an error that could be caught, so it is checked first.
+    """
+    try:
+        fd = os.open(name, _FILE, dir_fd=folder)  # a symbolic link: ELOOP
+    except OSError:
+        return None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode) or _foreign(st) is not None:
+            raise OSError(name)
+        rfd = os.open(_record(name), _FILE, dir_fd=folder)
+        try:
+            rst = os.fstat(rfd)
+            if not stat.S_ISREG(rst.st_mode) or _foreign(rst) is not None:
+                raise OSError(_record(name))
+            want = _read(rfd).decode("ascii", "replace").strip()
+        finally:
+            os.close(rfd)
+        if want.split(" ")[0] != str(st.st_size) or _digest(_read(fd)) != want:  # the cheap test first
+            raise OSError(name)
+        return fd
+    except OSError:
+        os.close(fd)
+        return None
+
+
+def _write_atomic(folder: int, name: str, data: bytes) -> None:
+    """``data`` as ``name`` in the directory ``folder``: written beside its place, synced, then renamed, so a
+    concurrent first use never reads half a file; mode 0644 whatever the umask (the loader refuses files that
+    others may write)."""
+    tmp = f".{name}.{os.getpid()}.{os.urandom(4).hex()}"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644,
+                 dir_fd=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o644)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, name, src_dir_fd=folder, dst_dir_fd=folder)
     finally:
         with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+            os.unlink(tmp, dir_fd=folder)
 
 
-def _compile(cc: str, lib: Path, deadline: float, budget: float) -> bool:
-    """Compile ``native.c`` into ``lib`` by ``deadline`` (``budget`` seconds after the build began), with its
-    record (each written beside its place, synced, then renamed: a concurrent first use never reads half a file).
-    """
-    lib.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
-    os.close(fd)
-    try:
+def _publish(folder: int, name: str, data: bytes) -> None:
+    """The built library and its record into the cache. The record first: a library seen without its own
+    record is only built again."""
+    _write_atomic(folder, _record(name), _digest(data).encode())
+    _write_atomic(folder, name, data)
+
+
+def _compile(cc: str, folder: int, name: str, deadline: float, budget: float) -> bool:
+    """Compile ``native.c`` and publish it as ``name`` in ``folder`` by ``deadline`` (``budget`` seconds after
+    the build began). The compiler writes into a private temporary directory, never into the cache."""
+    with tempfile.TemporaryDirectory(prefix="torchenv-build-") as tmpdir:
+        tmp = os.path.join(tmpdir, "native.so")
         # Some compilers or CPUs have no -march=native; without OpenMP, Python threads split the work.
         # 512-bit vectors where the CPU has them (the direction math gains ~20%); elsewhere the flag is inert
         # or unknown, and the next set is tried.
@@ -188,43 +315,99 @@ def _compile(cc: str, lib: Path, deadline: float, budget: float) -> bool:
             if r.returncode == 0:
                 try:
                     with open(tmp, "rb") as f:
-                        os.fsync(f.fileno())
-                    # the record first: a library seen without its own record is only built again
-                    _write_atomic(_record(lib), _digest(Path(tmp)))
-                    os.replace(tmp, lib)
+                        data = f.read()
+                    _publish(folder, name, data)
                 except OSError as e:  # a full disk, a read-only cache
                     err = repr(e)
                     break
                 return True
             err = r.stderr[-2000:]
-        warnings.warn(f"torchenv: compiling {_SOURCE.name} failed, the CPU fast paths fall back to torch "
-                      f"(slower):\n{err}", stacklevel=4)
-        return False
+    warnings.warn(f"torchenv: compiling {_SOURCE.name} failed, the CPU fast paths fall back to torch "
+                  f"(slower):\n{err}", stacklevel=4)
+    return False
+
+
+def _dlopen(fd: int, path: Path) -> ctypes.CDLL:
+    """Load the library open on ``fd``: through the descriptor where the system names it (Linux), else from a
+    private copy of its bytes; never by its name in the cache, which could be swapped after the check."""
+    proc = f"/proc/self/fd/{fd}"
+    if os.path.exists(proc):
+        return ctypes.CDLL(proc)
+    with tempfile.TemporaryDirectory(prefix="torchenv-load-") as tmpdir:
+        copy = os.path.join(tmpdir, path.name)
+        with open(copy, "wb") as f:
+            f.write(_read(fd))
+        return ctypes.CDLL(copy)  # mapped now: the copy may go
+
+
+def _fresh(cc: str, folder: int, name: str, deadline: float, budget: float) -> int | None:
+    """Build ``name`` into ``folder`` and open it as :func:`_open_checked` does; ``None`` where the build failed
+    (it said why)."""
+    if not _compile(cc, folder, name, deadline, budget):
+        return None
+    fd = _open_checked(folder, name)
+    if fd is None:  # only this user's processes write here: one of them replaced it with something unfinished
+        raise OSError(f"the library just built as {name} did not pass its checks")
+    return fd
+
+
+def _load_checked(cc: str, folder: int, name: str, path: Path, deadline: float, budget: float) -> ctypes.CDLL | None:
+    """Load ``name`` from ``folder`` once it passes :func:`_open_checked`, building it first where it does not
+    (missing, truncated, damaged, unrecorded or not this user's); ``None`` where the build failed."""
+    fd = _open_checked(folder, name)
+    if fd is None and (fd := _fresh(cc, folder, name, deadline, budget)) is None:
+        return None
+    try:
+        return _dlopen(fd, path)
+    except OSError:  # intact but not loadable (not for this loader): build it again, once
+        pass
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        os.close(fd)
+    if (fd := _fresh(cc, folder, name, deadline, budget)) is None:
+        return None
+    try:
+        return _dlopen(fd, path)
+    finally:
+        os.close(fd)
+
+
+def _name(cc: str, deadline: float) -> str:
+    """The cache's file name for the library ``cc`` builds on this CPU: a hash of everything the build depends on
+    (the source, the compiler, the CPU's features, the flags), so no other build is ever taken for it."""
+    key = hashlib.sha256(_SOURCE.read_bytes() + cc.encode() + _cpu_tag(cc, deadline).encode()
+                         + " ".join(_FLAGS).encode())
+    return f"native-{key.hexdigest()[:16]}.so"
 
 
 def _build() -> Library | None:
+    if os.open not in os.supports_dir_fd or not hasattr(os, "O_NOFOLLOW"):
+        warnings.warn("torchenv: this platform cannot check who wrote a cached library (no O_NOFOLLOW or dir_fd); "
+                      "the CPU fast paths fall back to torch (slower)", stacklevel=3)
+        return None
     budget = _build_timeout()
     deadline = time.monotonic() + budget
     cc = _compiler()
     if cc is None:
         warnings.warn("torchenv: no C compiler found; the CPU fast paths fall back to torch (slower)", stacklevel=3)
         return None
-    src = _SOURCE.read_bytes()
-    key = hashlib.sha256(src + cc.encode() + _cpu_tag(cc, deadline).encode() + " ".join(_FLAGS).encode())
+    name = _name(cc, deadline)
     cache = os.environ.get("TORCHENV_CACHE") or Path.home() / ".cache" / "torchenv"
-    lib = Path(cache) / f"native-{key.hexdigest()[:16]}.so"
-    if not _intact(lib) and not _compile(cc, lib, deadline, budget):  # missing, truncated, damaged or unrecorded
+    try:
+        folder, where = _private_dir(Path(cache))
+    except _NotPrivate as e:
+        warnings.warn(f"torchenv: the kernel cache is not private to this user ({e}), so no library is built or "
+                      "loaded there; set TORCHENV_CACHE to a directory of your own. The CPU fast paths fall back "
+                      "to torch (slower)", stacklevel=3)
         return None
     try:
-        dll = ctypes.CDLL(str(lib))
-    except OSError:  # intact but not loadable (removed meanwhile, or not for this loader): build it again, once
-        if not _compile(cc, lib, deadline, budget):
-            return None
-        dll = ctypes.CDLL(str(lib))
-    return bind(dll)  # every entry point declared, or an AttributeError: the torch paths then
+        dll = _load_checked(cc, folder, name, where / name, deadline, budget)
+    finally:
+        os.close(folder)
+    if dll is None:
+        return None
+    lib = bind(dll)  # every entry point declared, or an AttributeError: the torch paths then
+    lib.path = str(where / name)  # the name in the cache, not the descriptor it was loaded through
+    return lib
 
 
 def _load() -> Library | None:
