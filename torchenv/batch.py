@@ -405,7 +405,28 @@ def _connect(ray: Any, address: str | None, num_cpus: int | None, timeout: float
         return False
     kwargs: dict[str, Any] = {"log_to_driver": False, "logging_level": logging.ERROR, "configure_logging": True}
     if address is None:
-        ray.init(num_cpus=num_cpus, include_dashboard=False, **kwargs)
+        # A Ray started here runs whatever any client that reaches it sends (no authentication by default), so
+        # it listens on loopback only. Its servers (GCS, the raylet's node and object managers, each worker's,
+        # the agents) bind to all interfaces unless the node's IP is exactly 127.0.0.1; and on Linux ray.init
+        # replaces a loopback _node_ip_address by this host's network address unless Ray clusters are off
+        # (ray_constants.ENABLE_RAY_CLUSTER, from RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER when Ray is imported), so
+        # they are off while this node starts. Checked after: a Ray that ignored all this is shut down.
+        loopback = "127.0.0.1"
+        constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+        clusters = getattr(constants, "ENABLE_RAY_CLUSTER", None)
+        if clusters is not None:
+            constants.ENABLE_RAY_CLUSTER = False
+        try:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, dashboard_host=loopback, _node_ip_address=loopback,
+                     **kwargs)
+        finally:
+            if clusters is not None:
+                constants.ENABLE_RAY_CLUSTER = clusters
+        ip = ray.util.get_node_ip_address()
+        if ip != loopback:
+            ray.shutdown()
+            raise EngineError(f"the Ray started here took the address {ip}, not {loopback}, so it was stopped "
+                              "(it must not listen on the network); start Ray yourself and give its --address")
         return True
     target = _target(address)
     check_reachable(target, timeout)
