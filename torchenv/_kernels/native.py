@@ -36,9 +36,9 @@ user (or root) can have written is loaded:
   instead of crashing the process (a truncated library is a SIGBUS, not an error). It is no proof of *origin*:
   whoever writes a library can write its record. The origin is proven by ownership (the checks above: only
   this user's own processes can have put either file there), and what was built by the name: the file name
-  is a hash of the source, the compiler, the CPU's features and the flags, so a library of another source or
-  for another CPU has another name. Binding the same inputs into the record as well would prove nothing more
-  (the same writer writes both).
+  is a hash of the source, the compiler command, the CPU's features and the flags, so a library of another
+  source, compiler command, CPU or flags has another name. Binding the same inputs into the record as well would
+  prove nothing more (the same writer writes both).
 
 Builds are compiled in a private temporary directory and published into the cache (library and record each
 written beside its place, synced, then renamed), mode ``0644`` whatever the umask.
@@ -373,7 +373,7 @@ def _load_checked(cc: str, folder: int, name: str, path: Path, deadline: float, 
 
 def _name(cc: str, deadline: float) -> str:
     """The cache's file name for the library ``cc`` builds on this CPU: a hash of everything the build depends on
-    (the source, the compiler, the CPU's features, the flags), so no other build is ever taken for it."""
+    (the source, the compiler command, the CPU's features, the flags), so that another build has another name."""
     key = hashlib.sha256(_SOURCE.read_bytes() + cc.encode() + _cpu_tag(cc, deadline).encode()
                          + " ".join(_FLAGS).encode())
     return f"native-{key.hexdigest()[:16]}.so"
