@@ -311,7 +311,7 @@ IDLE = float(sys.argv[8])
 g = torch.Generator().manual_seed(0)
 if who == "ours":
     from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
-    from torchenv import native
+    from torchenv._kernels import native
     native.library()  # load the (cached) kernels: a one-time cost of the process, not of the first conversion
     x = torch.rand(1, 6, 3, s, s, generator=g) if to == "equirect" else torch.rand(1, 3, h, 2 * h, generator=g)
     fn = (lambda: cube_to_equirect(x, h)) if to == "equirect" else (lambda: equirect_to_cube(x, s))

@@ -264,14 +264,14 @@ def _writer_gone(pid: int) -> bool:
     return False
 
 
-def _remove_stale_temps(path: str) -> None:
+def _remove_stale_temps(path: str, dir_fd: int | None = None) -> None:
     """Remove the temporary files of ``path`` left by killed writers (never one whose writer still runs)."""
     head, tail = os.path.split(path)
     stem, ext = os.path.splitext(tail)
     prefix = f".{stem}.tmp-"
     host = _host_id()
     try:
-        entries = list(os.scandir(head or "."))
+        entries = list(os.scandir(dir_fd if dir_fd is not None else head or "."))
     except OSError:
         return  # the write itself reports a missing or unreadable directory
     for entry in entries:
@@ -287,7 +287,7 @@ def _remove_stale_temps(path: str) -> None:
             else:
                 stale = time.time() - entry.stat(follow_symlinks=False).st_mtime > STALE_AGE_S
             if stale:
-                os.remove(entry.path)
+                os.remove(entry.path if dir_fd is None else entry.name, dir_fd=dir_fd)
 
 
 def exists_error(path: str) -> FileExistsError:
@@ -299,50 +299,51 @@ def _missing_dir_error(path: str) -> FileNotFoundError:
                              f"{os.path.dirname(path) or '.'} does not exist", path)
 
 
-def _link_new(tmp: str, path: str) -> None:
+def _link_new(tmp: str, path: str, dir_fd: int | None = None) -> None:
     """Move the finished ``tmp`` to ``path`` unless ``path`` exists, atomically (FileExistsError if it does)."""
+    at = {"src_dir_fd": dir_fd, "dst_dir_fd": dir_fd}
     try:
-        os.link(tmp, path)  # fails if path exists, however many writers race for it
+        os.link(tmp, path, **at)  # fails if path exists, however many writers race for it
     except FileExistsError:
         raise exists_error(path) from None
     except OSError as e:
         if e.errno not in _NO_HARD_LINKS:
             raise
         try:  # no hard links here: claim the name with an exclusive create, then rename over the claim
-            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666, dir_fd=dir_fd))
         except FileExistsError:
             raise exists_error(path) from None
-        os.replace(tmp, path)
+        os.replace(tmp, path, **at)
         return
-    os.remove(tmp)
+    os.remove(tmp, dir_fd=dir_fd)
 
 
-def _sync(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
+def _sync(path: str, dir_fd: int | None = None) -> None:
+    fd = os.open(path, os.O_RDONLY, dir_fd=dir_fd)
     try:
         os.fsync(fd)
     finally:
         os.close(fd)
 
 
-def check_target(path: PathLike, overwrite: bool) -> None:
+def check_target(path: PathLike, overwrite: bool, dir_fd: int | None = None) -> None:
     """Fail fast, before the work of writing: an existing target without overwrite, a non-file target, or a
     missing directory (named as the caller gave it, never as the temporary file)."""
     path = os.fspath(path)
     try:
-        st = os.stat(path)
+        st = os.stat(path, dir_fd=dir_fd, follow_symlinks=dir_fd is None)
     except FileNotFoundError:
-        if not os.path.isdir(os.path.dirname(os.path.abspath(path))):
+        if dir_fd is None and not os.path.isdir(os.path.dirname(os.path.abspath(path))):
             raise _missing_dir_error(path) from None
         return
-    if not stat.S_ISREG(st.st_mode):
+    if not (stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode)):  # a link is replaced, never written through
         raise IsADirectoryError(errno.EISDIR, f"cannot write {path}: it is {_kind(st.st_mode)}", path)
     if not overwrite:
         raise exists_error(path)
 
 
 def publish_all(items: Sequence[tuple[PathLike, Callable[[str], None]]], *, overwrite: bool = False,
-                sync: bool = True, clean: bool = True) -> None:
+                sync: bool = True, clean: bool = True, dir_fd: int | None = None) -> None:
     """Write a set of files all or nothing: ``items`` are ``(path, write)``, ``write(tmp)`` making the complete
     file at the temporary path ``tmp`` (same directory and extension as ``path``).
 
@@ -353,6 +354,8 @@ def publish_all(items: Sequence[tuple[PathLike, Callable[[str], None]]], *, over
         sync: flush each file to disk before it is published (a power cut then leaves the old file or the new,
             never a torn one); off only for files that need survive no more than a killed process.
         clean: first remove the temporary files of killed writers in each target's directory.
+        dir_fd: the paths are names in this open directory (``os.open(dir, O_DIRECTORY)``), which a checked
+            directory keeps from being swapped under the writer (the kernel cache); ``write`` gets such a name.
 
     Raises:
         FileExistsError: a target exists and ``overwrite`` is False. FileNotFoundError: a target's directory is
@@ -360,10 +363,11 @@ def publish_all(items: Sequence[tuple[PathLike, Callable[[str], None]]], *, over
         ``write`` raises (the temporary files are removed first).
     """
     names = [(os.fspath(p), w) for p, w in items]
+    at = {"src_dir_fd": dir_fd, "dst_dir_fd": dir_fd}
     for path, _ in names:
-        check_target(path, overwrite)
+        check_target(path, overwrite, dir_fd)
         if clean:
-            _remove_stale_temps(path)
+            _remove_stale_temps(path, dir_fd)
     tmps: list[str] = []
     published: list[tuple[str, int, int]] = []  # (path, st_dev, st_ino) of the files this call created
     try:
@@ -376,50 +380,52 @@ def publish_all(items: Sequence[tuple[PathLike, Callable[[str], None]]], *, over
                     raise _missing_dir_error(path) from e
                 raise
             if sync:
-                _sync(tmps[-1])
+                _sync(tmps[-1], dir_fd)
         for tmp, (path, _) in zip(tmps, names, strict=True):
             if overwrite:
-                os.replace(tmp, path)
+                os.replace(tmp, path, **at)
                 continue
-            st = os.stat(tmp)
-            _link_new(tmp, path)
+            st = os.stat(tmp, dir_fd=dir_fd)
+            _link_new(tmp, path, dir_fd)
             published.append((path, st.st_dev, st.st_ino))
     except BaseException:
         # All or nothing: take back the files already published, if they are still the ones written here.
         for path, dev, ino in published:
             with contextlib.suppress(OSError):
-                st = os.stat(path, follow_symlinks=False)
+                st = os.stat(path, dir_fd=dir_fd, follow_symlinks=False)
                 if (st.st_dev, st.st_ino) == (dev, ino):
-                    os.remove(path)
+                    os.remove(path, dir_fd=dir_fd)
         raise
     finally:
         for tmp in tmps:  # leftovers exist only after a failure
-            if os.path.lexists(tmp):
-                with contextlib.suppress(OSError):  # never hide the error that got us here
-                    os.remove(tmp)
+            with contextlib.suppress(OSError):  # never hide the error that got us here
+                os.remove(tmp, dir_fd=dir_fd)
 
 
 def publish(path: PathLike, write: Callable[[str], None], *, overwrite: bool = False, sync: bool = True,
-            clean: bool = True) -> None:
+            clean: bool = True, dir_fd: int | None = None) -> None:
     """Write one file atomically: ``write(tmp)`` makes it at a temporary path, then it is moved into place
     (:func:`publish_all` of one item: the same arguments and errors)."""
-    publish_all([(path, write)], overwrite=overwrite, sync=sync, clean=clean)
+    publish_all([(path, write)], overwrite=overwrite, sync=sync, clean=clean, dir_fd=dir_fd)
 
 
-def _bytes_writer(data: bytes, mode: int) -> Callable[[str], None]:
+def _bytes_writer(data: bytes, mode: int | None, dir_fd: int | None) -> Callable[[str], None]:
     def write(tmp: str) -> None:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)  # the umask applies
+        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+        fd = os.open(tmp, flags, 0o666 if mode is None else mode, dir_fd=dir_fd)
         with os.fdopen(fd, "wb") as f:
+            if mode is not None:  # exactly this mode, whatever the umask
+                os.fchmod(f.fileno(), mode)
             f.write(data)
 
     return write
 
 
-def write_bytes(path: PathLike, data: bytes, *, overwrite: bool = False, mode: int = 0o666, sync: bool = True,
-                clean: bool = True) -> None:
-    """``data`` at ``path``, published atomically (:func:`publish`); ``mode`` as for ``os.open`` (umask
-    applies)."""
-    publish(path, _bytes_writer(data, mode), overwrite=overwrite, sync=sync, clean=clean)
+def write_bytes(path: PathLike, data: bytes, *, overwrite: bool = False, mode: int | None = None,
+                sync: bool = True, clean: bool = True, dir_fd: int | None = None) -> None:
+    """``data`` at ``path``, published atomically (:func:`publish`): with the umask's permissions, or exactly
+    ``mode``; ``dir_fd`` as for :func:`publish_all`."""
+    publish(path, _bytes_writer(data, mode, dir_fd), overwrite=overwrite, sync=sync, clean=clean, dir_fd=dir_fd)
 
 
 def write_json(path: PathLike, obj: object, *, overwrite: bool = False, indent: int | None = 1,
