@@ -79,6 +79,7 @@ def export_onnx(
         ValueError: ``opset`` is below :data:`MIN_OPSET`.
         torch.onnx.errors.OnnxExporterError: the export itself failed.
     """
+    _need("onnxscript", "exporting to ONNX")
     if isinstance(opset, bool) or not isinstance(opset, int) or opset < MIN_OPSET:
         raise ValueError(f"opset must be an int >= {MIN_OPSET} (the dynamo exporter's lowest), got {opset!r}")
     path = Path(path)
@@ -110,6 +111,17 @@ def export_onnx(
     return path
 
 
+def _need(package: str, what: str) -> None:
+    """Raise an ImportError naming the ``app`` extra unless ``package`` can be imported."""
+    import importlib
+
+    try:
+        importlib.import_module(package)
+    except ImportError as e:
+        raise ModuleNotFoundError(f'{what} needs {package}, which comes with the app extra: '
+                                  'pip install "torchenv[app]"', name=package) from e
+
+
 def run_onnx(path: str | os.PathLike, *arrays: np.ndarray | torch.Tensor) -> list[np.ndarray]:
     """Run an ONNX model in onnxruntime (CPU execution provider) on positional inputs.
 
@@ -124,6 +136,7 @@ def run_onnx(path: str | os.PathLike, *arrays: np.ndarray | torch.Tensor) -> lis
     Raises:
         ValueError: the number of arrays differs from the number of graph inputs.
     """
+    _need("onnxruntime", "running an ONNX model")
     import onnxruntime as ort
 
     session = ort.InferenceSession(os.fspath(path), providers=["CPUExecutionProvider"])

@@ -25,11 +25,16 @@ import stat
 from collections.abc import Callable, Sequence
 
 import numpy as np
-import OpenImageIO as oiio
 import torch
 from torch import Tensor
 
 from torchenv._files import PathLike, publish_all
+
+try:
+    import OpenImageIO as oiio
+except ImportError as e:  # the layers run without it; reading and writing files needs it
+    raise ModuleNotFoundError('torchenv.io reads and writes images with OpenImageIO, which comes with the app '
+                              'extra: pip install "torchenv[app]"', name="OpenImageIO") from e
 
 __all__ = [
     "IMAGE_EXTS",
