@@ -109,7 +109,8 @@ def test_what_needs_an_app_package_names_the_extra(lean_path):
     r = _run(lean_path, """
         import torch
         for what in ("import torchenv.io", "from torchenv.render.mesh import make_sphere; make_sphere(1)",
-                     "from torchenv.export import export_onnx; export_onnx(torch.nn.Identity(), (torch.ones(1),), 'x.onnx')",
+                     "from torchenv.export import export_onnx; "
+                     "export_onnx(torch.nn.Identity(), (torch.ones(1),), 'x.onnx')",
                      "from torchenv.export import run_onnx; run_onnx('x.onnx')"):
             try:
                 exec(what)
