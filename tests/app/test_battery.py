@@ -22,6 +22,7 @@ import pytest
 import torch
 
 from torchenv import io
+from torchenv.core.conversion import cube_to_equirect
 from torchenv.app.cli import main
 
 
@@ -299,3 +300,49 @@ def test_no_command_writes_through_anything_but_the_plan(files: Files, capsys):
     leftovers = [p for p in files.snapshot() if ".tmp-" in os.path.basename(p)]
     assert leftovers == []
     assert all(stat.S_ISREG(os.stat(p).st_mode) for p in files.snapshot())
+
+
+# --------------------------------------------------------------------------------------------- issue 20 items
+
+
+def _damage_middle(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(64)  # zeroed inside the compressed pixel data, size unchanged
+    path.write_bytes(bytes(data))
+
+
+def test_resume_redoes_an_output_damaged_in_the_middle(files: Files, capsys):
+    big = files.root / "big"
+    big.mkdir()
+    for k in range(2):
+        io.write_equirect(big / f"e{k}.exr", torch.rand(1, 3, 64, 128) + 0.1)
+    out = files.root / "out"
+    assert _run(capsys, ["convert", str(big), str(out), "--quiet"])[0] == 0
+    fresh = {p: p.read_bytes() for p in out.iterdir()}
+    _damage_middle(out / "e1.exr")
+    assert io.verify_image(out / "e1.exr") is not None  # what --resume verifies: every pixel decodes, finite
+    stamp = (out / "e0.exr").stat().st_mtime_ns
+    assert main(["convert", str(big), str(out), "--resume"]) == 0
+    assert "converted 2 of 2 (1 already complete)" in capsys.readouterr().out
+    assert {p: p.read_bytes() for p in out.iterdir()} == fresh  # redone, byte for byte
+    assert (out / "e0.exr").stat().st_mtime_ns == stamp  # the complete one not even rewritten
+
+
+def test_a_directory_holding_one_cube_face_set_is_one_input(files: Files, capsys):
+    faces = files.root / "faces"
+    faces.mkdir()
+    cube = torch.rand(1, 6, 3, 8, 8) + 0.1
+    io.write_cube(faces / "sky.exr", cube, layout="faces")
+    io.write_equirect(faces / "other.exr", torch.rand(1, 3, 8, 16))
+    out = files.root / "out"
+    code, _ = _run(capsys, ["convert", str(faces), str(out), "--quiet"])
+    assert code == 0 and sorted(os.listdir(out)) == ["other.exr", "sky.exr"]  # not six outputs
+    assert torch.equal(io.read_equirect(out / "sky.exr"), cube_to_equirect(cube, 8))
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-1", "0"])
+def test_shade_refuses_an_exposure_that_would_blacken_the_image(files: Files, capsys, value: str):
+    out = files.root / "o.png"
+    _refused(capsys, files, ["shade", "--normals", str(files.normals), "--mask", str(files.mask), "--out",
+                             str(out), "--env-size", "16", "--exposure", value], "--exposure", value)
