@@ -22,8 +22,8 @@ import pytest
 import torch
 
 from torchenv import io
-from torchenv.core.conversion import cube_to_equirect
 from torchenv.app.cli import main
+from torchenv.core.conversion import cube_to_equirect
 
 
 @dataclass
