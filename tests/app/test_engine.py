@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from torchenv import io
-from torchenv.app import engine
+from torchenv.app import engine, jobs
 from torchenv.app import journal as jn
 from torchenv.app import ray as rayeng
 from torchenv.app.cli import main
@@ -178,9 +178,9 @@ def test_the_local_engine_runs_each_task_once_and_leaves_the_journal_directory_a
         seen.update(kwargs)
         return []
 
-    monkeypatch.setattr(engine, "run_tasks", fake)
+    monkeypatch.setattr(jobs, "run_tasks", fake)
     args = type("Args", (), {"engine": "ray", "address": None, "num_cpus": 2, "quiet": True})()
-    assert engine.run_job("convert", [], _double, args, names=[], verb="converted", many=False,
+    assert jobs.run_job("convert", [], _double, args, names=[], verb="converted", many=False,
                          journal=tmp_path) == (0, [])
     assert seen["journal"] == tmp_path and seen["engine"] == "ray"  # run_job hands it on
 

@@ -220,7 +220,7 @@ def plan_bake(args):
     from torchenv import io as tio
     from torchenv._files import OutputPlan
     from torchenv.app.convert import check_dirs, input_stem, job_inputs
-    from torchenv.app.engine import JobPlan
+    from torchenv.app.jobs import JobPlan
     from torchenv.app.options import UsageError
     from torchenv.light.brdf import check_lut_size
     from torchenv.light.sh import check_order
@@ -272,7 +272,7 @@ def plan_bake(args):
 
 
 def cmd_bake(args) -> int:
-    from torchenv.app.engine import run_planned
+    from torchenv.app.jobs import run_planned
 
     return run_planned("bake", args, plan_bake, bake_task, "baked")
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from torchenv._files import OutputPlan
-from torchenv.app.engine import JobPlan
+from torchenv.app.jobs import JobPlan
 from torchenv.app.options import UsageError, add_engine_options, add_fix_nan, add_output_options
 
 __all__ = ["DEFAULT_FACE", "plan_convert", "convert_task", "job_inputs", "add_parser"]
@@ -228,7 +228,7 @@ def convert_task(task: dict) -> dict:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
-    from torchenv.app.engine import run_planned
+    from torchenv.app.jobs import run_planned
 
     return run_planned("convert", args, plan_convert, convert_task, "converted")
 

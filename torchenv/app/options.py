@@ -42,7 +42,7 @@ def add_fix_nan(p: argparse.ArgumentParser) -> None:
 
 
 def add_engine_options(p: argparse.ArgumentParser) -> None:
-    """The engine options of every directory command (see :func:`torchenv.app.engine.run_job`)."""
+    """The engine options of every directory command (see :func:`torchenv.app.jobs.run_job`)."""
     p.add_argument("--engine", choices=("local", "ray"), default="local",
                    help="local (default: one input after another in this process) or ray (Ray Data: the inputs in "
                    "small groups, each group a Ray task, on this machine or on the cluster of --address; needs "

@@ -9,7 +9,7 @@ cost per Ray task (scheduling, a round trip through the driver: measured at abou
 cluster every node must see the inputs, the outputs and the journal at the same paths (a shared filesystem)
 and have torchenv installed.
 
-May import: :mod:`torchenv.app.tasks`, :mod:`torchenv.app.journal`; Ray, torch and OpenImageIO inside tasks.
+May import: :mod:`torchenv.app.tasks`, :mod:`torchenv.app.journal`; Ray, torch and :mod:`torchenv.io` inside tasks.
 """
 
 from __future__ import annotations
@@ -129,15 +129,15 @@ def group_sizes(n: int, cpus: float) -> list[int]:
 
 def _ray_group(row: dict, fn: Callable, threads: int, journal: str | None, max_tries: int) -> list[dict]:
     """One Ray Data row, a group of tasks in (as JSON: no Arrow schema to agree on), a row per result out."""
-    import OpenImageIO as oiio
     import ray
     import torch
+
+    from torchenv.io import set_threads
 
     # As many threads as the task has CPUs, in torch and in the image codecs: tasks side by side do not
     # oversubscribe the node's cores.
     torch.set_num_threads(threads)
-    oiio.attribute("threads", threads)
-    oiio.attribute("exr_threads", threads)
+    set_threads(threads)
     node = ray.get_runtime_context().get_node_id()
     if journal is not None and not os.path.isdir(journal):
         raise EngineError(f"the job's journal {journal} is not on node {node}: every node must see the outputs "

@@ -44,6 +44,7 @@ __all__ = [
     "write_image",
     "write_images",
     "verify_image",
+    "set_threads",
 ]
 
 # Extension -> (dtypes it can hold, default dtype, channel counts it can hold or None for any).
@@ -58,6 +59,13 @@ _FORMATS: dict[str, tuple[tuple[str, ...], str, tuple[int, ...] | None]] = {
 }
 IMAGE_EXTS: tuple[str, ...] = tuple(_FORMATS)  # the extensions written (and taken as images in a directory)
 _INT_MAX = {"uint8": (255, np.uint8), "uint16": (65535, np.uint16)}
+
+def set_threads(n: int) -> None:
+    """Use at most ``n`` threads in the image codecs (OpenImageIO's and OpenEXR's pools), e.g. one per Ray task
+    so that tasks side by side do not oversubscribe a node's cores."""
+    oiio.attribute("threads", int(n))
+    oiio.attribute("exr_threads", int(n))
+
 
 def srgb_to_linear(x: Tensor) -> Tensor:
     """Decode the exact piecewise sRGB curve, elementwise (any shape).
