@@ -238,7 +238,8 @@ ERRORS = {
                        r"R_wc must hold rotation matrices \(orthonormal, determinant \+1\)"),
     "K last row": (lambda: perspective_to_equirect(_V, _K + 0.5, _R, 8), r"its last row must be \(0, 0, 1\)"),
     "K focal": (lambda: perspective_to_equirect(_V, _K * torch.tensor([-1.0, 1, 1]).view(3, 1), _R, 8),
-                r"K must have focal lengths fx = K\[0, 0\] > 0"),
+                r"K must be finite pinhole intrinsics: K\[0, 0\] \(view 0\) has fx = K\[0, 0\] = -\d.*, expected a "
+                r"finite number > 0"),
     "mask": (lambda: perspective_to_equirect(_V, _K, _R, 8, torch.zeros(2, 3, 2, 4, 4)),
              r"mask must be \(B, N, 1, h, w\) = \(2, 3, 1, 4, 4\)"),
     "height": (lambda: PerspectiveToEquirect(0), "height must be an int >= 1, got 0"),
@@ -261,3 +262,46 @@ def test_cuda_matches_cpu():
     gpu = perspective_to_equirect(views.cuda(), K[None].cuda(), r_wc[None].cuda(), 16)
     for a, b in zip(cpu, gpu, strict=True):
         assert torch.allclose(b.cpu(), a, rtol=0, atol=1e-5)
+
+
+def _bad_entry(i: int, j: int, value: float) -> Tensor:
+    k = _K.clone()
+    k[1, 2, i, j] = value  # batch 1, view 2: the error must name it
+    return k
+
+
+BAD_INTRINSICS = {
+    "NaN cx": ((0, 2, math.nan), r"K\[1, 2\] \(view 2\) has cx = K\[0, 2\] = nan, expected a finite number$"),
+    "NaN cy": ((1, 2, math.nan), r"K\[1, 2\] \(view 2\) has cy = K\[1, 2\] = nan, expected a finite number$"),
+    "inf fx": ((0, 0, math.inf), r"K\[1, 2\] \(view 2\) has fx = K\[0, 0\] = inf, expected a finite number > 0"),
+    "NaN fy": ((1, 1, math.nan), r"K\[1, 2\] \(view 2\) has fy = K\[1, 1\] = nan, expected a finite number > 0"),
+    "NaN skew": ((0, 1, math.nan), r"K\[1, 2\] \(view 2\) has the skew s = K\[0, 1\] = nan, expected a finite"),
+    "inf skew": ((0, 1, -math.inf), r"K\[1, 2\] \(view 2\) has the skew s = K\[0, 1\] = -inf, expected a finite"),
+    "NaN last row": ((2, 2, math.nan), r"its last row must be \(0, 0, 1\) and K\[1, 0\] zero; K\[1, 2\] \(view 2\)"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INTRINSICS)
+def test_nonfinite_intrinsics_are_refused_naming_the_view(case):
+    """A NaN or infinite entry of K made its view contribute nothing, silently: now an error naming it."""
+    (i, j, value), match = BAD_INTRINSICS[case]
+    with pytest.raises(ValueError, match=match):
+        perspective_to_equirect(_V, _bad_entry(i, j, value), _R, 8)
+    with pytest.raises(ValueError, match=match):
+        PerspectiveToEquirect(8)(_V, _bad_entry(i, j, value), _R)
+
+
+@pytest.mark.parametrize("value", [math.nan, math.inf, -0.5, 1.5])
+def test_float_mask_outside_0_1_is_refused_naming_the_view(value):
+    """One NaN pixel of a float mask made the whole footprint of its view NaN (237 texels): refused, with the
+    view and the expected range; values in [0, 1] (both ends included) are accepted and stay finite."""
+    mask = torch.zeros(2, 3, 1, 4, 4)
+    mask[1, 2, 0, 1, 3] = value
+    n_nan = 1 if math.isnan(value) else 0
+    with pytest.raises(ValueError, match=rf"mask\[1, 2\] \(view 2\) has 1 values outside \[0, 1\] \(first: "
+                                         rf"{value:g}; {n_nan} NaN\): expected values in \[0, 1\]"):
+        perspective_to_equirect(_V, _K, _R, 8, mask)
+    mask[1, 2, 0, 1, 3] = 1.0
+    mask[0, 0, 0, 0, 0] = 0.25
+    equi, weight = perspective_to_equirect(_V, _K, _R, 8, mask)
+    assert torch.isfinite(equi).all() and torch.isfinite(weight).all()

@@ -15,7 +15,7 @@ from torch import Tensor, nn
 from torchenv._kernels import dispatch, tables
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_size, compute_dtype
-from torchenv.core.geometry import dir_to_lonlat, equirect_dirs, rotation_from_angles, uv_to_dir
+from torchenv.core.geometry import check_rotation, dir_to_lonlat, equirect_dirs, rotation_from_angles, uv_to_dir
 from torchenv.core.sampling import (
     equirect_grid,
     grid_sample_parallel,
@@ -176,7 +176,9 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
 
     Args:
         equi: ``(B, C, H, 2H)`` maps (any channel count; half types are filtered in float32).
-        rotation: ``(B, 3, 3)``, ``(1, 3, 3)`` or ``(3, 3)`` rotations ``R`` (input to output directions).
+        rotation: ``(B, 3, 3)``, ``(1, 3, 3)`` or ``(3, 3)`` rotations ``R`` (input to output directions),
+            checked by :func:`torchenv.core.geometry.check_rotation` (NaN, inf, zero, scaled matrices and
+            reflections raise ``ValueError``; skipped while a graph is captured).
         mode: ``"bilinear"``, ``"nearest"`` or ``"area"``.
         area_samples: strata per axis for ``"area"``.
 
@@ -201,6 +203,7 @@ def rotate_equirect(equi: Tensor, rotation: Tensor, mode: str = "bilinear", area
     if rotation.device != equi.device:
         raise ValueError(f"rotation is on {rotation.device} but equi is on {equi.device}: "
                          "move them to one device")
+    check_rotation(rotation, "rotation")  # a NaN, zero or scaled matrix would flatten the map to one value
     if b == 0:  # an empty batch: a valid, empty result
         return equi.new_zeros(equi.shape)
     dtype = compute_dtype(equi)
@@ -219,7 +222,8 @@ class EquirectRotation(nn.Module):
     r"""Module form of :func:`rotate_equirect` with a fixed rotation: ``forward(equi) -> (B, C, H, 2H)``.
 
     Args:
-        rotation: ``(3, 3)`` or ``(B, 3, 3)`` rotation matrices (a buffer: moves with the module).
+        rotation: ``(3, 3)`` or ``(B, 3, 3)`` rotation matrices (a buffer: moves with the module), checked
+            here and at each call by :func:`torchenv.core.geometry.check_rotation`.
         mode, area_samples: as in :func:`rotate_equirect`.
 
     Example:
@@ -230,7 +234,7 @@ class EquirectRotation(nn.Module):
 
     def __init__(self, rotation: Tensor, mode: str = "bilinear", area_samples: int = 3) -> None:
         super().__init__()
-        self.register_buffer("rotation", check_float(rotation, "rotation").clone())
+        self.register_buffer("rotation", check_rotation(rotation, "rotation").clone())
         self.mode = check_choice(mode, ROTATION_MODES, "mode")
         self.area_samples = check_size(area_samples, "area_samples")
 

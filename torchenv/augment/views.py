@@ -15,7 +15,7 @@ from kornia.constants import Resample
 from torch import Tensor
 
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_memory, check_size, compute_dtype
-from torchenv.core.geometry import equirect_dirs
+from torchenv.core.geometry import check_rotation, equirect_dirs
 from torchenv.nn.perspective import equirect_to_perspective, view_intrinsics, viewer_to_world
 from torchenv.nn.stitch import perspective_to_equirect
 
@@ -69,15 +69,16 @@ def perspective_view(equi: Tensor, rotation: Tensor, fov: Tensor, size: tuple[in
     if rotation.shape != (b, 3, 3) or fov.shape != (b,):
         raise ValueError(f"rotation must be ({b}, 3, 3) and fov ({b},), got {tuple(rotation.shape)} and "
                          f"{tuple(fov.shape)}")
+    check_rotation(rotation, "rotation")  # in its own dtype (its rounding), before the widening
     dtype = compute_dtype(equi)
-    rotation, fov = rotation.to(equi.device, dtype), fov.to(equi.device, dtype)
+    fov = fov.to(equi.device, dtype)
     if bool(((fov <= 0) | (fov >= 180)).any()):
         raise ValueError(f"fov must be in (0, 180) degrees, got {fov.tolist()}")
     if not isinstance(antialias, bool):
         raise TypeError(f"antialias must be a bool, got {type(antialias).__name__}")
     aa = "antialiased" if antialias and mode == "bilinear" else mode
-    views = equirect_to_perspective(equi, rotation, fov, (h, w), aa)
-    return views, _intrinsics(fov, (h, w)), _camera_to_world(rotation).transpose(1, 2)
+    views = equirect_to_perspective(equi, rotation.to(equi.device), fov, (h, w), aa)
+    return views, _intrinsics(fov, (h, w)), _camera_to_world(rotation.to(equi.device, dtype)).transpose(1, 2)
 
 
 def _camera_from_projection(proj: Tensor, size: tuple[int, int]) -> tuple[Tensor, Tensor]:

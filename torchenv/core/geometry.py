@@ -18,10 +18,13 @@ import math
 import torch
 from torch import Tensor
 
+from torchenv._runtime import capturing_graph
 from torchenv.core._checks import check_float, check_memory, compute_dtype
 
 __all__ = [
     "rotation_from_angles",
+    "rotation_tolerance",
+    "check_rotation",
     "FACE_NAMES",
     "unit_planes",
     "sanitize_dirs",
@@ -348,3 +351,60 @@ def rotation_from_angles(yaw: Tensor, pitch: Tensor, roll: Tensor) -> Tensor:
     r_z = mat(cp, -sp, z, sp, cp, z, z, z, o)
     r_x = mat(o, z, z, z, cr, -sr, z, sr, cr)
     return r_y @ r_z @ r_x
+
+
+def rotation_tolerance(dtype: torch.dtype) -> float:
+    """Tolerance of :func:`check_rotation` for matrices of ``dtype``: ``sqrt(eps)``, at least float32's.
+
+    ``sqrt(eps)`` is far above the rounding of a rotation computed in ``dtype`` (:func:`rotation_from_angles`
+    reaches about ``2 eps``: 1.5e-2 in bfloat16, 1.8e-3 in float16, 2.7e-7 in float32) and far below the
+    ``O(1)`` errors of degenerate matrices (zero, scaled, reflected). float64 gets float32's ``sqrt(eps)``,
+    not its own: float64 rotations are often widened float32 ones. bfloat16 8.8e-2, float16 3.1e-2,
+    float32 and float64 3.5e-4.
+    """
+    return math.sqrt(max(torch.finfo(dtype).eps, torch.finfo(torch.float32).eps))
+
+
+def check_rotation(r: object, name: str) -> Tensor:
+    """Refuse matrices ``(..., 3, 3)`` that are not rotations; return ``r``.
+
+    A rotation here is finite, orthonormal and of determinant +1: ``max |R R^T - I| <= tol`` and
+    ``|det R - 1| <= tol`` with ``tol = rotation_tolerance(r.dtype)``, evaluated in float64. NaN, inf, zero and
+    scaled matrices and reflections fail (a zero or NaN rotation would look every texel up at one direction and
+    flatten a map to one value). The one check of the package for every rotation it is given.
+
+    Values are read (a device sync), so eager calls only: while a graph is captured the check is skipped.
+
+    Raises:
+        TypeError: ``r`` is not a floating tensor.
+        ValueError: its shape is not ``(..., 3, 3)``, or one matrix is not a rotation (the error names the index
+            of the first such one, its errors and the tolerance).
+
+    Example:
+        >>> check_rotation(torch.eye(3).expand(2, 3, 3), "R").shape
+        torch.Size([2, 3, 3])
+        >>> try:
+        ...     check_rotation(torch.diag(torch.tensor([1.0, 1.0, -1.0])), "R")  # a reflection
+        ... except ValueError as e:
+        ...     print(str(e).split(": ")[1])
+        R has max |R R^T - I| = 0, det R = -1 (tolerance 0.00035 for torch.float32)
+    """
+    r = check_float(r, name)
+    if r.dim() < 2 or tuple(r.shape[-2:]) != (3, 3):
+        raise ValueError(f"{name} must be rotation matrices (..., 3, 3), got shape {tuple(r.shape)}")
+    if capturing_graph() or r.numel() == 0:
+        return r
+    tol = rotation_tolerance(r.dtype)
+    rd = r.detach().to(torch.float64).reshape(-1, 3, 3)
+    eye = torch.eye(3, dtype=torch.float64, device=rd.device)
+    ortho = (rd @ rd.transpose(-1, -2) - eye).abs().amax((-2, -1))
+    det = torch.linalg.det(rd)
+    bad = ~((ortho <= tol) & ((det - 1).abs() <= tol))  # NaN and inf fail both tests
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0, 0])
+        index = tuple(int(j) for j in torch.unravel_index(torch.tensor(i), tuple(r.shape[:-2])))
+        where = f"{name}[{', '.join(map(str, index))}]" if index else name
+        raise ValueError(f"{name} must hold rotation matrices (orthonormal, determinant +1): {where} has "
+                         f"max |R R^T - I| = {float(ortho[i]):.3g}, "
+                         f"det R = {float(det[i]):.3g} (tolerance {tol:.2g} for {r.dtype})")
+    return r

@@ -47,7 +47,7 @@ from torch import Tensor, nn
 
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_memory, check_number, compute_dtype
-from torchenv.core.geometry import rotation_from_angles
+from torchenv.core.geometry import check_rotation, rotation_from_angles
 from torchenv.core.mip import pole_aware_pyramid
 from torchenv.core.sampling import PreparedTexture, Textures, radial_sample
 
@@ -68,7 +68,6 @@ DEFAULT_BIAS = -0.75
 
 # OpenCV camera axes (right, down, forward) of the panorama's viewer (-Z, -Y, -X), as the columns of a matrix.
 _VIEWER_AXES = ((0.0, 0.0, -1.0), (0.0, -1.0, 0.0), (-1.0, 0.0, 0.0))
-_ROTATION_TOL = 1e-3  # |R R^T - I| and |det R - 1| of a rotation matrix, float32 rounding included
 
 Rotation = Tensor | tuple[float | Tensor, float | Tensor, float | Tensor]
 Fov = float | Tensor
@@ -139,19 +138,6 @@ def _size(size: object) -> tuple[int, int]:
     return out[0], out[1]
 
 
-def check_rotations(r: Tensor, name: str) -> None:
-    """Refuse matrices ``(..., 3, 3)`` that are not rotations (orthonormal, determinant +1); eager calls only."""
-    if capturing_graph() or r.numel() == 0:
-        return
-    rd = r.detach().double()
-    eye = torch.eye(3, dtype=torch.float64, device=r.device)
-    ortho = float((rd @ rd.transpose(-1, -2) - eye).abs().amax())
-    det = float((torch.linalg.det(rd) - 1).abs().amax())
-    if not (ortho <= _ROTATION_TOL and det <= _ROTATION_TOL):  # NaN fails too
-        raise ValueError(f"{name} must hold rotation matrices (orthonormal, determinant +1): got max "
-                         f"|R R^T - I| = {ortho:.3g} and max |det R - 1| = {det:.3g} (tolerance {_ROTATION_TOL})")
-
-
 def _rotation(rotation: object, device: torch.device | None, dtype: torch.dtype | None) -> Tensor:
     """``(B, 3, 3)`` rotations from a tensor ``(B, 3, 3)`` / ``(3, 3)`` or angles ``(yaw, pitch, roll)``."""
     if isinstance(rotation, tuple | list):
@@ -167,13 +153,13 @@ def _rotation(rotation: object, device: torch.device | None, dtype: torch.dtype 
             else:
                 angles.append(torch.tensor([check_number(a, n)], device=device, dtype=dtype or torch.float32))
         b = _batch({n: a.shape[0] for n, a in zip(("yaw", "pitch", "roll"), angles, strict=True)})
-        return rotation_from_angles(*(a.expand(b) for a in angles))
+        # Non-finite angle tensors give NaN matrices: refused there, as NaN numbers are here.
+        return check_rotation(rotation_from_angles(*(a.expand(b) for a in angles)), "rotation of (yaw, pitch, roll)")
     r = check_float(rotation, "rotation")
     if r.dim() not in (2, 3) or tuple(r.shape[-2:]) != (3, 3):
         raise ValueError(f"rotation must be (B, 3, 3) or (3, 3) rotations, or (yaw, pitch, roll) angles, got "
                          f"shape {tuple(r.shape)}")
-    r = r.reshape(-1, 3, 3)
-    check_rotations(r, "rotation")
+    r = check_rotation(r, "rotation").reshape(-1, 3, 3)
     return r.to(device=device or r.device, dtype=dtype or compute_dtype(r))
 
 

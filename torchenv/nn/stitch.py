@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_float, check_memory, check_number, check_size, compute_dtype
-from torchenv.nn.perspective import check_rotations
+from torchenv.core.geometry import check_rotation
 
 __all__ = ["DEFAULT_STITCH_BIAS", "perspective_to_equirect", "PerspectiveToEquirect"]
 
@@ -82,18 +82,66 @@ def _check_cameras(views: Tensor, k: Tensor, r_wc: Tensor, mask: Tensor | None) 
     if len(big) > 1:
         got = ", ".join(f"{name} {s}" for name, s in batches.items())
         raise ValueError(f"batch sizes must match or be 1 (they broadcast), got {got}")
-    if not capturing_graph() and k.numel():
-        kd = k.detach().double()
-        last = (kd[..., 2, :] - kd.new_tensor([0.0, 0.0, 1.0])).abs().amax()
-        if not (float(last) <= _K_TOL and float(kd[..., 1, 0].abs().amax()) <= _K_TOL):
-            raise ValueError("K must be pinhole intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: its last row must "
-                             "be (0, 0, 1) and K[1, 0] zero")
-        if not bool(((kd[..., 0, 0] > 0) & (kd[..., 1, 1] > 0)).all()):
-            raise ValueError(f"K must have focal lengths fx = K[0, 0] > 0 and fy = K[1, 1] > 0, got fx in "
-                             f"[{float(kd[..., 0, 0].min()):.4g}, {float(kd[..., 0, 0].max()):.4g}], fy in "
-                             f"[{float(kd[..., 1, 1].min()):.4g}, {float(kd[..., 1, 1].max()):.4g}]")
-    check_rotations(r_wc, "R_wc")
+    if not capturing_graph():
+        _check_intrinsics(k)
+        if mask is not None and mask.dtype != torch.bool:
+            _check_mask(mask)
+    check_rotation(r_wc, "R_wc")
     return next(iter(big), 1)
+
+
+# Entries of K that must be finite numbers, with their names and whether they must also be > 0.
+_K_ENTRIES = (((0, 0), "fx", True), ((1, 1), "fy", True), ((0, 2), "cx", False), ((1, 2), "cy", False),
+              ((0, 1), "the skew s", False))
+
+
+def _view(bad: Tensor) -> tuple[int, int]:
+    """``(b, n)`` of the first true entry of ``bad (B, N)``: the view an error names."""
+    b, n = (int(i) for i in bad.nonzero()[0])
+    return b, n
+
+
+def _check_intrinsics(k: Tensor) -> None:
+    """Refuse ``K (B, N, 3, 3)`` that is not finite pinhole intrinsics, naming the first bad view and entry.
+
+    A NaN or infinite entry would make the view's every projection NaN (or every pixel land at infinity), and
+    the view would silently contribute nothing.
+    """
+    if not k.numel():
+        return
+    kd = k.detach().double()
+    last = (kd[..., 2, :] - kd.new_tensor([0.0, 0.0, 1.0])).abs().amax(-1)
+    bad = ~((last <= _K_TOL) & (kd[..., 1, 0].abs() <= _K_TOL))  # NaN fails too
+    if bool(bad.any()):
+        b, n = _view(bad)
+        raise ValueError(f"K must be pinhole intrinsics [[fx, s, cx], [0, fy, cy], [0, 0, 1]]: its last row must "
+                         f"be (0, 0, 1) and K[1, 0] zero; K[{b}, {n}] (view {n}) is {kd[b, n].tolist()}")
+    for (i, j), label, positive in _K_ENTRIES:
+        v = kd[..., i, j]
+        bad = ~(torch.isfinite(v) & (v > 0)) if positive else ~torch.isfinite(v)
+        if bool(bad.any()):
+            b, n = _view(bad)
+            expected = "a finite number > 0" if positive else "a finite number"
+            raise ValueError(f"K must be finite pinhole intrinsics: K[{b}, {n}] (view {n}) has {label} = K[{i}, {j}] "
+                             f"= {float(v[b, n]):.6g}, expected {expected}")
+
+
+def _check_mask(mask: Tensor) -> None:
+    """Refuse a float ``mask (B, N, 1, h, w)`` with values outside ``[0, 1]`` (NaN included), naming the view.
+
+    The validity ``1 - mask`` is filtered with the values: one NaN would spread over the view's whole pyramid and
+    make its every texel NaN.
+    """
+    if not mask.numel():
+        return
+    md = mask.detach()
+    bad = ~((md >= 0) & (md <= 1))
+    if bool(bad.any()):
+        b, n = _view(bad.flatten(2).any(-1))
+        values = md[b, n][bad[b, n]]
+        raise ValueError(f"mask[{b}, {n}] (view {n}) has {values.numel()} values outside [0, 1] (first: "
+                         f"{float(values[0]):.6g}; {int(values.isnan().sum())} NaN): expected values in [0, 1], "
+                         f"1 (True) marking an invalid pixel")
 
 
 # --------------------------------------------------------------------------------------------- view pyramids
@@ -334,10 +382,11 @@ def perspective_to_equirect(views: Tensor, K: Tensor, R_wc: Tensor, height: int,
 
     Args:
         views: ``(B, N, C, h, w)`` images.
-        K: ``(B, N, 3, 3)`` intrinsics in pixels ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``, ``fx, fy > 0``.
+        K: ``(B, N, 3, 3)`` intrinsics in pixels ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``, every entry finite,
+            ``fx, fy > 0``.
         R_wc: ``(B, N, 3, 3)`` world-to-camera rotations (OpenCV: rows right, down, forward in the world).
         height: ``H`` of the panorama ``(H, 2H)``.
-        mask: optional ``(B, N, 1, h, w)``, bool or float: 1 (True) marks an invalid view pixel.
+        mask: optional ``(B, N, 1, h, w)``, bool or float in ``[0, 1]``: 1 (True) marks an invalid view pixel.
         bias: added to the views' level of detail.
 
     The batch of ``views``, ``K``, ``R_wc`` and ``mask`` may be 1 on any of them (it broadcasts); ``N`` must

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from torchenv.core._checks import check_memory
-from torchenv.core.geometry import normalize
+from torchenv.core.geometry import check_rotation, normalize
 
 __all__ = ["Camera", "GBuffer", "orbit_cameras", "rasterize"]
 
@@ -65,6 +65,7 @@ class Camera:
         b = self.eye.shape[0]
         if self.eye.shape != (b, 3) or self.rotation.shape != (b, 3, 3) or self.fov_y_deg.shape != (b,):
             raise ValueError("eye, rotation, fov_y_deg must have shapes (B, 3), (B, 3, 3), (B,)")
+        check_rotation(self.rotation, "rotation")
         if not (0 < self.near < self.far) or not self.aspect > 0:
             raise ValueError(f"need 0 < near < far, aspect > 0; got {self.near}, {self.far}, {self.aspect}")
         if not ((self.fov_y_deg > 0) & (self.fov_y_deg < 180)).all():
