@@ -7,6 +7,7 @@ import math
 import kornia.augmentation as K
 import pytest
 import torch
+from torch import Tensor
 
 from torchenv.augment import (
     EquirectRotation,
@@ -387,3 +388,72 @@ def test_environment_lighting_is_the_rotated_mirror_lookup():
     assert blurred.shape == img.shape and 0 < (blurred - img).abs().max() < 1.0
     fres = RandomEnvironmentLighting(bank, fresnel=True)(normals, mask, params=params)[0]
     assert ((fres - img).abs() * mask).max() > 0.1 and torch.equal(fres * (1 - mask), torch.zeros_like(fres))
+
+
+def _reprojection_cos(views: Tensor, k: Tensor, r_wc: Tensor) -> Tensor:
+    """Cosines ``(B, 3)`` between the direction map's values at three pixels of each view and the rays
+    ``R_wc^T K^-1 (x, y, 1)`` of those pixels: 1 where the camera is the view's own."""
+    pix = torch.tensor([[0.0, 0.0], [4.0, 4.0], [8.0, 2.0]])  # (x, y)
+    rays = torch.cat([pix, torch.ones(3, 1)], 1) @ torch.linalg.inv(k).transpose(1, 2) @ r_wc  # (B, 3, 3)
+    vals = views[:, :, pix[:, 1].long(), pix[:, 0].long()].transpose(1, 2)  # (B, 3 pixels, 3)
+    return torch.nn.functional.cosine_similarity(vals, rays, dim=-1)
+
+
+def test_random_perspective_view_cameras_belong_to_their_views_across_threads():
+    """One module shared by 4 threads: each call's cameras reproject its own views (the camera was read from
+    ``self._params`` after the forward, most often another thread's draw). The panorama holds its texel
+    directions, so a view's pixel shows the ray it looks along, up to bilinear interpolation (a texel of
+    2.8 degrees: cosines above 0.9995; another draw's camera is off by degrees to tens of degrees)."""
+    import threading
+
+    pano = equirect_dirs(64).permute(2, 0, 1).unsqueeze(0).expand(4, -1, -1, -1).contiguous()
+    aug = RandomPerspectiveView((9, 9), fov=(60.0, 90.0), roll=30.0, return_camera=True, antialias=False)
+    start, results, errors = threading.Barrier(4), [], []
+
+    def work() -> None:
+        try:
+            start.wait()
+            for _ in range(8):
+                views, k, r_wc = aug(pano)
+                back = aug.inverse(torch.ones_like(views), cameras=(k, r_wc), size=(32, 64))
+                results.append((views, k, r_wc, back))  # one append per call: atomic
+        except Exception as e:  # noqa: BLE001 (reported below)
+            errors.append(e)
+
+    threads = [threading.Thread(target=work) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    assert len(results) == 4 * 8
+    dirs = equirect_dirs(32).view(-1, 3).T
+    for views, k, r_wc, back in results:
+        assert _reprojection_cos(views, k, r_wc).min() > 0.9995
+        # the inverse used the cameras it was given: it covers the panorama where they look, nowhere behind
+        axis_cos = (r_wc[:, 2:3] @ dirs).view(4, 32, 64)
+        assert (back[:, 0][axis_cos > 0.99] > 0.5).all() and (back[:, 0][axis_cos < 0] == 0).all()
+
+
+def test_random_perspective_view_inverse_with_cameras_matches_params_and_checks_them():
+    torch.manual_seed(3)
+    pano = _env(16).expand(2, -1, -1, -1).contiguous()
+    for resample in ("bilinear", "nearest"):
+        aug = RandomPerspectiveView((8, 8), fov=80.0, return_camera=True, resample=resample)
+        views, k, r_wc = aug(pano)
+        params = aug._params
+        by_params = aug.inverse(views, params=params)
+        by_cameras = aug.inverse(views, cameras=(k, r_wc), size=(16, 32))
+        assert torch.allclose(by_cameras, by_params, atol=1e-5), resample
+        with pytest.raises(ValueError, match=r"R_wc must hold rotation matrices"):
+            aug.inverse(views, cameras=(k, 2 * r_wc), size=(16, 32))
+        bad_k = k.clone()
+        bad_k[1, 0, 2] = math.nan  # sample 1's cx
+        with pytest.raises(ValueError, match=r"K\[1, 0\] \(view 0\) has cx = K\[0, 2\] = nan"):
+            aug.inverse(views, cameras=(bad_k, r_wc), size=(16, 32))
+    with pytest.raises(ValueError, match=r"size=\(H, 2H\), got \(16, 16\)"):
+        aug.inverse(views, cameras=(k, r_wc), size=(16, 16))
+    with pytest.raises(ValueError, match=r"each \(2, 3, 3\) like the views"):
+        aug.inverse(views, cameras=(k[:1], r_wc[:1]), size=(16, 32))
+    with pytest.raises(TypeError, match="cameras or params"):
+        aug.inverse(views, params=params, cameras=(k, r_wc), size=(16, 32))

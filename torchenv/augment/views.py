@@ -17,7 +17,7 @@ from torch import Tensor
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_memory, check_size, compute_dtype
 from torchenv.core.geometry import check_rotation, equirect_dirs
 from torchenv.nn.perspective import equirect_to_perspective, view_intrinsics, viewer_to_world
-from torchenv.nn.stitch import perspective_to_equirect
+from torchenv.nn.stitch import _check_intrinsics, perspective_to_equirect
 
 from ._common import _resample_mode
 from .rotation import rotation_from_angles
@@ -105,18 +105,21 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
     pitch is drawn so that view directions are uniform on the sphere band between the pitch limits
     (``sin(pitch)`` uniform); otherwise the pitch is uniform in degrees.
 
-    Cameras (OpenCV: ``x`` right, ``y`` down, looking along ``+z``): ``_params["intrinsics"]`` ``K``
-    ``(B, 3, 3)`` in pixels and ``_params["rotation"]`` ``R_wc`` ``(B, 3, 3)`` world-to-camera, so a world
-    direction ``d`` projects to the pixel ``(x, y, 1) ~ K R_wc d``; :meth:`camera` returns them. With
-    ``return_camera=True`` the call returns ``(views, K, R_wc)`` (not composable in
-    ``AugmentationSequential``, which expects a tensor). ``transform_matrix`` records the projections
-    ``P = K R_wc`` (world direction to homogeneous pixel) and ``inverse()`` projects views back onto a
+    Cameras (OpenCV: ``x`` right, ``y`` down, looking along ``+z``): ``_params["intrinsics"]`` ``K`` ``(B, 3, 3)``
+    in pixels and ``_params["rotation"]`` ``R_wc`` ``(B, 3, 3)`` world-to-camera, so a world direction ``d``
+    projects to the pixel ``(x, y, 1) ~ K R_wc d``; :meth:`camera` returns them. With ``return_camera=True`` the
+    call returns ``(views, K, R_wc)``, the cameras of that call's own draw (not composable in
+    ``AugmentationSequential``, which expects a tensor). Threads may share one module: a call keeps its draw to
+    itself; only what kornia records for reading back (``_params``, ``transform_matrix``, :meth:`camera` and
+    ``inverse`` without arguments) is the last call's, of whichever thread. Shared, take the cameras from the call
+    and give them back to ``inverse(views, cameras=(K, R_wc), size=(H, 2H))``. ``transform_matrix`` records the
+    projections ``P = K R_wc`` (world direction to homogeneous pixel) and ``inverse()`` projects views back onto a
     panorama of the input's size (zeros outside the views): with ``"bilinear"`` through
     :func:`torchenv.nn.stitch.perspective_to_equirect` (each texel the mean of the view pixels in its footprint,
-    normalised by the feathered weight, so the value holds up to the view's border), with ``"nearest"`` the
-    nearest view pixel. With ``antialias`` (the default) a bilinear view samples the map's pole-aware pyramid at
-    each pixel's level of detail (:func:`torchenv.nn.perspective.equirect_to_perspective`): wide, small views of
-    large panoramas do not alias, and views finer than the map are the plain bilinear lookup. Boxes and keypoints raise
+    normalised by the feathered weight, so the value holds up to the view's border), with ``"nearest"`` the nearest
+    view pixel. With ``antialias`` (the default) a bilinear view samples the map's pole-aware pyramid at each
+    pixel's level of detail (:func:`torchenv.nn.perspective.equirect_to_perspective`): wide, small views of large
+    panoramas do not alias, and views finer than the map are the plain bilinear lookup. Boxes and keypoints raise
     ``NotImplementedError``. Every sample is cropped (a crop changes the shape, so it cannot be skipped).
 
     Args:
@@ -184,7 +187,8 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         return params
 
     def camera(self, params: dict[str, Tensor] | None = None) -> tuple[Tensor, Tensor]:
-        """``(K, R_wc)`` ``(B, 3, 3)`` of the last call (or of ``params``), computed from the angles."""
+        """``(K, R_wc)`` ``(B, 3, 3)`` of ``params``, computed from the angles; without ``params``, of the last call
+        (of any thread sharing the module: there, use ``return_camera=True``)."""
         params = self._params if params is None else params
         if not params:
             raise RuntimeError("no views drawn yet: call the augmentation first, or pass params")
@@ -207,17 +211,26 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
                           size: tuple[int, int] | None = None) -> Tensor:
         if not isinstance(transform, Tensor) or size is None:
             raise TypeError("inverse needs the inverse projections (B, 3, 3) and the panorama size")
-        b, c, h, w = input.shape
         dtype = compute_dtype(input)
         proj = torch.linalg.inv(transform.to(device=input.device, dtype=dtype))  # back to P = K R_wc
+        k, r_wc = _camera_from_projection(proj, tuple(input.shape[-2:]))
+        return self._project_back(input, k, r_wc, size, flags)
+
+    def _project_back(self, input: Tensor, k: Tensor, r_wc: Tensor, size: tuple[int, int],
+                      flags: dict[str, Any]) -> Tensor:
+        """Views ``(B, C, h, w)`` projected onto a panorama of ``size`` by the cameras ``(K, R_wc)`` ``(B, 3, 3)``."""
+        b, c, h, w = input.shape
+        dtype = compute_dtype(input)
+        k, r_wc = k.to(input.device, dtype), r_wc.to(input.device, dtype)
         mode = _resample_mode(flags["resample"], ("bilinear", "nearest"))
         if mode == "bilinear" and size[1] == 2 * size[0]:
-            k, r_wc = _camera_from_projection(proj, (h, w))
             equi, _ = perspective_to_equirect(input.to(dtype).unsqueeze(1), k.unsqueeze(1), r_wc.unsqueeze(1),
                                               size[0])
             return equi.to(input.dtype)
+        check_rotation(r_wc, "R_wc")  # the stitch checks its cameras; this path reads them directly
+        _check_intrinsics(k.unsqueeze(1))
         dirs = equirect_dirs(size[0], input.device, dtype).view(1, -1, 3)
-        pix = dirs @ proj.transpose(1, 2)  # (B, H W, 3) homogeneous pixels
+        pix = dirs @ (k @ r_wc).transpose(1, 2)  # (B, H W, 3) homogeneous pixels
         front = pix[..., 2] > 0
         z = torch.where(front, pix[..., 2], torch.ones_like(pix[..., 2]))
         grid = torch.stack([(2 * pix[..., 0] / z + 1) / w - 1, (2 * pix[..., 1] / z + 1) / h - 1], -1)
@@ -226,11 +239,44 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
                             padding_mode="zeros", align_corners=False)
         return out.to(input.dtype)
 
+    def inverse(self, input: Tensor, params: dict[str, Tensor] | None = None,
+                cameras: tuple[Tensor, Tensor] | None = None, size: tuple[int, int] | None = None,
+                **kwargs: Any) -> Tensor:
+        """Project views back onto a panorama (zeros outside them).
+
+        With ``cameras = (K, R_wc)`` (each ``(B, 3, 3)``, as a ``return_camera=True`` call returns them) and the
+        panorama ``size = (H, W)``, the views are projected by those cameras and nothing recorded on the module
+        is read: the thread-safe form for a module shared by threads. Otherwise kornia's ``inverse``: of
+        ``params`` if given (also thread-safe), else of the last call.
+        """
+        if cameras is None:
+            if size is not None:
+                raise TypeError("size is taken with cameras only; with params the panorama's size is recorded")
+            return super().inverse(input, params=params, **kwargs)
+        if params is not None or kwargs:
+            raise TypeError("inverse takes cameras or params (and kornia's overrides), not both")
+        views = self.transform_tensor(check_float(input, "input"))
+        if not (isinstance(cameras, tuple | list) and len(cameras) == 2):
+            raise TypeError("cameras must be (K, R_wc), each (B, 3, 3)")
+        k, r_wc = (check_float(t, n) for t, n in zip(cameras, ("K", "R_wc"), strict=True))
+        b = views.shape[0]
+        if k.shape != (b, 3, 3) or r_wc.shape != (b, 3, 3):
+            raise ValueError(f"cameras must be (K, R_wc), each ({b}, 3, 3) like the views, got "
+                             f"{tuple(k.shape)} and {tuple(r_wc.shape)}")
+        if not (isinstance(size, tuple | list) and len(size) == 2 and check_size(size[0], "size[0]") * 2 == size[1]):
+            raise ValueError(f"inverse with cameras needs the panorama size=(H, 2H), got {size!r}")
+        size = (size[0], size[1])
+        return self._project_back(views, k, r_wc, size, self.flags)
+
     def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Any:
+        if params is None:
+            # Drawn here and kept local: the cameras returned are this call's own, whatever another thread
+            # sharing the module records in self._params meanwhile.
+            params = self.forward_parameters(self.transform_tensor(self.__unpack_input__(input)).shape)
         views = super().forward(input, params=params, **kwargs)
         if not self.return_camera:
             return views
-        return (views, *self.camera())
+        return (views, *self.camera({**params, **{n: v for n, v in kwargs.items() if n in params}}))
 
     def transform_boxes(self, *args: Any, **kwargs: Any) -> Any:
         raise NotImplementedError("Boxes cannot follow a perspective view of a panorama: its recorded "
