@@ -60,7 +60,9 @@ def small_blocks(monkeypatch):
 def test_shapes_down_to_1x2(fn) -> None:
     levels = fn(torch.rand(2, 5, 16, 32))
     assert [tuple(t.shape) for t in levels] == [(2, 5, 16 >> k, 32 >> k) for k in range(5)]
-    assert [tuple(t.shape[-2:]) for t in fn(torch.rand(1, 1, 12, 24))] == [(12, 24), (6, 12), (3, 6)]
+    # the baselines stop at the first odd height; the pole-aware levels go on at ceil(h / 2) rows
+    tail = [(2, 4), (1, 2)] if fn is pole_aware_pyramid else []
+    assert [tuple(t.shape[-2:]) for t in fn(torch.rand(1, 1, 12, 24))] == [(12, 24), (6, 12), (3, 6), *tail]
     one = torch.rand(1, 3, 1, 2)
     assert len(fn(one)) == 1 and fn(one)[0] is one  # a 1x2 map is its own pyramid
     assert len(fn(torch.rand(1, 3, 16, 32), levels=2)) == 2
@@ -310,11 +312,58 @@ def test_cube_texel_solid_angles_within_a_block_are_close() -> None:
 
 
 def test_non_power_of_two_height() -> None:
-    """96 rows: the bulk's blocks need padding (48 rows), the chain stops at the odd height 3."""
+    """96 rows: the bulk's blocks need padding (48 rows); below the odd height 3, levels of ceil(h / 2) rows."""
     x = env_map(caps_env, 96)
     ours = pole_aware_pyramid(x.float())
-    assert [t.shape[-2] for t in ours] == [96, 48, 24, 12, 6, 3]
+    assert [t.shape[-2] for t in ours] == [96, 48, 24, 12, 6, 3, 2, 1]
     for k in range(1, len(ours)):
-        hk = 96 >> k
+        hk = ours[k].shape[-2]
         rows = sorted({0, 1, 2, hk // 3, hk // 2} & set(range(hk)))
         assert psnr(ours[k][..., rows, :], brute_force_level(x, k, rows=rows)) > 40, k
+
+
+@pytest.mark.parametrize("height", [97, 75, 45])
+def test_odd_heights_get_every_level_of_the_same_kernel(height) -> None:
+    """Odd heights used to stop the chain at level 0: their levels are ceil(H / 2^k) rows of the same kernel
+    K_k, as accurate against the direct sum as the halving chains (> 40 dB, as above), and a constant map stays
+    constant to float64 rounding (each texel divided by its own kernel mass)."""
+    x = env_map(caps_env, height)
+    ours = pole_aware_pyramid(x)
+    assert [t.shape[-2] for t in ours] == mip.level_heights(height)
+    assert ours[1].shape[-2] == (height + 1) // 2 and ours[-1].shape[-2:] == (1, 2)
+    for k in range(1, len(ours)):
+        hk = ours[k].shape[-2]
+        rows = sorted({0, 1, 2, hk // 3, hk // 2, hk - 1} & set(range(hk)))
+        assert psnr(ours[k][..., rows, :], brute_force_level(x, k, rows=rows)) > 40, k
+    ones = pole_aware_pyramid(torch.full((1, 1, height, 2 * height), 3.0, dtype=torch.float64))
+    assert all((t - 3).abs().max() < 1e-13 for t in ones)
+
+
+@pytest.mark.parametrize("hp", [33, 65])
+def test_odd_step_is_the_exact_discrete_kernel(hp) -> None:
+    """One step from an odd level, against the dense float64 vMF sum over every source texel: exact (1e-9,
+    the vertical tail beyond 4.5 sigma) on the rows with per-pair weights, and elsewhere within the separable
+    bulk's approximation, as the halving step is on white noise of one row more (the same output rows)."""
+    h = (hp + 1) // 2
+    kappa = mip._kappa_step(2 * hp, 1, 2, 0.5)
+    x = torch.rand(2, hp, 2 * hp, generator=torch.Generator().manual_seed(hp), dtype=torch.float64)
+    ref = (x.reshape(2, -1) @ torch.as_tensor(mip._dense_cpu(hp, h, kappa))).view(2, h, 2 * h)
+    out = mip._resample_step(x, h, kappa)
+    pole = mip._resample_plan_cpu(hp, h, kappa).pole
+    assert 1 <= pole < h // 2
+    err = (out - ref).abs()
+    assert err[:, :pole].max() < 1e-9 and err[:, h - pole :].max() < 1e-9
+    even = torch.rand(2, hp + 1, 2 * hp + 2, generator=torch.Generator().manual_seed(hp), dtype=torch.float64)
+    halving = (mip._step(even, kappa) - (even.reshape(2, -1) @ torch.as_tensor(
+        mip._dense_cpu(hp + 1, h, kappa))).view(2, h, 2 * h)).abs().max()
+    assert 1e-4 < err.max() < 1.5 * halving < 0.015
+
+
+@pytest.mark.parametrize("hp", [9, 33])
+def test_odd_step_gradcheck(hp) -> None:
+    """float64 gradcheck of the resampling step: all rows exact (9 -> 5), and pole rows with the bulk (33 -> 17)."""
+    h = (hp + 1) // 2
+    kappa = mip._kappa_step(2 * hp, 1, 2, 0.5)
+    x = torch.rand(1, hp, 2 * hp, generator=torch.Generator().manual_seed(2), dtype=torch.float64,
+                   requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: mip._resample_step(t, h, kappa), (x,), fast_mode=True)

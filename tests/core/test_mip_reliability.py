@@ -20,8 +20,9 @@ from torchenv.core.mip import (
 from torchenv.core.sampling import RadialSample
 
 TOL = 1e-4  # as tests/test_onnx.py
-DEVICE_CACHES = ("_plan", "_dense", "_graph_plan")  # tensors: must stay empty while a graph is captured
-HOST_CACHES = ("_plan_cpu", "_dense_cpu", "_graph_plan_cpu")  # float64 numpy tables
+# tensors: must stay empty while a graph is captured
+DEVICE_CACHES = ("_plan", "_dense", "_graph_plan", "_resample_plan", "_real_dft")
+HOST_CACHES = ("_plan_cpu", "_dense_cpu", "_graph_plan_cpu", "_resample_plan_cpu", "_real_dft_cpu")  # numpy
 
 
 def _caches(names: tuple[str, ...]) -> list:
@@ -65,7 +66,7 @@ def _export_and_check(tmp_path, height: int, batches: tuple[int, ...], dynamic: 
         got = run_onnx(path, x)
         with torch.no_grad():
             want = module(x)
-        assert len(got) == len(want) == height.bit_length()
+        assert len(got) == len(want) == len(mip.level_heights(height))
         for g, w in zip(got, want, strict=True):
             assert type(w) is torch.Tensor and g.shape == tuple(w.shape)
             assert np.isfinite(g).all()
@@ -75,6 +76,25 @@ def _export_and_check(tmp_path, height: int, batches: tuple[int, ...], dynamic: 
 def test_pyramid_exports_at_64x128(tmp_path) -> None:
     """Both row steps (levels 1, 2: the exact rows and the bulk) and the dense small levels, dynamic batch."""
     _export_and_check(tmp_path, 64, (2, 1, 3), dynamic=True)
+
+
+def test_pyramid_exports_at_an_odd_height(tmp_path) -> None:
+    """66 rows: 33 is odd, so level 2 (17 rows, exact pole rows and the bulk) is the resampling step, in real
+    DFT matmuls; then the dense small levels."""
+    _export_and_check(tmp_path, 66, (1,), dynamic=False)
+
+
+@pytest.mark.parametrize("height", [75, 33])
+def test_odd_steps_graph_path_matches_eager(height: int, graph_mode, monkeypatch) -> None:
+    """The resampling step's captured-graph arithmetic (real DFT matmuls) gives the eager FFT path's levels."""
+    x = torch.rand(2, 3, height, 2 * height, generator=torch.Generator().manual_seed(height), dtype=torch.float64)
+    graph = pole_aware_pyramid(x)
+    monkeypatch.setattr(mip, "_graph_mode", lambda: False)
+    _clear_caches()
+    eager = pole_aware_pyramid(x)
+    assert len(graph) == len(mip.level_heights(height))
+    for g, e in zip(graph, eager, strict=True):
+        assert g.shape == e.shape and (g - e).abs().max() < 1e-12
 
 
 def test_pyramid_exports_at_512x1024(tmp_path) -> None:

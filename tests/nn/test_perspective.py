@@ -257,3 +257,56 @@ def test_cuda_matches_cpu():
     cpu = equirect_to_perspective(env, rot, 110.0, (12, 16))
     gpu = equirect_to_perspective(env.cuda(), rot.cuda(), 110.0, (12, 16))
     assert torch.allclose(gpu.cpu(), cpu, rtol=0, atol=1e-4)
+
+
+# --------------------------------------------------------------------------------------------- every height
+
+
+@pytest.fixture(scope="module")
+def noise_views() -> dict[int, tuple[Tensor, Tensor, Tensor]]:
+    """For each height: 8 x 8 views (fov 90, 96 random directions) of 4 channels of uniform white noise, their
+    point-sampled views, and the supersampled truth (the mean of 16 x 16 bilinear lookups of the map at
+    sub-pixel rays: the box-filtered pixel)."""
+    g = torch.Generator().manual_seed(1)
+    yaw = torch.rand(96, generator=g) * 360
+    pitch = torch.rad2deg(torch.asin(torch.rand(96, generator=g) * 1.8 - 0.9))
+    rot = rotation_from_angles(yaw, pitch, torch.zeros(96))
+    sub = _rays(rot, 90.0, (8, 8), 16).float()
+    out = {}
+    for height in (256, 255, 250, 125, 97):
+        x = torch.rand(1, 4, height, 2 * height, generator=torch.Generator().manual_seed(height)) - 0.5
+        truth = radial_sample(x, sub, "bilinear").view(96, 4, 8, 16, 8, 16).mean((3, 5))
+        out[height] = (equirect_to_perspective(x, rot, 90.0, (8, 8)),
+                       equirect_to_perspective(x, rot, 90.0, (8, 8), "bilinear"), truth)
+    return out
+
+
+def test_every_height_is_antialiased_alike(noise_views):
+    """Views of 255, 250, 125 or 97 rows were point samples (std 0.19 against 0.015: the pyramid stopped at the
+    first odd height); now every height is filtered alike.
+
+    White noise of one variance per texel has a variance per steradian proportional to the texel's solid angle,
+    ``1 / H^2``; a pixel of a fixed angular footprint averages it, so its std scales as ``1 / H``: ``std H / 256``
+    is the same for every height. Tolerance 8%: the estimate (4 x 96 views of 64 pixels) varies by about 2%
+    between seeds, the trilinear blend by a few % with the fractional level (it differs between heights);
+    unfiltered views are 13x off.
+    """
+    scaled = {h: float(v.std()) * h / 256 for h, (v, _, _) in noise_views.items()}
+    for h, s in scaled.items():
+        assert abs(s / scaled[256] - 1) < 0.08, (h, s, scaled[256])
+    for h, (_, point, _) in noise_views.items():  # the failure the tolerance separates
+        assert float(point.std()) * h / 256 > 3 * scaled[256]
+
+
+def test_every_height_is_as_close_to_the_supersampled_view(noise_views):
+    """Against the box-filtered truth, the relative RMS error of every height's view is that of H = 256 (0.5:
+    the level's Gaussian is not a box, the bias was fitted on smooth detail), within 10% of it; point sampling
+    is 4x to 10x off."""
+    def rel(v: Tensor, truth: Tensor) -> float:
+        return float((v - truth).pow(2).mean().sqrt() / truth.std())
+
+    ref = rel(noise_views[256][0], noise_views[256][2])
+    assert 0.3 < ref < 0.7
+    for h, (v, point, truth) in noise_views.items():
+        assert rel(v, truth) < 1.1 * ref, (h, rel(v, truth), ref)
+        assert rel(point, truth) > 3.5, h

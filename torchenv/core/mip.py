@@ -1,9 +1,10 @@
 r"""Mip pyramids of environment maps: pole-aware equirect pyramids and cube-map mip chains.
 
-Level ``k`` of an equirect map ``(B, C, H, 2H)`` is ``(B, C, H / 2^k, 2H / 2^k)``. A 2x2 box chain is wrong for
-a radial map: a texel near a pole covers a thin sliver of the sphere, so the box keeps far too much detail
-there (and the footprint is a wedge, not a disc). :func:`pole_aware_pyramid` makes level ``k`` the map filtered
-by one isotropic kernel of constant angular size, a spherical Gaussian (von Mises-Fisher)
+Level ``k`` of an equirect map ``(B, C, H, 2H)`` is ``(B, C, h_k, 2 h_k)``, ``h_k = ceil(H / 2^k)`` (``H / 2^k``
+while ``H`` halves exactly). A 2x2 box chain is wrong for a radial map: a texel near a pole covers a thin sliver of
+the sphere, so the box keeps far too much detail there (and the footprint is a wedge, not a disc).
+:func:`pole_aware_pyramid` makes level ``k`` the map filtered by one isotropic kernel of constant angular size, a
+spherical Gaussian (von Mises-Fisher)
 
 .. math::
 
@@ -42,6 +43,9 @@ How the fast path gets it in ``O(log W)`` per texel (row FFTs; no loop over the 
   sigma_{k-1}^2``). Level 1 is exact up to the separable bulk; coarser levels differ from the one-pass
   kernel by the resampling of the intermediate level, which ``sigma = 0.5`` keeps small (see the benchmark).
   Levels of <= 8 rows are one dense step from the last level of >= 64 rows (or from level 0).
+* **Odd heights** have no stride 2: a level of ``h_{k-1}`` odd rows goes to ``ceil(h_{k-1} / 2)`` rows by the
+  same kernel sampled at the new texel centres (:func:`_resample_step`): the rows' von Mises kernels as Fourier
+  series, their spectra folded onto the output's columns, the same exact pole rows and separable bulk.
 
 :func:`naive_pyramid` (2x2 average chain) and :func:`sin_weighted_pyramid` (rows weighted by ``sin`` of the
 colatitude, no horizontal widening, as OpenImageIO's ``maketx --envlatl``) are the baselines.
@@ -66,6 +70,7 @@ from torchenv.core.finite import check_finite
 __all__ = [
     "pole_aware_pyramid",
     "PoleAwareMipPyramid",
+    "level_heights",
     "naive_pyramid",
     "sin_weighted_pyramid",
     "cube_mip_chain",
@@ -444,6 +449,206 @@ def _step_graph(x: Tensor, kappa: float) -> Tensor:
     return torch.matmul(spec.reshape(nbc, h, 2 * (h + 1)), g.idft)
 
 
+# --------------------------------------------------------------------------------------------- any output size
+
+
+@dataclass
+class _ResamplePlan:
+    """Tables of :func:`_resample_step`, a level of ``hp`` rows to one of any ``h`` rows (``ceil(hp / 2)`` for
+    odd ``hp``): float64 numpy in the host plan, tensors in the device plan.
+
+    The fold takes frequency ``n = rho + t W_out`` (``|n| <= N``) of a row to output frequency ``rho = 0 ... h``:
+    ``idx`` / ``sign`` read it from the row's ``rfft`` (``sign = -1``: the conjugate of bin ``W_in - n``).
+    """
+
+    pole: int  # rows per pole with exact per-pair weights; == h when every row is exact
+    exact_src: int  # source rows the exact north rows read (the south ones mirror them)
+    idx: Any  # (h + 1, T) int64: rfft bin of each folded frequency (0 where padding)
+    sign: Any  # (h + 1, T): +1, or -1 for a conjugated bin
+    ex_re: Any  # (h + 1, exact_src 2 T, pole): exact rows' pair weights times kernel spectra times fold phases,
+    ex_im: Any  # as the matrices of G_re and G_im (see _resample_step)
+    v_idx: Any  # (h - 2 pole, V) int64 or None: source rows of the bulk's vertical pass
+    v_w: Any  # (h - 2 pole, V): their weights (0 where padding)
+    b_re: Any  # (h - 2 pole, h + 1, T): the bulk rows' kernel spectra times fold phases
+    b_im: Any
+    norm: Any  # (h, 2 h): each output texel's kernel mass, sum_d K omega (a constant map stays constant)
+
+
+def _vm_spectrum(kappa_h: np.ndarray, n_max: int) -> np.ndarray:
+    """Fourier coefficients ``Q_n``, ``n = 0 ... n_max``, of ``q(phi) = exp(kappa_h (cos phi - 1))`` (``(..., n_max
+    + 1)``; ``e^-k I_n(k)``), by the DFT of ``q`` at ``M >= 2 n_max + 2`` points: the aliased terms
+    ``Q_{M - n}`` are below ``Q_{n_max}``, which :func:`_resample_plan_cpu` takes negligible."""
+    m = 1 << max(3, math.ceil(math.log2(2 * n_max + 2)))
+    half = np.sin(np.arange(m, dtype=np.float64) * (math.pi / m))  # sin(phi / 2)
+    q = np.exp(-2.0 * kappa_h[..., None] * half * half)
+    return np.fft.rfft(q, axis=-1).real[..., : n_max + 1] / m
+
+
+@constant_cache(maxsize=16)
+def _resample_plan_cpu(hp: int, h: int, kappa: float) -> _ResamplePlan:
+    """Float64 numpy tables of one step from ``hp`` to ``h`` rows (see :func:`_resample_step`)."""
+    w_in, w_out = 2 * hp, 2 * h
+    src_theta = (np.arange(hp, dtype=np.float64) + 0.5) * (math.pi / hp)
+    out_theta = (np.arange(h, dtype=np.float64) + 0.5) * (math.pi / h)
+    omega = _solid_angle(hp)
+    reach = _TAIL / math.sqrt(kappa)  # vertical reach, radians
+    # Q_n ~ exp(-n^2 / 2 kappa'): below 1e-17 of Q_0 past sqrt(80 kappa') (kappa' <= kappa).
+    n_max = math.ceil(math.sqrt(80.0 * kappa)) + 2
+    t_lo, t_hi = -((n_max + h) // w_out) - 1, n_max // w_out + 1
+    rho = np.arange(h + 1)[:, None]
+    n = rho + np.arange(t_lo, t_hi + 1)[None, :] * w_out  # (h + 1, T)
+    keep = np.abs(n) <= n_max
+    cols = keep.any(0)
+    n, keep = n[:, cols], keep[:, cols]
+    m = np.mod(n, w_in)
+    conj = m > hp
+    idx = np.where(keep, np.where(conj, w_in - m, m), 0)
+    sign = np.where(conj, -1.0, 1.0)
+    # Source centres sit half a source texel right of the DFT's sample points, output centres half an output texel.
+    phase = np.exp(1j * math.pi * n * (1.0 / w_out - 1.0 / w_in)) * keep
+    absn = np.where(keep, np.abs(n), 0)
+
+    def vertical(ti: np.ndarray, tr: np.ndarray) -> np.ndarray:
+        s = np.sin(0.5 * (tr - ti))
+        return np.exp(-2.0 * kappa * s * s)  # exp(kappa (cos(tr - ti) - 1))
+
+    def ones_spectrum(spec: np.ndarray) -> np.ndarray:
+        """Folded spectra ``(..., h + 1)`` of a constant row of ones: only bins ``n = 0 mod W_in`` are non-zero."""
+        at_zero = keep & (m == 0)
+        return w_in * (spec[..., absn] * phase * at_zero).sum(-1)
+
+    taps = math.ceil(reach / (math.pi / hp)) + 1
+    pole = h if h <= _SMALL else max(_POLE_ROWS, math.ceil(taps / 2))
+    if 2 * pole >= h:
+        pole = h
+    exact_src = hp if pole == h else min(hp, math.ceil((out_theta[pole - 1] + reach) / (math.pi / hp)) + 1)
+    ti, tr = out_theta[:pole, None], src_theta[None, :exact_src]
+    a = vertical(ti, tr) * omega[:exact_src]  # (pole, src)
+    spec = _vm_spectrum(kappa * np.sin(ti) * np.sin(tr), n_max)  # (pole, src, n_max + 1)
+    w = a[..., None, None] * spec[..., absn] * phase  # (pole, src, h + 1, T)
+    norm = np.zeros((h, w_out))
+    norm_spec = ones_spectrum(a[..., None] * spec).sum(1)  # (pole, h + 1)
+    norm[:pole] = np.fft.irfft(norm_spec, n=w_out, axis=-1) * w_out
+    norm[h - pole :] = norm[:pole][::-1]
+    # Real matrices of the complex products: G = sum (X_re + i X_im) (w_re + i w_im) over source rows and folds,
+    # as [X_re | X_im] @ [w_re; -w_im] and [X_re | X_im] @ [w_im; w_re], one matmul per frequency.
+    def layout(arr: np.ndarray) -> np.ndarray:  # (pole, src, h + 1, 2 T) -> (h + 1, src 2 T, pole)
+        return np.ascontiguousarray(arr.transpose(2, 1, 3, 0).reshape(h + 1, -1, pole))
+
+    ex_re = layout(np.concatenate([w.real, -w.imag], -1))
+    ex_im = layout(np.concatenate([w.imag, w.real], -1))
+    if pole == h:
+        return _ResamplePlan(pole, exact_src, idx, sign, ex_re, ex_im, None, None, None, None, norm)
+    # Separable bulk (as in _plan_cpu): a vertical pass weighted by the pairs' row-kernel masses, then one row
+    # kernel of concentration kappa sin^2 t_c per output row.
+    ti = out_theta[pole : h - pole, None]
+    first = np.clip(np.floor((ti[:, 0] - reach) / (math.pi / hp) - 0.5).astype(np.int64), 0, hp - 1)
+    v_idx = first[:, None] + np.arange(2 * taps + 2)[None, :]
+    valid = (v_idx < hp) & (np.abs(src_theta[np.minimum(v_idx, hp - 1)] - ti) <= reach)
+    v_idx = np.minimum(v_idx, hp - 1)
+    tr = src_theta[v_idx]
+    b = np.where(valid, vertical(ti, tr) * omega[v_idx] * _i0e(kappa * np.sin(ti) * np.sin(tr)), 0.0)
+    b = b / b.sum(-1, keepdims=True)
+    spec = _vm_spectrum(kappa * np.sin(ti[:, 0]) ** 2, n_max)  # (bulk, n_max + 1)
+    c = spec[:, absn] * phase  # (bulk, h + 1, T)
+    norm[pole : h - pole] = np.fft.irfft(ones_spectrum(spec), n=w_out, axis=-1) * w_out
+    return _ResamplePlan(pole, exact_src, idx, sign, ex_re, ex_im, v_idx, b, c.real, c.imag, norm)
+
+
+@_device_cache(maxsize=16)
+def _resample_plan(hp: int, h: int, kappa: float, device: torch.device, dtype: torch.dtype) -> _ResamplePlan:
+    p = _resample_plan_cpu(hp, h, kappa)
+    mv = _to_tensors(device, dtype)
+
+    def ints(a: np.ndarray | None) -> Tensor | None:
+        return None if a is None else torch.as_tensor(np.ascontiguousarray(a, dtype=np.int64), device=device)
+
+    return _ResamplePlan(p.pole, p.exact_src, ints(p.idx), mv(p.sign), mv(p.ex_re), mv(p.ex_im), ints(p.v_idx),
+                         mv(p.v_w), mv(p.b_re), mv(p.b_im), mv(p.norm))
+
+
+@constant_cache(maxsize=16)
+def _real_dft_cpu(hp: int, h: int) -> tuple[np.ndarray, ...]:
+    """Real DFT tables for captured graphs (no complex tensors in ONNX): ``rfft`` of rows of ``2 hp`` as
+    ``x @ cos, x @ sin`` ``(2 hp, hp + 1)``, and ``W_out irfft`` to ``2 h`` columns as ``F_re @ a + F_im @ b``
+    ``(h + 1, 2 h)``."""
+    w_in, w_out = 2 * hp, 2 * h
+    ang = (np.outer(np.arange(w_in), np.arange(hp + 1)) % w_in) * (2.0 * math.pi / w_in)
+    ang2 = (np.outer(np.arange(h + 1), np.arange(w_out)) % w_out) * (2.0 * math.pi / w_out)
+    alpha = np.where((np.arange(h + 1) == 0) | (np.arange(h + 1) == h), 1.0, 2.0)[:, None]
+    b = -alpha * np.sin(ang2)
+    b[[0, h]] = 0.0  # irfft ignores the imaginary parts at DC and Nyquist
+    return np.cos(ang), -np.sin(ang), alpha * np.cos(ang2), b
+
+
+@_device_cache(maxsize=16)
+def _real_dft(hp: int, h: int, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, ...]:
+    mv = _to_tensors(device, dtype)
+    return tuple(mv(a) for a in _real_dft_cpu(hp, h))
+
+
+def _resample_step(x: Tensor, h: int, kappa: float) -> Tensor:
+    r"""One level ``(N, hp, 2 hp) -> (N, h, 2 h)`` for any ``h``: the vMF of concentration ``kappa`` sampled at
+    the texel centres of an ``h``-row map (levels of odd maps, ``h = ceil(hp / 2)``, where no stride 2 exists).
+
+    Each row pair ``(i, r)`` (output row, source row) convolves source row ``r`` with the von Mises row kernel
+    ``q(phi) = exp(kappa sin t_i sin t_r (cos phi - 1))`` and evaluates it at the output longitudes: with ``Q_n``
+    its Fourier coefficients and ``X`` the row's DFT, ``S(phi_j) = sum_n Q_n X_n e^{i n phi_j}`` (``X`` periodic
+    in ``n``, the half-texel centre offsets as phases), sampled at ``2 h`` points by folding ``n`` modulo ``2 h``
+    (``|n| <= N``, where ``Q_n`` is below ``1e-17 Q_0``). The pole rows take exact per-pair weights and the rest
+    the separable bulk of :func:`_step` (one vertical pass, one row kernel per row). Each texel is divided by
+    its own kernel mass (the same sum of a map of ones, in float64): a constant map stays constant.
+    """
+    nbc, hp = x.shape[0], int(x.shape[1])
+    graph = _graph_mode()
+    p = _resample_plan(hp, h, kappa, x.device, x.dtype)
+    taps = p.idx.shape[1]
+    if graph:
+        fc, fs, ic, is_ = _real_dft(hp, h, x.device, x.dtype)
+
+    def spectra(rows: Tensor) -> tuple[Tensor, Tensor]:  # (N, r, 2 hp) -> rfft real, imaginary (N, r, hp + 1)
+        if graph:
+            return rows @ fc, rows @ fs
+        s = torch.fft.rfft(rows, dim=-1)
+        return s.real, s.imag
+
+    def folded(re: Tensor, im: Tensor, k: int) -> tuple[Tensor, Tensor]:  # fold column k: (N, r, h + 1)
+        i = p.idx[:, k]
+        return re[..., i], im[..., i] * p.sign[:, k]
+
+    def exact(rows: Tensor) -> tuple[Tensor, Tensor]:  # (N, exact_src, 2 hp) -> (N, pole, h + 1) twice
+        re, im = spectra(rows)
+        # Every folded bin of every source row, [re | im] (N, src, h + 1, 2 T), as (h + 1, N, src 2 T).
+        x_all = torch.cat([re[..., p.idx], im[..., p.idx] * p.sign], -1).permute(2, 0, 1, 3).reshape(
+            h + 1, nbc, -1)
+        return (torch.bmm(x_all, p.ex_re).permute(1, 2, 0), torch.bmm(x_all, p.ex_im).permute(1, 2, 0))
+
+    if p.pole == h:
+        f_re, f_im = exact(x)
+    else:
+        s = p.exact_src
+        n_re, n_im = exact(x[:, :s])
+        s_re, s_im = exact(x[:, hp - s :].flip(1))
+        y = None
+        for v in range(p.v_idx.shape[1]):  # the banded vertical pass, one tap at a time
+            t = x[:, p.v_idx[:, v]] * p.v_w[:, v, None]
+            y = t if y is None else y + t
+        re, im = spectra(y)
+        b_re = b_im = None
+        for k in range(taps):
+            gr, gi = folded(re, im, k)
+            cr, ci = p.b_re[..., k], p.b_im[..., k]  # (bulk, h + 1)
+            a, b = gr * cr - gi * ci, gi * cr + gr * ci
+            b_re, b_im = (a, b) if b_re is None else (b_re + a, b_im + b)
+        f_re = torch.cat([n_re, b_re, s_re.flip(1)], 1)
+        f_im = torch.cat([n_im, b_im, s_im.flip(1)], 1)
+    if graph:
+        out = f_re @ ic + f_im @ is_
+    else:
+        out = torch.fft.irfft(torch.complex(f_re, f_im), n=2 * h, dim=-1) * (2 * h)
+    return out / p.norm
+
+
 # --------------------------------------------------------------------------------------------- small levels
 
 
@@ -465,25 +670,43 @@ def _dense(h_src: int, h_out: int, kappa: float, device: torch.device, dtype: to
 # --------------------------------------------------------------------------------------------- pyramids
 
 
-def _level_count(height: int, levels: int | None) -> int:
-    """Levels while the height halves exactly (down to 1 x 2 for a power of two)."""
-    n, h = 1, height
-    while h % 2 == 0:
-        h //= 2
-        n += 1
+def level_heights(height: int) -> list[int]:
+    """Rows of the levels of :func:`pole_aware_pyramid`: ``ceil(H / 2^k)`` down to 1.
+
+    Example:
+        >>> level_heights(256)[:3], level_heights(97)
+        ([256, 128, 64], [97, 49, 25, 13, 7, 4, 2, 1])
+    """
+    out = [height]
+    while out[-1] > 1:
+        out.append((out[-1] + 1) // 2)
+    return out
+
+
+def _level_count(height: int, levels: int | None, exact_halving: bool = True) -> int:
+    """Levels while the height halves exactly (down to 1 x 2 for a power of two), or with ``exact_halving=False``
+    all :func:`level_heights`."""
+    if exact_halving:
+        n, h = 1, height
+        while h % 2 == 0:
+            h //= 2
+            n += 1
+    else:
+        n = len(level_heights(height))
     if levels is None:
         return n
     if isinstance(levels, bool) or not isinstance(levels, int) or levels < 1:
         raise ValueError(f"levels must be None or an int >= 1, got {levels!r}")
     if levels > n:
-        raise ValueError(f"a map of height {height} has at most {n} levels (heights halving exactly), "
-                         f"got levels={levels}")
+        how = "heights halving exactly" if exact_halving else "heights ceil(H / 2^k) down to 1"
+        raise ValueError(f"a map of height {height} has at most {n} levels ({how}), got levels={levels}")
     return levels
 
 
-def _filtered_levels(tex: Tensor, height: int, levels: int | None, name: str, why: str) -> int:
+def _filtered_levels(tex: Tensor, height: int, levels: int | None, name: str, why: str,
+                     exact_halving: bool = True) -> int:
     """The checked level count; a map that will be filtered (more than level 0) must be finite (policy: finite)."""
-    n = _level_count(height, levels)
+    n = _level_count(height, levels, exact_halving)
     if n > 1:
         check_finite(tex, name, why)
     return n
@@ -505,12 +728,14 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
 
     Args:
         equi: ``(B, C, H, 2H)`` map, any channels; float16/bfloat16 are filtered in float32.
-        levels: number of levels including level 0 (the input itself); ``None``: all, down to ``(1, 2)`` when
-            ``H`` is a power of two (the chain stops at the first odd height otherwise).
+        levels: number of levels including level 0 (the input itself); ``None``: all, down to ``(1, 2)``.
         sigma: kernel standard deviation in level-``k`` texels (at every level).
 
     Returns:
-        list of ``(B, C, H / 2^k, 2H / 2^k)`` tensors, finest first, in the dtype of ``equi``.
+        list of ``(B, C, h_k, 2 h_k)`` tensors, ``h_k = ceil(H / 2^k)`` (:func:`level_heights`), finest first,
+        in the dtype of ``equi``. Any ``H``: the kernel is ``K_k`` at every level, sampled at the level's texel
+        centres; where a height is odd (no stride 2) the step is :func:`_resample_step`, so levels of, say,
+        ``H = 255`` are as filtered as those of ``H = 256``.
 
     Raises:
         NonFiniteError: ``equi`` has NaN or inf texels (and more than one level is asked for).
@@ -522,16 +747,18 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
     equi = check_equirect(equi, "equi")
     if not (isinstance(sigma, int | float) and 0.05 <= sigma <= 8):
         raise ValueError(f"sigma must be a number in [0.05, 8] (level-k texels), got {sigma!r}")
-    n = _filtered_levels(equi, equi.shape[-2], levels, "equi", "the pyramid's filters would spread them")
+    n = _filtered_levels(equi, equi.shape[-2], levels, "equi", "the pyramid's filters would spread them",
+                         exact_halving=False)
     b, c = equi.shape[:2]
     height = int(equi.shape[-2])  # a Python int under jit tracing too: it sizes the tables
+    heights = level_heights(height)
     if b == 0:  # an empty batch: empty levels
-        return [equi.new_zeros(0, c, height >> k, 2 * (height >> k)) for k in range(n)]
+        return [equi.new_zeros(0, c, hk, 2 * hk) for hk in heights[:n]]
     x = equi.to(compute_dtype(equi)).reshape(b * c, height, 2 * height)
     sigma = float(sigma)
     out, base, j = [equi], x, 0
     for k in range(1, n):
-        hk = height >> k
+        hk = heights[k]
         if hk <= _DENSE:
             # Small levels in one dense step from a level of <= 64 rows: no recursion error where every texel
             # is a large part of the sphere. Each output sums thousands of texels: in float64, so that a
@@ -539,10 +766,12 @@ def pole_aware_pyramid(equi: Tensor, levels: int | None = None, sigma: float = 0
             # drifted by 2e-5 on one CPU).
             m = _dense(int(base.shape[-2]), hk, _kappa_step(height, j, k, sigma), x.device, torch.float64)
             x = (base.reshape(b * c, -1).to(torch.float64) @ m).to(x.dtype).view(b * c, hk, 2 * hk)
-        else:
+        elif heights[k - 1] % 2 == 0:
             x = _step(x, _kappa_step(height, k - 1, k, sigma))
-            if hk >= _DENSE_SRC:
-                base, j = x, k
+        else:  # an odd level: no stride 2, the kernel sampled at the centres of ceil(h / 2) rows
+            x = _resample_step(x, hk, _kappa_step(height, k - 1, k, sigma))
+        if hk >= _DENSE_SRC:
+            base, j = x, k
         out.append(x.view(b, c, hk, 2 * hk).to(equi.dtype))
     return out
 

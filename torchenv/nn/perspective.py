@@ -48,7 +48,7 @@ from torch import Tensor, nn
 from torchenv._runtime import capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_equirect, check_float, check_memory, check_number, compute_dtype
 from torchenv.core.geometry import check_rotation, rotation_from_angles
-from torchenv.core.mip import pole_aware_pyramid
+from torchenv.core.mip import level_heights, pole_aware_pyramid
 from torchenv.core.sampling import PreparedTexture, Textures, radial_sample
 
 __all__ = [
@@ -231,14 +231,6 @@ def _level0(tex: Tensor | PreparedTexture, dirs: Tensor, mode: str) -> Tensor:
     return radial_sample(tex, dirs, mode)
 
 
-def _levels_available(height: int) -> int:
-    n = 1
-    while height % 2 == 0:
-        height //= 2
-        n += 1
-    return n
-
-
 # --------------------------------------------------------------------------------------------- views
 
 
@@ -318,7 +310,7 @@ def equirect_to_perspective(
     if top <= 0:  # finer than the map everywhere: plain bilinear, no pyramid
         return _level0(equi if prepared else levels[0], dirs, "bilinear")
     if is_map:
-        n = min(_levels_available(height), int(math.floor(top)) + 2 if math.isfinite(top) else 64)
+        n = min(len(level_heights(height)), int(math.floor(top)) + 2 if math.isfinite(top) else 64)
         levels = pole_aware_pyramid(levels[0], n)
     tex = equi if prepared else levels
     if isinstance(fov, Tensor):

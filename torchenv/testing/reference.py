@@ -276,20 +276,21 @@ def brute_force_level(
     omega(d)``: ``O(N_k N_0)``, for small maps (tests and the benchmark).
 
     Args:
-        equi: ``(B, C, H, 2H)``; ``H`` divisible by ``2^k``.
+        equi: ``(B, C, H, 2H)``, any ``H``.
         k: level, ``>= 0`` (0 returns the map in float64).
         sigma: as in :func:`~torchenv.core.mip.pole_aware_pyramid`.
         rows: only these output rows (all by default), for bigger maps.
         chunk: kernel entries evaluated at a time.
 
     Returns:
-        ``(B, C, H / 2^k, 2H / 2^k)`` float64 (``(B, C, len(rows), 2H / 2^k)`` with ``rows``).
+        ``(B, C, h_k, 2 h_k)`` float64, ``h_k = ceil(H / 2^k)`` as the pyramid's levels (``(B, C, len(rows),
+        2 h_k)`` with ``rows``).
     """
     equi = check_equirect(equi, "equi").double()
     b, c, height, width = equi.shape
-    if k < 0 or height % (2**k):
-        raise ValueError(f"level {k} needs H divisible by 2^{k}, got H = {height}")
-    hk = height // 2**k
+    if k < 0:
+        raise ValueError(f"level must be >= 0, got {k}")
+    hk = -(-height // 2**k)
     rows = list(range(hk)) if rows is None else list(rows)
     if k == 0:
         return equi[:, :, rows]
