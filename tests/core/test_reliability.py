@@ -22,11 +22,11 @@ from torchenv import (
     cube_sample,
     cube_to_equirect,
     equirect_to_cube,
-    native,
     pixel_lod,
     radial_sample,
     shade,
 )
+from torchenv._kernels import native
 from torchenv.augment import RandomEquirectRotation, perspective_view, rotate_equirect
 
 PATHS = ["native", "torch"]
