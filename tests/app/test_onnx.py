@@ -7,6 +7,8 @@ other sizes than the example's.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -17,6 +19,7 @@ from torch.export import Dim
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube
 from torchenv.core.sampling import CubeSample, RadialSample, _cube_atlas_border, _cube_border_ids
 from torchenv.export import MIN_OPSET, export_onnx, run_onnx
+from torchenv.light.irradiance import DiffuseIrradiance, _crossed_bound, _texel_tables
 
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
@@ -200,3 +203,43 @@ def test_export_onnx_file_handling(tmp_path) -> None:
         export_onnx(module, (x,), tmp_path / "old.onnx", opset=MIN_OPSET - 1)
     with pytest.raises(ValueError, match="takes 1 inputs"):
         run_onnx(path, x, x)
+
+
+# --------------------------------------------------------------------------------------------- lighting
+
+
+def test_exact_irradiance(tmp_path) -> None:
+    """``method="exact"`` in a graph: a fixed number of texels per normal (no ``nonzero``).
+
+    Checked against eager torch and against the closed form of a lit upper hemisphere, ``E(n) = (1 + n_y) / 2``
+    (zero and non-finite normals count as +Y), on other batches and normal images than the example's.
+    """
+    module = DiffuseIrradiance(method="exact")
+    sky = torch.cat([torch.ones(1, 3, 4, 16), torch.zeros(1, 3, 4, 16)], 2)
+    dyn = ({0: BATCH}, {0: BATCH, 1: ROWS, 2: COLS})
+    path = export_onnx(module, (torch.rand(2, 3, 8, 16), _dirs(RADIAL_EDGES, 2, 1)), tmp_path / "exact.onnx", dyn)
+    for batch, rows, cols in ((2, 1, 6), (3, 4, 5), (1, 0, 6)):
+        dirs = _dirs(RADIAL_EDGES, batch, rows)[..., :cols, :]
+        _check(path, module, torch.rand(batch, 3, 8, 16), dirs)
+        lit = _check(path, module, sky.expand(batch, -1, -1, -1), dirs)
+        unit = F.normalize(dirs.double(), dim=-1)
+        unit_y = torch.where((dirs != 0).any(-1) & dirs.isfinite().all(-1), unit[..., 1], 1.0)
+        np.testing.assert_allclose(lit, ((1 + unit_y) / 2).unsqueeze(1).expand(-1, 3, -1, -1), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("height", [1, 2, 4, 8, 16])
+def test_exact_irradiance_bound_holds_every_crossed_texel(height: int) -> None:
+    """The graph integrates ``_crossed_bound`` texels per normal: no normal may have more crossed ones.
+
+    Random normals, and those where the horizon meets the most texels: the poles (the horizon on the equator)
+    and the equator (the horizon through both polar rows), on texel centres and between them.
+    """
+    centre, sin_r, *_ = _texel_tables(height, torch.device("cpu"))
+    lon = torch.arange(8 * height + 1, dtype=torch.float64) * (math.pi / (8 * height))
+    col = torch.linspace(0, math.pi, 16 * height + 1, dtype=torch.float64)
+    col, lon = (t.reshape(-1) for t in torch.meshgrid(col, lon, indexing="ij"))
+    normals = torch.cat([torch.stack([col.sin() * lon.cos(), col.cos(), col.sin() * lon.sin()], -1),
+                         F.normalize(torch.randn(20000, 3, dtype=torch.float64), dim=-1)])
+    most = int(((normals @ centre.T).abs() <= sin_r).sum(1).max())
+    bound = _crossed_bound(height)
+    assert most <= bound <= max(most + 2, int(most * 1.3))  # holds every normal, and not wastefully loose

@@ -222,6 +222,28 @@ def _gauss(n: int, device: torch.device) -> tuple[Tensor, Tensor]:
     return (torch.tensor((x + 1) / 2, device=device), torch.tensor(w / 2, device=device))
 
 
+def _atan2(y: Tensor, x: Tensor) -> Tensor:
+    """``atan2`` of float64 ``y, x``; in an ONNX graph a float32 one refined by a Newton step in float64.
+
+    onnxruntime has no float64 ``Atan`` (nor ``Acos``). The step ``t += (y cos t - x sin t) / (x cos t + y sin t)``
+    turns an error ``e`` into ``tan(e) - e ~ e^3 / 3``: float64 rounding from float32's ``1e-7``. At the origin
+    (no direction to refine) the float32 value is kept.
+    """
+    if not torch.onnx.is_in_onnx_export():
+        return torch.atan2(y, x)
+    t = torch.atan2(y.float(), x.float()).to(y.dtype)
+    c, s = torch.cos(t), torch.sin(t)
+    den = x * c + y * s  # |(x, y)| cos(error) > 0 but at the origin
+    return torch.where(den > 0, t + (y * c - x * s) / torch.where(den > 0, den, 1.0), t)
+
+
+def _acos(u: Tensor) -> Tensor:
+    """``acos`` of float64 ``u`` in ``[-1, 1]``, as ``atan2(sqrt((1 - u)(1 + u)), u)`` in an ONNX graph."""
+    if not torch.onnx.is_in_onnx_export():
+        return torch.acos(u)
+    return _atan2(torch.sqrt((1 - u) * (1 + u)), u)
+
+
 def _crossed_integrals(n: Tensor, th0: Tensor, th1: Tensor, ph0: Tensor, dphi: float, nodes: int) -> Tensor:
     """``integral_texel max(0, n . w) dw`` for pairs of unit normals ``n (k, 3)`` and texels (``(k,)`` edges)."""
     nx, ny, nz = n.unbind(-1)
@@ -229,15 +251,15 @@ def _crossed_integrals(n: Tensor, th0: Tensor, th1: Tensor, ph0: Tensor, dphi: f
     off = r2 > 0
     rho = torch.where(off, torch.sqrt(torch.where(off, r2, 1.0)), 0.0)  # no inf gradient from sqrt(0)
     # Longitude of n; on the axis any value (b = 0 there). Double-where: no NaN gradient from atan2(0, 0).
-    phin = torch.where(off, torch.atan2(torch.where(off, nz, 1.0), torch.where(off, nx, 1.0)), 0.0)
+    phin = torch.where(off, _atan2(torch.where(off, nz, 1.0), torch.where(off, nx, 1.0)), 0.0)
     # Breakpoints in colatitude (no gradient: the integral does not depend on where the range is split).
     with torch.no_grad():
-        delta = torch.atan2(rho, ny.abs())  # the horizon touches colatitudes pi/2 -+ delta
+        delta = _atan2(rho, ny.abs())  # the horizon touches colatitudes pi/2 -+ delta
         sgn = torch.where(ny >= 0, 1.0, -1.0)
         cuts = [math.pi / 2 - delta, math.pi / 2 + delta]
         for edge in (ph0, ph0 + dphi):  # where the horizon crosses the texel's meridian edges
             q = nx * torch.cos(edge) + nz * torch.sin(edge)
-            cuts.append(torch.atan2(ny.abs(), -q * sgn))
+            cuts.append(_atan2(ny.abs(), -q * sgn))
         inner = torch.sort(torch.stack([torch.minimum(torch.maximum(c, th0), th1) for c in cuts], -1), -1).values
         pts = torch.cat([th0[:, None], inner, th1[:, None]], -1)  # (k, 6)
     a, b = pts[:, :-1, None], pts[:, 1:, None]  # (k, 5, 1) pieces
@@ -252,7 +274,7 @@ def _crossed_integrals(n: Tensor, th0: Tensor, th1: Tensor, ph0: Tensor, dphi: f
     ratio = torch.where(pos, -aa / torch.where(pos, bb, 1.0), 0.0)
     # Positive for |psi| < half. Detached: the integrand vanishes at +-half, so moving them changes nothing to
     # first order (Leibniz), and acos' infinite slope at +-1 stays out of the backward pass.
-    half = torch.where(pos, torch.acos(ratio), (aa > 0).to(aa.dtype) * math.pi).detach()
+    half = torch.where(pos, _acos(ratio), (aa > 0).to(aa.dtype) * math.pi).detach()
     # The texel's longitudes relative to n's, starting in [-pi, pi): its range meets [-half, half] and the next
     # turn [2pi - half, 2pi + half] (the range is at most pi wide).
     s0 = torch.remainder(ph0 - phin + math.pi, 2 * math.pi)[:, None, None] - math.pi
@@ -270,15 +292,52 @@ def _crossed_integrals(n: Tensor, th0: Tensor, th1: Tensor, ph0: Tensor, dphi: f
     return (phi_int * st * dtheta).sum((-1, -2))
 
 
+@constant_cache(maxsize=16)
+def _crossed_bound(height: int) -> int:
+    """The most texels that :func:`_exact_weights` can find crossed by the horizon of one unit normal.
+
+    A graph has no data-dependent shapes, so it integrates a fixed number of texels per normal: this bound.
+    Every unit normal ``n`` lies within ``delta`` (an angle) of a normal ``g`` of a grid over
+    ``colatitude in [0, pi/2] x longitude in [0, pi / W]``, which the map's mirror symmetries (north-south,
+    about a meridian through texel centres) and its turns by one texel extend to the sphere; then
+    ``|n . c - g . c| <= |n - g| <= delta`` for every texel centre ``c``, so each texel crossed for ``n``
+    (``|n . c| <= sin_r``) passes ``|g . c| <= sin_r + delta`` for ``g``. The grid's largest such count bounds
+    every normal's, within about 20% of the largest count found for random normals.
+    """
+    w = 2 * height
+    centre, sin_r, *_ = _texel_tables(height, torch.device("cpu"))
+    centre, sin_r = centre.detach().numpy(), sin_r.detach().numpy()
+    step = min(math.pi / (2 * height), 1.0) / 2  # half the smallest bounding radius: a tight bound
+    n_col, n_lon = math.ceil((math.pi / 2) / step), math.ceil((math.pi / w) / step)
+    col = (np.arange(n_col) + 0.5) * (math.pi / 2 / n_col)
+    lon = (np.arange(n_lon) + 0.5) * (math.pi / w / n_lon)
+    delta = (math.pi / 2 / n_col) / 2 + (math.pi / w / n_lon) / 2 + 1e-9  # + rounding of the dot products
+    col, lon = (a.reshape(-1) for a in np.meshgrid(col, lon, indexing="ij"))
+    grid = np.stack([np.sin(col) * np.cos(lon), np.cos(col), np.sin(col) * np.sin(lon)], -1)
+    most = 0
+    for lo in range(0, len(grid), 256):  # bounded memory: 256 normals x T texels at a time
+        most = max(most, int((np.abs(grid[lo:lo + 256] @ centre.T) <= sin_r + delta).sum(1).max()))
+    return min(most, height * w)
+
+
 def _exact_weights(n: Tensor, height: int) -> Tensor:
     """``(p, T)``: ``integral_texel max(0, n . w) dw`` of unit float64 normals ``(p, 3)`` for every texel."""
     centre, sin_r, moment, th0, th1, ph0 = _texel_tables(height, n.device)
     cos_c = n @ centre.T  # (p, T)
     wts = torch.where(cos_c > sin_r, n @ moment.T, 0.0)  # wholly above the horizon: n . integral w
     crossed = cos_c.abs() <= sin_r
+    dphi, nodes = math.pi / height, _gauss_nodes(height)
+    if capturing_graph():
+        # No nonzero in a graph (its size depends on the data): integrate the k texels of each normal nearest
+        # to crossing, which hold all its crossed ones (k bounds their count), and keep the crossed ones.
+        k = _crossed_bound(height)
+        t = torch.topk(sin_r - cos_c.abs(), k, dim=1).indices  # (p, k)
+        vals = _crossed_integrals(n.unsqueeze(1).expand(-1, k, -1).reshape(-1, 3), th0[t].reshape(-1),
+                                  th1[t].reshape(-1), ph0[t].reshape(-1), dphi, nodes)
+        return torch.where(crossed, torch.zeros_like(wts).scatter(1, t, vals.view(-1, k)), wts)
     i, t = crossed.nonzero(as_tuple=True)
     if i.numel():
-        vals = _crossed_integrals(n[i], th0[t], th1[t], ph0[t], math.pi / height, _gauss_nodes(height))
+        vals = _crossed_integrals(n[i], th0[t], th1[t], ph0[t], dphi, nodes)
         wts = wts.index_put((i, t), vals)
     return wts
 
