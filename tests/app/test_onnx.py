@@ -20,6 +20,7 @@ from torchenv.core.conversion import CubeToEquirect, EquirectToCube
 from torchenv.core.sampling import CubeSample, RadialSample, _cube_atlas_border, _cube_border_ids
 from torchenv.export import MIN_OPSET, export_onnx, run_onnx
 from torchenv.light.irradiance import DiffuseIrradiance, _crossed_bound, _texel_tables
+from torchenv.render.shading import DeferredShading, ShadingEnvironment
 
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
@@ -243,3 +244,41 @@ def test_exact_irradiance_bound_holds_every_crossed_texel(height: int) -> None:
     most = int(((normals @ centre.T).abs() <= sin_r).sum(1).max())
     bound = _crossed_bound(height)
     assert most <= bound <= max(most + 2, int(most * 1.3))  # holds every normal, and not wastefully loose
+
+
+def _plain_tensors(value) -> list:
+    """Every tensor held by ``value`` (dicts, lists, tuples, dataclass-like objects with ``__slots__``)."""
+    if isinstance(value, Tensor):
+        return [value]
+    if isinstance(value, dict):
+        return [t for v in value.values() for t in _plain_tensors(v)]
+    if isinstance(value, list | tuple):
+        return [t for v in value for t in _plain_tensors(v)]
+    if hasattr(value, "__slots__") or hasattr(value, "__dataclass_fields__"):
+        names = getattr(value, "__slots__", ()) or tuple(value.__dataclass_fields__)
+        return [t for n in names for t in _plain_tensors(getattr(value, n, None))]
+    return []
+
+
+@pytest.mark.parametrize("given", ["equirect", "cube"])
+def test_fresh_deferred_shading_with_materials(tmp_path, given: str) -> None:
+    """PBR shading of a module never called eagerly: its lighting is made outside the traced graph.
+
+    The environment keeps only real tensors (none of the tracer's), and shades eagerly afterwards exactly as a
+    fresh environment does.
+    """
+    maps = {"equirect": torch.rand(1, 3, 8, 16), "cube": _cube(1, 4)}
+    env = ShadingEnvironment(**{given: maps[given]})
+    opts = dict(roughness_levels=(0.0, 0.5, 1.0), lut_size=8)
+    module = DeferredShading(env, **opts)
+    n = F.normalize(torch.randn(2, 3, 4, 5), dim=1)
+    n[0, :, 0, :3] = torch.tensor([[0.0, 0, 0], [NAN, 0, 0], [0, 1, 0]]).T  # see-through and the pole
+    args = (n, (torch.rand(2, 1, 4, 5) > 0.2).float(), torch.randn(2, 4, 5, 3), torch.rand(2, 3, 4, 5),
+            torch.rand(2, 1, 4, 5), torch.rand(2, 1, 4, 5))
+    path = export_onnx(module, args, tmp_path / "pbr.onnx")
+    held = _plain_tensors([env.equirect, env.cube, env._pyramids, env._prepared, env._lighting])
+    assert held and all(type(t) is Tensor for t in held)
+    _check(path, module, *args)
+    fresh = DeferredShading(ShadingEnvironment(**{given: maps[given]}), **opts)
+    with torch.no_grad():
+        assert torch.equal(module(*args), fresh(*args))

@@ -49,7 +49,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from torchenv._runtime import capturing_graph
+from torchenv._runtime import _outside_export, capturing_graph
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
 from torchenv.core.geometry import components, normalize, uv_to_dir
 from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
@@ -692,14 +692,15 @@ class ShadingEnvironment:
         if self.equirect is None:
             from torchenv.core.conversion import cube_to_equirect
 
-            self.equirect = cube_to_equirect(self.cube, self.cube.shape[-1])
+            return self._keep(lambda: cube_to_equirect(self.cube, self.cube.shape[-1]), "equirect", grad=True)
         return self.equirect
 
     def cube_map(self) -> Tensor:
         if self.cube is None:
             from torchenv.core.conversion import equirect_to_cube
 
-            self.cube = equirect_to_cube(self.equirect, max(1, self.equirect.shape[-2] // 2))
+            return self._keep(lambda: equirect_to_cube(self.equirect, max(1, self.equirect.shape[-2] // 2)), "cube",
+                              grad=True)
         return self.cube
 
     def pyramid(self, kind: str) -> list[Tensor]:
@@ -711,8 +712,7 @@ class ShadingEnvironment:
             make = {"radial": lambda: pole_aware_pyramid(self.radial_map()),
                     "box": lambda: naive_pyramid(self.radial_map()),
                     "cube": lambda: cube_mip_chain(self.cube_map())}[kind]
-            with torch.no_grad():
-                self._pyramids[kind] = make()
+            return self._keep(make, self._pyramids, kind)
         return self._pyramids[kind]
 
     def prepared(self, kind: str, dtype: torch.dtype | None = None) -> PreparedTexture:
@@ -724,9 +724,8 @@ class ShadingEnvironment:
         dtype = compute_dtype(levels[0]) if dtype is None else dtype
         prepared = self._prepared.get((kind, dtype))
         if prepared is None:
-            with torch.no_grad():
-                prepared = prepare_texture([t.to(dtype) for t in levels], "cube" if kind == "cube" else "equirect")
-            self._prepared[(kind, dtype)] = prepared
+            make = lambda: prepare_texture([t.to(dtype) for t in levels], "cube" if kind == "cube" else "equirect")  # noqa: E731
+            prepared = self._keep(make, self._prepared, (kind, dtype))
         return prepared
 
     def lighting(self, order: int = 2, roughness: Sequence[float] = DEFAULT_ROUGHNESS, lut_size: int = 64,
@@ -734,15 +733,47 @@ class ShadingEnvironment:
         """The :class:`ImageLighting` of the radial map for PBR shading (made on first use under
         ``torch.no_grad()``, kept): SH irradiance of ``order``, the prefiltered specular levels of ``roughness``
         and the split-sum table of ``lut_size``, in ``dtype`` (default: the map's compute dtype)."""
-        equi = self.radial_map()
-        dtype = compute_dtype(equi) if dtype is None else dtype
+        source = self.cube if self.equirect is None else self.equirect  # the radial map has its dtype
+        dtype = compute_dtype(source) if dtype is None else dtype
         key = (order, tuple(roughness), lut_size, window, dtype)
         lit = self._lighting.get(key)
         if lit is None:
-            with torch.no_grad():
-                lit = image_lighting(equi.to(dtype), order, roughness, lut_size, window)
-            self._lighting[key] = lit
+            def make() -> ImageLighting:
+                return image_lighting(self.radial_map().to(dtype), order, roughness, lut_size, window)
+
+            lit = self._keep(make, self._lighting, key)
         return lit
+
+    def _keep(self, make, store: dict | str, key: object = None, grad: bool = False):
+        """``make()`` (under ``torch.no_grad()`` unless ``grad``), kept in ``store[key]`` (or the attribute
+        ``store``) when made eagerly.
+
+        While ``torch.export`` or the jit tracer captures a graph it is made outside the capture, on a fresh
+        thread (their state is thread-local, see :func:`torchenv._runtime.constant_cache`): real tensors, which
+        the graph takes as constants, as if an eager call had made them (the specular prefilter's complex FFTs
+        cannot be exported). Nothing is kept while a graph is captured: made in the capture's setting (checks of
+        the data skipped, no prepared atlas), it is not what an eager call keeps. Under ``torch.compile`` it is
+        traced into the graph and kept, as dynamo replays the store with the real results.
+        """
+        enabled = grad and torch.is_grad_enabled()
+
+        def run():
+            with torch.set_grad_enabled(enabled):
+                return make()
+
+        if torch.compiler.is_dynamo_compiling():
+            keep = True
+        elif torch.compiler.is_exporting() or torch.jit.is_tracing():
+            return _outside_export(run, ())
+        else:
+            keep = not capturing_graph()  # e.g. on that thread, while the legacy exporter runs
+        value = run()
+        if keep:
+            if isinstance(store, str):
+                setattr(self, store, value)
+            else:
+                store[key] = value
+        return value
 
     def to(self, device: torch.device | str) -> ShadingEnvironment:
         """The environment on ``device``: maps and pyramids moved; prepared textures are made again on use."""
