@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import torch
 from kornia.constants import Resample
 
 from torchenv.core._checks import check_choice
@@ -20,6 +21,13 @@ def _refuse(kind: str) -> NotImplementedError:
         "'input' and 'mask' data keys."
     )
 
+
+def refuse_tracing(name: str, core: str) -> None:
+    """Refuse the jit tracer (``torch.onnx.export(..., dynamo=False)``, ``torch.jit.trace``): it would freeze one
+    random draw into the graph (or fail on the loops over drawn values), which no export should ship."""
+    if torch.jit.is_tracing():
+        raise RuntimeError(f"{name} draws random parameters at every call and has no graph form; export its "
+                           f"deterministic core, {core}, with torchenv.export.export_onnx")
 
 
 def _resample_mode(value: Any, allowed: tuple[str, ...]) -> str:

@@ -13,6 +13,7 @@ from torchenv.core._checks import check_choice, check_equirect, check_float, com
 from torchenv.core.mip import pole_aware_pyramid
 from torchenv.render.shading import LODS, _check_material, shade
 
+from ._common import refuse_tracing
 from .rotation import rotation_from_angles
 
 # --------------------------------------------------------------------------------------------- lighting
@@ -95,6 +96,7 @@ class RandomEnvironmentLighting(nn.Module):
 
     def forward(self, normals: Tensor, mask: Tensor, params: dict[str, Tensor] | None = None
                 ) -> tuple[Tensor, dict[str, Tensor]]:
+        refuse_tracing("RandomEnvironmentLighting", "torchenv.render.shading.ShadePyramid (the bank's maps as inputs)")
         check_float(normals, "normals")
         if normals.dim() != 4 or normals.shape[1] != 3:
             raise ValueError(f"normals must be (B, 3, h, w), got shape {tuple(normals.shape)}")

@@ -22,7 +22,7 @@ from torchenv.core.sampling import (
     pad_equirect,
 )
 
-from ._common import ROTATION_MODES, _refuse, _resample_mode
+from ._common import ROTATION_MODES, _refuse, _resample_mode, refuse_tracing
 
 # --------------------------------------------------------------------------------------------- rotations
 
@@ -304,6 +304,10 @@ class RandomEquirectRotation(K.GeometricAugmentationBase2D):
         )
         self.flags = {"resample": _resample_mode(resample, ROTATION_MODES),
                       "area_samples": check_size(area_samples, "area_samples")}
+
+    def forward(self, *args: Any, **kwargs: Any) -> Any:
+        refuse_tracing("RandomEquirectRotation", "torchenv.augment.EquirectRotation")
+        return super().forward(*args, **kwargs)
 
     def compute_transformation(self, input: Tensor, params: dict[str, Tensor], flags: dict[str, Any]
                                ) -> Tensor:

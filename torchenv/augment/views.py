@@ -19,7 +19,7 @@ from torchenv.core.geometry import equirect_dirs
 from torchenv.nn.perspective import equirect_to_perspective, view_intrinsics, viewer_to_world
 from torchenv.nn.stitch import perspective_to_equirect
 
-from ._common import _resample_mode
+from ._common import _resample_mode, refuse_tracing
 from .rotation import rotation_from_angles
 
 # --------------------------------------------------------------------------------------------- views
@@ -226,6 +226,7 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         return out.to(input.dtype)
 
     def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Any:
+        refuse_tracing("RandomPerspectiveView", "torchenv.nn.perspective.EquirectToPerspective")
         views = super().forward(input, params=params, **kwargs)
         if not self.return_camera:
             return views

@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from torchenv._kernels import dispatch, tables
-from torchenv._runtime import capturing_graph, constant_cache
+from torchenv._runtime import _outside_export, capturing_graph, constant_cache
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_memory, check_size, compute_dtype
 from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from torchenv.core.sampling import (
@@ -327,8 +327,13 @@ def _area_apply(build, n: int, m: int, x: Tensor, n_out: int) -> Tensor:
     """
     if not capturing_graph():
         return _sparse_apply(build(n, m, x.device, x.dtype), x)
-    rows, cols, values = _area_coo(build, n, m, x.device, x.dtype)
-    return x.new_zeros(x.shape[0], n_out).index_add(1, rows, x.index_select(1, cols) * values)
+    args = (build, int(n), int(m), x.device, x.dtype)
+    # The jit tracer (the legacy ONNX exporter) would record the sparse build, which does not convert; its state
+    # is thread-local, so a fresh thread builds the table as real tensors, constants of the trace.
+    rows, cols, values = _outside_export(_area_coo, args) if torch.jit.is_tracing() else _area_coo(*args)
+    # scatter_add (ScatterElements), not index_add: the legacy exporter refuses index_add with repeated indices.
+    taps = x.index_select(1, cols) * values
+    return x.new_zeros(x.shape[0], n_out).scatter_add(1, rows.expand(x.shape[0], -1), taps)
 
 
 

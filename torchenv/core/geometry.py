@@ -108,7 +108,8 @@ def normalize(x: Tensor) -> tuple[Tensor, Tensor]:
 
 def components(d: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """Contiguous ``x, y, z`` of ``(..., 3)``: elementwise kernels on strided views run several times slower."""
-    return d.movedim(-1, 0).contiguous().unbind(0)
+    # A non-negative dim: the legacy ONNX exporter writes movedim(-1, 0) as an invalid Transpose perm (-1, ...).
+    return d.movedim(d.dim() - 1, 0).contiguous().unbind(0)
 
 
 def dir_to_lonlat(d: Tensor, from_minus_x: bool = False) -> tuple[Tensor, Tensor]:

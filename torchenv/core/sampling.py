@@ -222,7 +222,8 @@ def _equirect_atlas(levels: list[Tensor]) -> _Atlas:
         h, w = t.shape[-2:]
         x0, y0 = (0, 0) if k == 0 else (levels[0].shape[-1] + 2, y)
         if k > 0:
-            y += h + 2
+            # Not +=: under the legacy ONNX exporter sizes are 0-d tensors, and y0 would move with y.
+            y = y + h + 2
         rows.append((x0, y0, w, h))
         layout.append((x0, y0))
     width = levels[0].shape[-1] + 2 + (levels[1].shape[-1] + 2 if len(levels) > 1 else 0)
@@ -238,7 +239,7 @@ def _cube_mip_atlas(levels: list[Tensor]) -> _Atlas:
         s = t.shape[-1]
         rows.append((x, 0, s, s))
         layout.append((x, 0))
-        x += s + 2
+        x = x + s + 2  # not +=: under the legacy ONNX exporter sizes are 0-d tensors, and x0 would move with x
     return _atlas(_pack(padded, layout, padded[0].shape[-2], x), rows)
 
 

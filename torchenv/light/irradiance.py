@@ -226,12 +226,15 @@ def _atan2(y: Tensor, x: Tensor) -> Tensor:
     """``atan2`` of float64 ``y, x``; in an ONNX graph a float32 one refined by a Newton step in float64.
 
     onnxruntime has no float64 ``Atan`` (nor ``Acos``). The step ``t += (y cos t - x sin t) / (x cos t + y sin t)``
-    turns an error ``e`` into ``tan(e) - e ~ e^3 / 3``: float64 rounding from float32's ``1e-7``. At the origin
-    (no direction to refine) the float32 value is kept.
+    turns an error ``e`` into ``tan(e) - e ~ e^3 / 3``: float64 rounding from float32's ``1e-7``. The exported
+    atan2 is ``Atan(y / x)`` with corrections: ``x = -0`` is given as ``+0`` (``y / -0`` has the wrong sign), and
+    the origin, where ``0 / 0`` is NaN, gives 0 (callers' values there do not matter: see the breakpoints).
     """
     if not torch.onnx.is_in_onnx_export():
         return torch.atan2(y, x)
-    t = torch.atan2(y.float(), x.float()).to(y.dtype)
+    origin = (x == 0) & (y == 0)
+    xs = torch.where(x == 0, torch.where(origin, 1.0, 0.0), x)  # +0 for either zero; 1 at the origin
+    t = torch.atan2(y.float(), xs.float()).to(y.dtype)
     c, s = torch.cos(t), torch.sin(t)
     den = x * c + y * s  # |(x, y)| cos(error) > 0 but at the origin
     return torch.where(den > 0, t + (y * c - x * s) / torch.where(den > 0, den, 1.0), t)
@@ -344,6 +347,7 @@ def _exact_weights(n: Tensor, height: int) -> Tensor:
 
 def _exact(equi: Tensor, normals: Tensor) -> Tensor:
     b, c, h, w = equi.shape
+    h = int(h)  # the tables are made for one height (the legacy ONNX exporter traces sizes as tensors)
     bn, hn, wn, _ = normals.shape
     texels, pixels = h * w, bn * hn * wn
     if texels * pixels > _EXACT_PAIR_LIMIT:

@@ -176,7 +176,7 @@ _C22 = math.sqrt(15.0 / (16.0 * math.pi))
 def _fold_matrix(order: int, device: torch.device, dtype: torch.dtype) -> Tensor:
     """``(K, K)`` M with ``sum_k c_k Y_k = sum_j (c @ M)_j plane_j`` for the monomial planes of order <= 2."""
     scale = [_Y00, _C1, _C1, _C1, _C2, _C2, 3.0 * _C20, _C2, _C22][: (order + 1) ** 2]
-    m = torch.diag(torch.tensor(scale, dtype=torch.float64))
+    m = torch.eye(len(scale), dtype=torch.float64) * torch.tensor(scale, dtype=torch.float64)  # no aten::diag in ONNX
     if order >= 2:
         m[6, 0] = -_C20
     return m.to(device=device, dtype=dtype)

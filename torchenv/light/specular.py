@@ -409,6 +409,10 @@ class SpecularPrefilter(nn.Module):
         self.min_height = min_height
 
     def forward(self, equi: Tensor) -> PrefilteredSpecular:
+        if torch.jit.is_tracing():  # torch.onnx.export(..., dynamo=False), torch.jit.trace
+            raise RuntimeError("SpecularPrefilter has no graph form (its filters are complex FFTs, and it returns a "
+                               "PrefilteredSpecular): prefilter eagerly and export the lookups with the levels as "
+                               "inputs, torchenv.render.shading.ShadePbr, with torchenv.export.export_onnx")
         return specular_prefilter(equi, self.roughness, self.texels, self.source_texels, self.min_height)
 
     def extra_repr(self) -> str:

@@ -245,7 +245,9 @@ def derivative_lod(st: Tensor, width: int, height: int) -> Tensor:
 def _shift(x: Tensor, dim: int, step: int, fill) -> Tensor:
     """``x`` moved by ``step`` (+-1) along ``dim``: ``out[i] = x[i - step]``, ``fill`` where nothing comes."""
     n = x.shape[dim]
-    pad = torch.full_like(x.narrow(dim, 0, 1), fill)
+    edge = x.narrow(dim, 0, 1)
+    # zeros_like for 0 and False: the jit tracer (the legacy ONNX exporter) fails on full_like with a bool fill.
+    pad = torch.zeros_like(edge) if fill == 0 else torch.full_like(edge, fill)
     if n == 1:
         return pad
     if step > 0:
@@ -269,7 +271,7 @@ def env_tex_height(levels: Sequence[Tensor], source: str) -> float:
     For a radial map it is its height; for a cube map of face size ``S``, ``\pi S / 2`` (a face-centre texel
     subtends ``2 / S`` rad, which is what the GPU's face-coordinate derivatives measure).
     """
-    s = levels[0].shape[-1] if source == "cube" else levels[0].shape[-2]
+    s = int(levels[0].shape[-1] if source == "cube" else levels[0].shape[-2])  # a number, even while traced
     return math.pi * s / 2 if source == "cube" else float(s)
 
 
