@@ -19,6 +19,7 @@ from torch.export import Dim
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube
 from torchenv.core.sampling import CubeSample, RadialSample, _cube_atlas_border, _cube_border_ids
 from torchenv.export import MIN_OPSET, export_onnx, run_onnx
+from torchenv.light import irradiance
 from torchenv.light.irradiance import DiffuseIrradiance, _crossed_bound, _texel_tables
 from torchenv.render.shading import DeferredShading, ShadingEnvironment
 
@@ -282,3 +283,19 @@ def test_fresh_deferred_shading_with_materials(tmp_path, given: str) -> None:
     fresh = DeferredShading(ShadingEnvironment(**{given: maps[given]}), **opts)
     with torch.no_grad():
         assert torch.equal(module(*args), fresh(*args))
+
+
+def test_exact_irradiance_graph_path_values_and_gradients(monkeypatch) -> None:
+    """The graph's fixed-count path (topk and scatter) run eagerly: the eager path's values, bit for bit, and
+    float64 gradients with respect to the map and the normals (``gradcheck``)."""
+    gen = torch.Generator().manual_seed(5)
+    lmap = torch.rand(1, 2, 4, 8, generator=gen, dtype=torch.float64, requires_grad=True)
+    normals = torch.randn(1, 2, 3, 3, generator=gen, dtype=torch.float64)
+    normals[0, 0, 0] = torch.tensor([0.1, 1.0, -0.2])  # near the pole
+    normals[0, 0, 1] = torch.tensor([-1.0, 0.0, 0.0])  # on the seam, horizon through the poles
+    normals.requires_grad_()
+    eager = DiffuseIrradiance(method="exact")(lmap, normals)
+    monkeypatch.setattr(irradiance, "capturing_graph", lambda: True)
+    assert torch.equal(DiffuseIrradiance(method="exact")(lmap, normals), eager)
+    assert torch.autograd.gradcheck(lambda m, n: irradiance.diffuse_irradiance(m, n, method="exact"),
+                                    (lmap, normals))
