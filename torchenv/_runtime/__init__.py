@@ -20,11 +20,11 @@ from torch import Tensor
 
 from torchenv._runtime import registry
 
-__all__ = ["capturing_graph", "constant_cache", "clear_caches", "CacheInfo", "caches"]
+__all__ = ["capturing_graph", "constant_cache", "clear_caches", "outside_trace", "CacheInfo", "caches"]
 
 _F = TypeVar("_F", bound=Callable)
 _CACHES: list = []
-_builder = threading.local()  # .active: this thread builds constants for an export (see _outside_export)
+_builder = threading.local()  # .active: this thread builds constants for an export (see outside_trace)
 
 
 class CacheInfo(NamedTuple):
@@ -57,10 +57,11 @@ def _plain(value: Any) -> bool:
     return all(type(t) is Tensor for t in items if isinstance(t, Tensor))
 
 
-def _outside_export(fn: Callable, args: tuple) -> Any:
-    """``fn(*args)`` on a fresh thread, out of the reach of ``torch.export``'s tracer.
+def outside_trace(fn: Callable, args: tuple) -> Any:
+    """``fn(*args)`` on a fresh thread, out of the reach of ``torch.export``'s tracer (and the jit tracer's).
 
-    The tracer's dispatch modes (fake tensors, proxies) and torch-function modes are thread-local state, so a
+    The one way a layer builds, while a graph is captured, what the graph is to take as constants. The tracer's
+    dispatch modes (fake tensors, proxies) and torch-function modes are thread-local state, so a
     new thread builds real tensors: the exported program takes them as constants, as an eager call would
     build them (index tables made with data-dependent ops such as ``nonzero`` cannot be traced at all).
     """
@@ -81,7 +82,7 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
       calls cannot save; a value holding a tensor that is not a plain tensor (a fake or proxy tensor of a
       tracer nobody detected) is returned, never stored;
     * under ``torch.export`` (and so ``torch.onnx.export``) the value is built afresh outside the tracer
-      (:func:`_outside_export`): real tensors, which enter the exported program as constants;
+      (:func:`outside_trace`): real tensors, which enter the exported program as constants;
     * under ``torch.compile`` it is computed when the graph is traced and enters it as a constant
       (``torch.compiler.assume_constant_result``, applied on the first cached call inside a trace by
       :mod:`~torchenv._runtime.compile_marks`, so that importing torchenv does not import Dynamo); while another
@@ -112,7 +113,7 @@ def constant_cache(maxsize: int, capturing: Callable[[], bool] = capturing_graph
                 return registry.MARKED[index](*args)
             if torch.compiler.is_exporting():
                 # On the builder's own thread (nested cached calls) build directly; else step out first.
-                return fn(*args) if getattr(_builder, "active", False) else _outside_export(fn, args)
+                return fn(*args) if getattr(_builder, "active", False) else outside_trace(fn, args)
             if capturing():  # jit tracing, or the caller's own switch
                 return fn(*args)
             with lock:

@@ -19,7 +19,7 @@ from torchenv.core.geometry import check_rotation, equirect_dirs
 from torchenv.nn.perspective import equirect_to_perspective, view_intrinsics, viewer_to_world
 from torchenv.nn.stitch import _check_intrinsics, perspective_to_equirect
 
-from ._common import _resample_mode
+from ._common import _resample_mode, refuse_tracing
 from .rotation import rotation_from_angles
 
 # --------------------------------------------------------------------------------------------- views
@@ -269,6 +269,7 @@ class RandomPerspectiveView(K.GeometricAugmentationBase2D):
         return self._project_back(views, k, r_wc, size, self.flags)
 
     def forward(self, input: Tensor, params: dict[str, Tensor] | None = None, **kwargs: Any) -> Any:
+        refuse_tracing("RandomPerspectiveView", "torchenv.nn.perspective.EquirectToPerspective")
         if params is None:
             # Drawn here and kept local: the cameras returned are this call's own, whatever another thread
             # sharing the module records in self._params meanwhile.
