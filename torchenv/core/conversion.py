@@ -35,7 +35,7 @@ import torch
 from torch import Tensor, nn
 
 from torchenv._kernels import dispatch, tables
-from torchenv._runtime import outside_trace, capturing_graph, constant_cache
+from torchenv._runtime import capturing_graph, constant_cache, outside_trace
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_memory, check_size, compute_dtype
 from torchenv.core.geometry import cube_coords, cube_dirs, cube_to_dir, dir_to_lonlat, uv_to_dir
 from torchenv.core.sampling import (

@@ -49,7 +49,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from torchenv._runtime import outside_trace, capturing_graph
+from torchenv._runtime import capturing_graph, outside_trace
 from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
 from torchenv.core.geometry import components, normalize, uv_to_dir
 from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
