@@ -664,6 +664,12 @@ def _cube(atlas: _Atlas, dirs: Tensor, mode: str, lod: Lod, bias: float, out_dty
     atlas = atlas.broadcast(b)
     d, _ = sanitize_dirs(dirs.to(atlas.tex.dtype))
     face, s, t = cube_coords(d)
+    if mode == "nearest":
+        # A direction always lies in a texel of its own face: clamped to the edge texels' centres, one exactly on
+        # a face edge or corner takes that texel, not the atlas border (a corner border is the mean of three
+        # texels, no texel at all). Elsewhere the nearest texel is unchanged.
+        half = 0.5 / atlas.rows[0][2]
+        s, t = s.clamp(half, 1 - half), t.clamp(half, 1 - half)
     return _sample(
         atlas,
         lambda lvl: _cube_grid_lvl(face, s, t, atlas, lvl),

@@ -228,8 +228,8 @@ def cube_bilinear_reference(cube: Tensor, dirs: Tensor) -> Tensor:
                 ci, cj = int(i[k].clamp(0, n - 1)), int(j[k].clamp(0, n - 1))
                 corner = _gl_dir(
                     f,
-                    torch.tensor([float(cj > 0)], dtype=torch.float64),
-                    torch.tensor([float(ci > 0)], dtype=torch.float64),
+                    torch.tensor([float(j[k] >= n)], dtype=torch.float64),
+                    torch.tensor([float(i[k] >= n)], dtype=torch.float64),
                 )[0]
                 texels = [cube[f, :, ci, cj]]
                 for ax in range(3):
