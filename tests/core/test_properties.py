@@ -11,8 +11,8 @@ zero, subnormal and huge vectors, non-contiguous inputs, batches of 1 and 2; :mo
 * module == function, batch items == the batch, non-contiguous == contiguous.
 
 Float rounding slack is stated where it is used: a convex combination of values in ``[m, M]`` computed in
-floating point lies in ``[m, M]`` up to a few units in the last place of ``max(|m|, |M|)`` (plus the subnormal
-spacing, for denormal content).
+floating point lies in ``[m, M]`` up to a few units in the last place of ``max(|m|, |M|)``, plus up to one
+subnormal spacing per term for denormal content.
 """
 
 from __future__ import annotations
@@ -99,7 +99,10 @@ def assert_in_range(out: torch.Tensor, src: list[torch.Tensor], dims: int, ulps:
     lo = torch.stack([s.flatten(dims).amin(-1) for s in src]).amin(0)
     hi = torch.stack([s.flatten(dims).amax(-1) for s in src]).amax(0)
     o = out.flatten(dims)
-    tol = max(slack(s, ulps) for s in src)
+    # Plus one subnormal spacing per source texel of a slice: each rounded product of a sum of subnormal content
+    # may lose up to half of one (the relative slack cannot see them).
+    fi = torch.finfo(src[0].dtype)
+    tol = max(slack(s, ulps) for s in src) + sum(s[0, 0].numel() for s in src) * fi.smallest_normal * fi.eps
     assert torch.isfinite(o).all(), "non-finite output from finite input"
     below = (lo.unsqueeze(-1) - o).max().item() if o.numel() else 0.0
     above = (o - hi.unsqueeze(-1)).max().item() if o.numel() else 0.0
