@@ -27,6 +27,7 @@ from hypothesis import given  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from torchenv.core.conversion import CubeToEquirect, EquirectToCube, cube_to_equirect, equirect_to_cube  # noqa: E402
+from torchenv.core.finite import fix_nonfinite  # noqa: E402
 from torchenv.core.geometry import (  # noqa: E402
     cube_dirs,
     cube_to_dir,
@@ -44,6 +45,7 @@ from torchenv.core.mip import (  # noqa: E402
     pole_aware_pyramid,
     sin_weighted_pyramid,
 )
+from torchenv.core.procedural import sky  # noqa: E402
 from torchenv.core.sampling import (  # noqa: E402
     MODES,
     CubeSample,
@@ -330,21 +332,23 @@ def test_equirect_to_cube_bilinear_is_the_reference_lookup(equi, size, dtype):
 @given(equi=equirect_maps(), size=st.integers(1, 8), mode=st.sampled_from(["bilinear", "area"]), dtype=DTYPES)
 def test_equirect_to_cube_preserves_range(equi, size, mode, dtype):
     """Both modes are convex combinations of the source texels (area: solid-angle weights summing to 1): each
-    ``(b, c)`` within the source range, finite; module == function."""
+    ``(b, c)`` within the source range, finite; module == function. An area texel sums up to every source texel
+    of its slice: float32's worst-case rounding of an ``n``-term sum, ``n`` ulps, is its slack."""
     equi = equi.to(dtype)
     out = equirect_to_cube(equi, size, mode)
     assert out.shape == (equi.shape[0], 6, equi.shape[1], size, size) and out.dtype == dtype
-    assert_in_range(out.movedim(1, 2), [equi], 2)
+    assert_in_range(out.movedim(1, 2), [equi], 2, max(8, equi[0, 0].numel()) if mode == "area" else 8)
     assert torch.equal(EquirectToCube(size, mode)(equi), out)
 
 
 @given(cube=cube_maps(), height=st.integers(1, 12), mode=st.sampled_from(["bilinear", "area"]), dtype=DTYPES)
 def test_cube_to_equirect_preserves_range(cube, height, mode, dtype):
-    """As for ``equirect_to_cube``: within the source range, finite; module == function."""
+    """As for ``equirect_to_cube``: within the source range (area: ``n`` ulps for ``n`` source texels), finite;
+    module == function."""
     cube = cube.to(dtype)
     out = cube_to_equirect(cube, height, mode)
     assert out.shape == (cube.shape[0], cube.shape[2], height, 2 * height) and out.dtype == dtype
-    assert_in_range(out, [cube.movedim(1, 2)], 2)
+    assert_in_range(out, [cube.movedim(1, 2)], 2, max(8, cube[0, :, 0].numel()) if mode == "area" else 8)
     assert torch.equal(CubeToEquirect(height, mode)(cube), out)
 
 
@@ -474,3 +478,42 @@ def test_object_mip_level_is_finite(d, height, seed, dtype):
     mask = (torch.rand(n.shape[0], 1, *n.shape[2:], generator=g) > 0.3).to(dtype)
     lod = ObjectMipLevel(height)(n, mask)
     assert lod.shape == (n.shape[0],) and torch.isfinite(lod).all()
+
+
+# --------------------------------------------------------------------------------------------- finite policy
+
+
+@given(x=equirect_maps(), seed=st.integers(0, 2**16), frac=st.sampled_from([0.0, 0.1, 0.5, 0.9, 1.0]),
+       wrap=st.booleans(), dtype=DTYPES)
+def test_fix_nonfinite_replaces_exactly_the_nonfinite_texels(x, seed, frac, wrap, dtype):
+    """``fix_nonfinite`` returns finite values, keeps every finite texel bit for bit, counts what it replaced,
+    and fills each with a value in the range of that channel's finite texels (means of finite neighbours; 0 for
+    a channel with none)."""
+    x = x.to(dtype).contiguous()
+    g = torch.Generator().manual_seed(seed)
+    bad = torch.rand(x.shape, generator=g) < frac
+    kinds = torch.tensor([float("nan"), float("inf"), float("-inf")], dtype=dtype)
+    x = torch.where(bad, kinds[torch.randint(3, x.shape, generator=g)], x)
+    fixed, count = fix_nonfinite(x, wrap)
+    assert count == int(bad.sum()) and torch.isfinite(fixed).all()
+    assert torch.equal(fixed[~bad], x[~bad])
+    good = torch.where(bad, torch.nan, x).flatten(2)
+    lo, hi = good.nan_to_num(math.inf).amin(-1), good.nan_to_num(-math.inf).amax(-1)
+    none = (~torch.isfinite(lo)).view(*lo.shape, 1, 1).expand_as(x)
+    lo, hi = lo.view(*lo.shape, 1, 1).expand_as(x), hi.view(*hi.shape, 1, 1).expand_as(x)
+    f = fixed[bad]
+    tol = slack(torch.where(bad, 0.0, x))
+    ok = torch.where(none[bad], f == 0, (f >= lo[bad] - tol) & (f <= hi[bad] + tol))
+    assert ok.all()
+
+
+@given(d=direction_images(dtype=F64, invalid=True), dtype=DTYPES)
+def test_procedural_sky_is_finite_and_non_negative(d, dtype):
+    """The default scene's radiance is finite and non-negative along every direction (+Y's for invalid ones), at
+    any scale."""
+    d = d.to(dtype)
+    rgb = sky(d)
+    assert rgb.shape == (*d.shape[:-1], 3) and torch.isfinite(rgb).all() and (rgb >= 0).all()
+    up = sky(torch.tensor([0.0, 1.0, 0.0], dtype=dtype))
+    invalid = ~(torch.isfinite(d).all(-1) & (d.abs().amax(-1) > 0))
+    assert torch.equal(rgb[invalid], up.expand(int(invalid.sum()), 3))

@@ -31,6 +31,7 @@ from torchenv.light import (  # noqa: E402
     irradiance_sh,
     luminance,
     monte_carlo_shade,
+    sh_basis,
     sh_count,
     sh_eval,
     sh_project,
@@ -137,10 +138,13 @@ def test_sh_round_trip_is_exact_when_the_map_resolves_it(order, extra, seed, dty
 
 @given(equi=equirect_maps(), d=direction_images(invalid=True), order=st.integers(0, 6), dtype=DTYPES)
 def test_sh_layers_are_finite(equi, d, order, dtype):
-    """``sh_project`` and ``sh_eval`` give finite values for finite maps and any directions (+Y for invalid)."""
+    """``sh_project``, ``sh_eval`` and ``sh_basis`` give finite values for finite maps and any directions (+Y for
+    invalid ones), at any scale."""
     c = sh_project(equi.to(dtype), order)
     assert c.shape == (*equi.shape[:2], sh_count(order)) and torch.isfinite(c).all()
     assert torch.isfinite(sh_eval(c, d.to(dtype))).all()
+    basis = sh_basis(d.to(dtype), order)
+    assert basis.shape == (*d.shape[:-1], sh_count(order)) and torch.isfinite(basis).all()
 
 
 # --------------------------------------------------------------------------------------------- specular
@@ -152,18 +156,19 @@ def test_sh_layers_are_finite(equi, d, order, dtype):
 @NO_SHRINK
 def test_specular_prefilter_preserves_range(equi, rough, dtype):
     """Each level ``P_r`` is the GGX lobe's normalised, non-negative average of the map (``integral L D w /
-    integral D w``): within each ``(b, c)`` slice's range. Module == function."""
+    integral D w``): within each ``(b, c)`` slice's range. Fails today (the known bug): levels overshoot the map's
+    range by up to 0.1 on maps in ``[0, 1]`` (H = 4 to 16, r <= 0.3)."""
     equi = equi.to(dtype)
     p = specular_prefilter(equi, rough)
     assert p.roughness == tuple(rough)
     for lv in p.levels:
         assert_in_range(lv, [equi], ulps=64)
-    for a, b in zip(SpecularPrefilter(rough)(equi).levels, p.levels, strict=True):
-        assert torch.equal(a, b)
 
 
 def _check_finite_and_constant(equi: torch.Tensor, rough: list[float]) -> None:
     p = specular_prefilter(equi, rough)
+    for a, b in zip(SpecularPrefilter(rough)(equi).levels, p.levels, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)  # module == function, NaN or not
     for r, lv in zip(p.roughness, p.levels, strict=True):
         assert torch.isfinite(lv).all(), f"non-finite level at roughness {r}"
         if r == 0:
@@ -182,7 +187,8 @@ MAPS = equirect_maps(heights=st.sampled_from([2, 4, 8, 16]))
 @HALF
 def test_specular_prefilter_is_finite_and_keeps_constants(equi, rough, dtype):
     """Finite levels for a finite map, a constant map stays constant (the kernel is normalised by its own sum,
-    docs/conventions.md), roughness 0 is the map itself. Roughness 0 or >= 0.05 here; below, the next test."""
+    docs/conventions.md), roughness 0 is the map itself; ``SpecularPrefilter`` equals the function. Roughness 0 or
+    >= 0.05 here; below, the next test."""
     _check_finite_and_constant(equi.to(dtype), rough)
 
 
