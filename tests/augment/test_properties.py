@@ -10,6 +10,7 @@ changes the global random state.
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import pytest
@@ -55,12 +56,12 @@ def rotations(angles: list[tuple[float, float, float]], dtype: torch.dtype) -> t
     return rotation_from_angles(a[:, 0], a[:, 1], a[:, 2]).to(dtype)
 
 
+@contextlib.contextmanager
 def seeded(seed: int):
     """A fork of torch's global RNG, seeded: kornia's draws are reproducible and leave no trace."""
-    fork = torch.random.fork_rng()
-    fork.__enter__()
-    torch.manual_seed(seed)
-    return fork
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        yield
 
 
 # --------------------------------------------------------------------------------------------- rotations
@@ -163,14 +164,11 @@ def test_rotation_preserves_range(equi, angles, mode, samples, dtype):
 def test_random_rotation_is_its_core_on_the_recorded_draw(equi, seed, mode, p):
     """``RandomEquirectRotation`` is ``rotate_equirect`` by the rotations it records (the identity for skipped
     samples), and ``params=`` replays it exactly."""
-    fork = seeded(seed)
-    try:
+    with seeded(seed):
         aug = RandomEquirectRotation(yaw=180.0, pitch=90.0, roll=180.0, resample=mode, p=p)
         out = aug(equi)
         assert torch.equal(out, rotate_equirect(equi, aug.transform_matrix.to(equi.dtype), mode))
         assert torch.equal(aug(equi, params=aug._params), out)
-    finally:
-        fork.__exit__(None, None, None)
 
 
 # --------------------------------------------------------------------------------------------- views
@@ -200,8 +198,7 @@ def test_perspective_view_preserves_range_and_reports_its_cameras(equi, angles, 
 def test_random_view_is_its_core_on_the_recorded_draw(equi, seed, size, mode, antialias):
     """``RandomPerspectiveView`` is ``perspective_view`` at the angles and fov it records, its cameras those of
     ``perspective_view``, and ``params=`` replays it exactly."""
-    fork = seeded(seed)
-    try:
+    with seeded(seed):
         aug = RandomPerspectiveView(size, fov=(30.0, 150.0), resample=mode, antialias=antialias)
         out = aug(equi)
         prm = aug._params
@@ -211,8 +208,6 @@ def test_random_view_is_its_core_on_the_recorded_draw(equi, seed, size, mode, an
         K2, R2 = aug.camera()
         assert torch.allclose(K2.to(K.dtype), K) and torch.allclose(R2.to(R_wc.dtype), R_wc, atol=1e-6)
         assert torch.equal(aug(equi, params=prm), out)
-    finally:
-        fork.__exit__(None, None, None)
 
 
 # --------------------------------------------------------------------------------------------- lighting
@@ -224,8 +219,7 @@ def test_environment_lighting_preserves_range(bank, normals, seed, lod):
     """A mirror (no Fresnel) shows each pixel's environment along its reflection: inside the mask within the
     bank's range (its pyramid's, for a level of detail), 0 outside, finite for any normals (zero and non-finite
     ones included); ``params=`` replays the draw exactly."""
-    fork = seeded(seed)
-    try:
+    with seeded(seed):
         light = RandomEnvironmentLighting(bank, lod=lod)
         n = normals.permute(0, 3, 1, 2)
         mask = (torch.rand(n.shape[0], 1, *n.shape[2:]) > 0.3).to(n.dtype)
@@ -237,5 +231,3 @@ def test_environment_lighting_preserves_range(bank, normals, seed, lod):
         assert_in_range(torch.where(inside, img, src.amin(-1)[..., None, None]), src, ulps)
         img2, _ = light(n, mask, params)
         assert torch.equal(img2, img)
-    finally:
-        fork.__exit__(None, None, None)
