@@ -140,7 +140,8 @@ def test_bilinear_rotation_is_the_lookup_along_the_rotated_directions(equi, angl
     out = rotate_equirect(equi.to(dtype), rot.to(dtype))
     d = equirect_dirs(equi.shape[-2], dtype=F64) @ rot[0]  # rows: (R^T d)^T = d^T R
     want = radial_sample(equi, d.unsqueeze(0).expand(equi.shape[0], -1, -1, -1))
-    tol = 64 * equi.shape[-1] * torch.finfo(dtype).eps * float(equi.abs().max()) + 1e-300
+    fi = torch.finfo(dtype)  # and for denormal content, the spacing of each rounded tap and sum
+    tol = 64 * equi.shape[-1] * fi.eps * float(equi.abs().max()) + 8 * fi.smallest_normal * fi.eps
     assert (out.double() - want).abs().max().item() <= tol
 
 

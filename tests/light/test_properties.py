@@ -267,7 +267,10 @@ def _check_density(equi: torch.Tensor, d: torch.Tensor, n: int, seed: int) -> No
     dens = torch.where(total > 0, lum / torch.where(total > 0, total, 1.0), 1 / (4 * math.pi))
     uv = dir_to_uv(d)
     col, row = uv[..., 0] * w, uv[..., 1] * h
-    off_edge = (col != col.floor()) & (row != row.floor())
+    # Off the texel edges by more than the rounding of the sampler's coordinates (u to a few eps: 16 W eps
+    # texels): nearer, either neighbour is right.
+    margin = 16 * w * torch.finfo(dtype).eps
+    off_edge = ((col - col.round()).abs() > margin) & ((row - row.round()).abs() > margin)
     i = row.floor().long().clamp(max=h - 1)
     j = col.floor().long() % w
     bb = torch.arange(max(b, d.shape[0])).view(-1, 1, 1, 1).expand(-1, *d.shape[1:3], 1).squeeze(-1)
@@ -290,9 +293,9 @@ def _check_density(equi: torch.Tensor, d: torch.Tensor, n: int, seed: int) -> No
        seed=st.integers(0, 2**16), dtype=DTYPES)
 def test_sampler_density_is_the_closed_form(equi, d, n, seed, dtype):
     """``pdf(d) = Y_ij / sum(Y omega)`` for the texel ``(i, j)`` holding ``d`` (0 for invalid ``d``; an all-zero map
-    ``1 / 4pi``), the density ``sample`` reports is positive, its directions unit vectors. Directions exactly
-    on a texel edge may be given to either neighbour: only those off the edges are compared. Float32 maps of
-    tiny values (below 1e-30): the next test."""
+    ``1 / 4pi``), the density ``sample`` reports is positive, its directions unit vectors. Directions on a texel
+    edge (to the rounding of their coordinates) may be given to either neighbour: only those off the edges are
+    compared. Float32 maps of tiny values (below 1e-30): the next test."""
     equi = equi.abs().to(dtype)
     assume(dtype == F64 or float(equi.max()) >= 1e-30)
     _check_density(equi, d, n, seed)

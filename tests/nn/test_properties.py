@@ -191,7 +191,8 @@ def test_bilinear_view_is_the_lookup_along_the_documented_rays(equi, angles, fov
     cam = torch.stack([(xs - (w - 1) / 2) / f, (ys - (h - 1) / 2) / f, torch.ones_like(xs)], -1)
     rays = cam @ R_wc[0]  # R_wc^T c for row vectors c
     want = radial_sample(equi.double(), rays.unsqueeze(0).expand(equi.shape[0], -1, -1, -1))
-    tol = 64 * equi.shape[-1] * torch.finfo(dtype).eps * float(equi.abs().max()) + 1e-300
+    fi = torch.finfo(dtype)  # and for denormal content, the spacing of each rounded tap and sum
+    tol = 64 * equi.shape[-1] * fi.eps * float(equi.abs().max()) + 8 * fi.smallest_normal * fi.eps
     assert (out.double() - want).abs().max().item() <= tol
 
 
