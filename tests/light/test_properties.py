@@ -301,15 +301,11 @@ def test_sampler_density_is_the_closed_form(equi, d, n, seed, dtype):
     _check_density(equi, d, n, seed)
 
 
-@pytest.mark.xfail(strict=True, reason="EnvironmentSampler's luminance sums float32 maps in float32, where "
-                                       "subnormal products lose their bits: densities off by 7e-5 relative at "
-                                       "1e-40, 100% at 1e-44")
 @given(equi=equirect_maps(heights=st.integers(1, 8)), d=direction_images(dtype=F64), seed=st.integers(0, 2**16))
 @NO_SHRINK
 def test_sampler_density_of_tiny_float32_maps(equi, d, seed):
-    """As above for float32 maps scaled to subnormal values. Fails (a finding, reported; ``torchenv/light``):
-    ``x = torch.rand(1, 3, 4, 8) * 1e-44``: ``EnvironmentSampler(x).pdf(dirs)`` differs from
-    ``EnvironmentSampler(x.double()).pdf(dirs)`` (the same texel values) by 100%."""
+    """As above for float32 maps scaled to subnormal values: the luminance is then summed in float64, so
+    ``EnvironmentSampler(x)`` agrees with ``EnvironmentSampler(x.double())`` (the same texel values)."""
     _check_density((equi.abs() / equi.abs().amax().clamp_min(1e-30) * 1e-42).float(), d, 0, seed)
 
 

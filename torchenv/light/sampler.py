@@ -50,15 +50,18 @@ def luminance(equi: Tensor) -> Tensor:
     """Luminance ``(B, H, W)`` of a map ``(B, C, H, W)``: Rec. 709 weights for 3 channels, else the channel mean.
 
     Float64 (the sampler's CDFs sum it); the weighted sum itself is taken in float32 for float32 and half maps
-    whose values stay far below float32's range (it cannot overflow then), else in float64.
+    whose nonzero values lie within ``[1e-30, 1e30]`` (no product overflows or loses bits as a subnormal), else
+    in float64.
 
     Example:
         >>> luminance(torch.ones(1, 3, 2, 4)).shape
         torch.Size([1, 2, 4])
     """
     c = equi.shape[1]
-    big = equi.numel() > 0 and bool(equi.detach().abs().amax() > 1e30)
-    dtype = torch.float64 if equi.dtype == torch.float64 or big else torch.float32
+    a = equi.detach().abs()
+    # float32 only where no product can overflow nor fall into float32's subnormals (which keep few bits)
+    extreme = equi.numel() > 0 and bool((a.amax() > 1e30) | ((a < 1e-30) & (a > 0)).any())
+    dtype = torch.float64 if equi.dtype == torch.float64 or extreme else torch.float32
     weights = torch.tensor(REC709_LUMINANCE if c == 3 else [1.0 / c] * c, dtype=dtype, device=equi.device)
     return torch.einsum("bchw,c->bhw", equi.to(dtype), weights).to(torch.float64)
 
