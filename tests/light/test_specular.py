@@ -119,6 +119,47 @@ def test_north_south_mirror() -> None:
     assert torch.allclose(p.levels[0].flip(-2), q.levels[0], atol=1e-12)
 
 
+def _sharp_batch(h: int, dtype: torch.dtype) -> torch.Tensor:
+    """Three maps: a sky of 1 with a one-texel sun of 1e4; random texels with three spikes of 1e4; a negated map
+    with one positive spike (a negative range)."""
+    gen = torch.Generator().manual_seed(h)
+    x = torch.ones(3, 1, h, 2 * h, dtype=F64)
+    x[0, 0, h // 3, h // 2] = 1e4
+    x[1] = torch.rand(1, h, 2 * h, generator=gen, dtype=F64)
+    x[1].view(-1)[torch.randint(0, 2 * h * h, (3,), generator=gen)] = 1e4
+    x[2] = -torch.rand(1, h, 2 * h, generator=gen, dtype=F64) * 100
+    x[2, 0, 0, 0] = 5e3  # next to the pole and the seam
+    return x.to(dtype)
+
+
+def _assert_in_range(x: torch.Tensor, levels: tuple[torch.Tensor, ...], tol: float) -> None:
+    """Each level of each map within that map's range, up to ``tol`` times its largest magnitude."""
+    lo, hi = x.amin((1, 2, 3)), x.amax((1, 2, 3))
+    slack = tol * x.abs().amax((1, 2, 3))
+    for k, lvl in enumerate(levels):
+        assert (lvl.amin((1, 2, 3)) >= lo - slack).all(), (k, lvl.amin((1, 2, 3)), lo)
+        assert (lvl.amax((1, 2, 3)) <= hi + slack).all(), (k, lvl.amax((1, 2, 3)), hi)
+
+
+@pytest.mark.parametrize("h", [*range(4, 41), 48, 64, 96, 128])
+def test_levels_within_map_range(h: int) -> None:
+    """A normalised positive weighted mean stays within the map's range, at every size and stored roughness:
+    next to a one-texel sun a band-limited kernel rang to -613 at H = 8 (true value >= 1)."""
+    x = _sharp_batch(h, F64)
+    p = specular_prefilter(x)  # every default roughness; min_height is capped at H
+    _assert_in_range(x, p.levels, 1e-12)
+    # Each batch entry is the map filtered alone.
+    alone = specular_prefilter(x[:1]).levels
+    for a, b in zip(p.levels, alone, strict=True):
+        assert torch.allclose(a[:1], b, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("h", [8, 16, 33, 64])
+def test_levels_within_map_range_float32(h: int) -> None:
+    x = _sharp_batch(h, torch.float32)
+    _assert_in_range(x, specular_prefilter(x, (0.05, 0.2, 0.5, 1.0), min_height=4).levels, 1e-6)
+
+
 def test_linear_negative_texels() -> None:
     x = torch.rand(1, 3, 16, 32, generator=torch.Generator().manual_seed(5), dtype=F64) - 0.5
     p, q = specular_prefilter(x), specular_prefilter(-x)

@@ -28,8 +28,10 @@ the source. For each roughness
   matrix product per frequency with the kernel's cosine coefficients, ``irfft``). It is seamless (circular)
   and exact at the poles (the pair weights are the true ones, so rows near a pole reach across it with their
   true weights); the output is normalised by the kernel's own sum, so a constant map stays constant exactly.
-  The rows' kernels are symmetric north-south (one table serves both halves); frequencies up to the output's
-  Nyquist limit are kept (the lobe spans two output texels: what is dropped is below ``1e-3`` of the peak).
+  The rows' kernels are symmetric north-south (one table serves both halves); every source frequency is kept
+  and folded onto the output's, so the result is the weighted sum itself: weights that are all positive, and an
+  output that stays within the range of the map (a kernel band-limited to the output would ring around a
+  bright texel, far below zero on small maps).
   The kernel tables depend only on the sizes and ``alpha``: they are cached (``torchenv.clear_caches()``).
 
 Accuracy and cost (``scripts/bench_specular.py``, ``docs/specular_bench.json``): against the float64 integral of
@@ -81,7 +83,7 @@ __all__ = [
 ]
 
 DEFAULT_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
-_TABLE_BUDGET = 1 << 25  # kernel samples of one level (output rows / 2 x source rows x output columns)
+_TABLE_BUDGET = 1 << 25  # kernel samples of one level (output rows / 2 x source rows x source columns / 2)
 _CHUNK = 1 << 22  # kernel samples evaluated per pass (float64 temporaries of about 32 MB each)
 
 
@@ -147,6 +149,11 @@ def _check_setting(value: object, name: str, lo: float, hi: float) -> float:
     return float(value)
 
 
+def _table_samples(h_out: int, h_src: int) -> int:
+    """Entries of the kernel table of one level (:func:`_kernel_table`), at least the samples evaluated per row."""
+    return ((h_out + 1) // 2) * h_src * max(2 * h_out, h_src + 1)
+
+
 def specular_level_sizes(height: int, roughness: float, texels: float = 2.0, source_texels: float = 6.0,
                          min_height: int = 16) -> tuple[int, int]:
     """``(output height, source height)`` of the level of ``roughness`` for a map of ``height`` rows.
@@ -174,7 +181,7 @@ def specular_level_sizes(height: int, roughness: float, texels: float = 2.0, sou
 
     h_out = coarsest(max(math.pi * texels / theta, min(min_height, height)))
     h_src = coarsest(max(math.pi * source_texels / theta, h_out))
-    while ((h_out + 1) // 2) * h_src * 2 * h_out > _TABLE_BUDGET and h_src % 2 == 0 and h_src > 1:
+    while _table_samples(h_out, h_src) > _TABLE_BUDGET and h_src % 2 == 0 and h_src > 1:
         h_src //= 2
         if h_out > h_src:
             h_out = h_src
@@ -186,66 +193,86 @@ def specular_level_sizes(height: int, roughness: float, texels: float = 2.0, sou
 
 @constant_cache(maxsize=24)
 def _kernel_table(h_src: int, h_out: int, alpha: float, device: torch.device, dtype: torch.dtype) -> Tensor:
-    """``(M, ceil(h_out / 2), h_src)``: cosine coefficients ``k_ij(m)`` of the row-pair kernels, normalised.
+    """``(h_src + 1, ceil(h_out / 2), h_src)``: the row-pair kernels' spectra on the source grid, normalised.
 
     ``K_ij(delta) = w(cos T_i cos t_j + sin T_i sin t_j cos delta) omega_j`` (output row ``i`` at colatitude
-    ``T_i``, source row ``j`` at ``t_j``); ``k_ij(m) = (1 / 2pi) integral K_ij cos(m delta)`` by the trapezoid
-    rule on ``2 h_out`` longitudes (``K`` is even: half of them evaluated, then mirrored), for ``m < M = h_out`` (the
-    output's Nyquist limit), divided by ``sum_j W_src k_ij(0)`` (the kernel's sum over the source texels).
-    Evaluated in float32 for float32 results (the ratios need no more), in float64 for float64.
+    ``T_i``, source row ``j`` at ``t_j``) is needed only at the longitude offsets between source and output texel
+    centres, ``delta_n = (n + e) 2pi / W_src`` (``e = 0`` when both grids coincide, ``1/2`` when the output is
+    coarser). ``k_ij(m) = (1 / W_src) sum_n K_ij(delta_n) cos(m delta_n)`` for ``m <= h_src`` is the exact
+    spectrum of those samples: with every source frequency kept (and folded onto the output's, see
+    :func:`_convolve`), the convolution is the positive weighted sum itself, so no output leaves the range of the
+    source (a band-limited kernel would ring: -613 next to a one-texel sun at H = 8). Divided by
+    ``sum_j W_src k_ij(0)`` (the kernel's sum over the source texels). Evaluated in float32 for float32 results
+    (the ratios need no more), in float64 for float64.
     """
     ev = torch.float64 if dtype == torch.float64 else torch.float32
     f64 = torch.float64
-    n_lon = 2 * h_out
-    m_count = h_out
+    w_src = 2 * h_src
+    half = 0.0 if h_src == h_out else 0.5
     hh = (h_out + 1) // 2
     t_out = (torch.arange(hh, dtype=f64) + 0.5) * (math.pi / h_out)
     t_src = (torch.arange(h_src, dtype=f64) + 0.5) * (math.pi / h_src)
     omega = equirect_texel_solid_angle(h_src, dtype=f64)
-    n = torch.arange(h_out + 1, dtype=f64)
-    cos_d = torch.cos(n * (2 * math.pi / n_lon))  # longitudes 0..pi: the kernel is even, the rest mirrors
+    # Offsets 0..pi (the kernel is even, the rest mirrors): h_src + 1 of them on the coincident grid, h_src on
+    # the half-shifted one.
+    n_half = h_src + 1 if half == 0 else h_src
+    delta = (torch.arange(n_half, dtype=f64) + half) * (2 * math.pi / w_src)
+    cos_d = torch.cos(delta).to(ev)
     a = (torch.cos(t_out)[:, None] * torch.cos(t_src)[None, :]).to(ev)  # (hh, h_src)
     b = (torch.sin(t_out)[:, None] * torch.sin(t_src)[None, :]).to(ev)
-    cos_d = cos_d.to(ev)
     a2 = alpha * alpha
     slope, offset = (a2 - 1) / 2, (a2 + 1) / 2  # q = (R.h)^2 (alpha^2 - 1) + 1 = offset + slope c
-    coef = torch.zeros(hh, h_src, m_count, dtype=ev)
-    rows = max(1, _CHUNK // max(1, h_src * (h_out + 1)))
+    coef = torch.zeros(hh, h_src, h_src + 1, dtype=ev)
+    m = torch.arange(h_src + 1, dtype=f64)
+    shift = torch.polar(torch.ones_like(m), -m * (half * 2 * math.pi / w_src)).to(
+        torch.complex128 if ev == f64 else torch.complex64)
+    rows = max(1, _CHUNK // max(1, h_src * (h_src + 1)))
     for lo in range(0, hh, rows):
         hi = min(hh, lo + rows)
         # Source rows within 90 degrees of colatitude of some output row of the chunk (the others have c <= 0).
         j0 = max(0, int(math.floor((float(t_out[lo]) - math.pi / 2) / (math.pi / h_src))))
         j1 = min(h_src, int(math.ceil((float(t_out[hi - 1]) + math.pi / 2) / (math.pi / h_src))) + 1)
-        c = torch.addcmul(a[lo:hi, j0:j1, None], b[lo:hi, j0:j1, None], cos_d)  # (r, j, h_out + 1)
+        c = torch.addcmul(a[lo:hi, j0:j1, None], b[lo:hi, j0:j1, None], cos_d)  # (r, j, n_half)
         q = (c * slope).add_(offset).square_()
         w = c.clamp_min_(0).div_(q)  # D max(c, 0) up to the constant alpha^2 / pi
-        # Cosine coefficients by the trapezoid rule on the whole circle: the rfft of the even extension.
-        full = torch.cat([w, w[..., 1:-1].flip(-1)], -1)  # 2 h_out samples
-        coef[lo:hi, j0:j1] = torch.fft.rfft(full, dim=-1).real[..., :m_count] / n_lon
+        # The W_src samples on the whole circle (even: mirrored), their spectrum at the samples' own offsets.
+        full = torch.cat([w, w[..., 1:-1].flip(-1)] if half == 0 else [w, w.flip(-1)], -1)
+        coef[lo:hi, j0:j1] = (torch.fft.rfft(full, dim=-1) * shift).real / w_src
     coef.mul_(omega.to(ev)[:, None])
-    total = coef[..., :1].to(f64).sum(1, keepdim=True) * (2 * h_src)  # the sum in float64: many small terms
+    total = coef[..., :1].to(f64).sum(1, keepdim=True) * w_src  # the sum in float64: many small terms
     coef.div_(total.to(ev))
     return coef.permute(2, 0, 1).to(device=device, dtype=dtype).contiguous()
 
 
 def _convolve(src: Tensor, h_out: int, alpha: float) -> Tensor:
-    """``(N, h_src, 2 h_src)`` -> ``(N, h_out, 2 h_out)``: the normalised GGX convolution (module docstring)."""
+    """``(N, h_src, 2 h_src)`` -> ``(N, h_out, 2 h_out)``: the normalised GGX convolution (module docstring).
+
+    Every source frequency is filtered (one product per frequency of the row spectra with the kernel table),
+    then the spectrum is folded onto the output's: decimating the full-resolution convolution to the output
+    longitudes adds the frequencies ``m + t W_out`` with the sign ``(-1)^t`` of the half-texel offset between
+    the grids. The result is exactly the positive weighted sum over the source texels.
+    """
     n, h_src, w_src = src.shape
     w_out = 2 * h_out
-    m_count = h_out
     hh = (h_out + 1) // 2
-    table = _kernel_table(h_src, h_out, alpha, src.device, src.dtype)  # (M, hh, h_src)
-    m = torch.arange(m_count, device=src.device, dtype=src.dtype)
+    table = _kernel_table(h_src, h_out, alpha, src.device, src.dtype)  # (h_src + 1, hh, h_src)
+    m = torch.arange(h_src + 1, device=src.device, dtype=src.dtype)
     # Spectra with the source texels' true longitudes (centres at (j + 1/2) 2pi / W): a half-texel phase.
-    spec = torch.fft.rfft(src, dim=-1)[..., :m_count] * torch.polar(torch.ones_like(m), -m * (math.pi / w_src))
-    x = torch.view_as_real(spec).permute(2, 1, 0, 3).reshape(m_count, h_src, 2 * n)  # (M, h_src, 2N)
+    spec = torch.fft.rfft(src, dim=-1) * torch.polar(torch.ones_like(m), -m * (math.pi / w_src))
+    x = torch.view_as_real(spec).permute(2, 1, 0, 3).reshape(h_src + 1, h_src, 2 * n)  # (M, h_src, 2N)
     # Row i of the south half uses the north table of row h_out - 1 - i with the source rows flipped.
     y = torch.bmm(table, torch.cat([x, x.flip(1)], -1))  # (M, hh, 4N)
     north, south = y[..., : 2 * n], y[..., 2 * n:]
     rows = torch.cat([north, south[:, : h_out - hh].flip(1)], 1)  # (M, h_out, 2N)
-    z = torch.view_as_complex(rows.reshape(m_count, h_out, n, 2).permute(2, 1, 0, 3).contiguous())
+    z = torch.view_as_complex(rows.reshape(h_src + 1, h_out, n, 2).permute(2, 1, 0, 3).contiguous())
+    if h_src != h_out:  # fold: all W_src frequencies (negative ones conjugate), (-1)^t per copy of W_out
+        s = h_src // h_out
+        z = torch.cat([z, z[..., 1:-1].flip(-1).conj()], -1).reshape(n, h_out, s, w_out)
+        sign = torch.tensor([(-1.0) ** t for t in range(s)], device=src.device, dtype=src.dtype)
+        z = (z * sign[:, None]).sum(-2)[..., : h_out + 1]
+    mo = m[: h_out + 1]
     # Output texel centres at (k + 1/2) 2pi / W_out: the opposite half-texel phase; irfft divides by W_out.
-    z = z * torch.polar(torch.full_like(m, float(w_out)), m * (math.pi / w_out))
+    z = z * torch.polar(torch.full_like(mo, float(w_out)), mo * (math.pi / w_out))
     return torch.fft.irfft(z, n=w_out, dim=-1)
 
 
