@@ -61,10 +61,16 @@ def check_size(n: object, name: str) -> int:
 
 
 def available_memory(device: torch.device | str | None = None) -> int:
-    """Bytes that can still be allocated on ``device``: free GPU memory, or the OS's available RAM plus swap."""
+    """Bytes that can still be allocated on ``device``: free GPU memory; on the CPU the OS's available RAM plus
+    swap, or less where the process's address-space limit (``RLIMIT_AS``, e.g. ``ulimit -v`` or
+    ``resource.setrlimit``) leaves less room than that beyond what the process already maps."""
     dev = torch.device(device) if device is not None else torch.device("cpu")
     if dev.type == "cuda":
         return int(torch.cuda.mem_get_info(dev)[0])
+    return min(_system_available(), _address_space_left())
+
+
+def _system_available() -> int:
     try:
         with open("/proc/meminfo") as f:
             info = {k: int(v.split()[0]) * 1024 for k, v in (line.split(":", 1) for line in f)}
@@ -74,6 +80,27 @@ def available_memory(device: torch.device | str | None = None) -> int:
             return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         except (ValueError, OSError, AttributeError):  # no way to know: do not refuse
             return 1 << 62
+
+
+def _address_space_left() -> int:
+    """``RLIMIT_AS``'s soft limit minus the process's mapped size (``VmSize``); unlimited: no bound.
+
+    An allocation beyond it fails inside torch ("DefaultCPUAllocator: can't allocate memory") whatever RAM is
+    free, so it bounds what can be allocated as much as the RAM does.
+    """
+    try:
+        import resource
+    except ImportError:  # not a POSIX system: no such limit
+        return 1 << 62
+    soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    if soft == resource.RLIM_INFINITY or soft < 0:
+        return 1 << 62
+    try:
+        with open("/proc/self/statm") as f:
+            mapped = int(f.read().split()[0]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        mapped = 0  # the limit alone, as an upper bound of what is left
+    return max(0, soft - mapped)
 
 
 def _gib(n: float) -> str:

@@ -39,9 +39,9 @@ import torch
 from torch import Tensor, nn
 
 from torchenv._runtime import constant_cache
-from torchenv.core._checks import check_float, check_size, compute_dtype
+from torchenv.core._checks import check_float, check_memory, check_size, compute_dtype
 
-__all__ = ["brdf_integral", "brdf_lut", "brdf_lut_sample", "BrdfLutSample"]
+__all__ = ["brdf_integral", "brdf_lut", "brdf_lut_sample", "BrdfLutSample", "check_lut_size"]
 
 # Nodes of the rules (tanh-sinh: 2 * _TS_HALF + 1 in psi per piece; Gauss-Legendre: _GL_PHI in phi). The error
 # at these sizes is about 3e-6 over the 64 x 64 table (1e-12 at 4x the nodes), far inside the 2e-3 required.
@@ -135,17 +135,49 @@ def brdf_integral(n_dot_v: Tensor | float, roughness: Tensor | float) -> tuple[T
         raise ValueError("roughness must lie in [0, 1]")
     nv, r = torch.broadcast_tensors(nv, r)
     shape = nv.shape
+    check_memory(_integral_bytes(nv.numel()), f"the split-sum integral at {nv.numel()} points")
     nv, alpha = nv.reshape(-1), r.reshape(-1) ** 2
-    parts = [
-        _pieces(nv[s : s + _CHUNK].view(-1, 1, 1), alpha[s : s + _CHUNK].view(-1, 1, 1))
-        for s in range(0, nv.numel(), _CHUNK)
-    ]
-    if not parts:
-        empty = torch.zeros(shape, dtype=torch.float64)
-        return empty, empty.clone()
-    a = torch.cat([p[0] for p in parts]).view(shape)
-    b = torch.cat([p[1] for p in parts]).view(shape)
-    return a, b
+    # Each chunk's sums copied into the result at once: kept as they came, small tensors among the freed
+    # temporaries of the next chunks would keep the heap from shrinking (about 2.5 MB of RSS per chunk).
+    a = torch.empty(nv.numel(), dtype=torch.float64)
+    b = torch.empty_like(a)
+    for s in range(0, nv.numel(), _CHUNK):
+        pa, pb = _pieces(nv[s : s + _CHUNK].view(-1, 1, 1), alpha[s : s + _CHUNK].view(-1, 1, 1))
+        a[s : s + _CHUNK], b[s : s + _CHUNK] = pa, pb
+    return a.view(shape), b.view(shape)
+
+
+def _integral_bytes(points: int) -> int:
+    """Peak memory of :func:`brdf_integral` at ``points`` points: 48 bytes a point (the float64 inputs, their
+    flattened copies and the results) and one chunk's temporaries (measured: about 50 MB)."""
+    return 48 * points + (60 << 20)
+
+
+def _lut_bytes(size: int, itemsize: int = 4) -> int:
+    """Peak memory of :func:`brdf_lut` of ``size``: the float64 grid of ``size^2`` points (rows and columns
+    broadcast, 16 bytes a point), the integral's working set, the cached table (16) and the caller's copy."""
+    return 16 * size * size + _integral_bytes(size * size) + (16 + 2 * itemsize) * size * size
+
+
+def check_lut_size(size: int, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32) -> int:
+    """``size`` if :func:`brdf_lut` of that size can get its memory, else ``ValueError`` naming the size and the
+    memory it needs (the check :func:`brdf_lut` makes itself, callable before any other work).
+
+    Example:
+        >>> check_lut_size(64)
+        64
+        >>> try:
+        ...     check_lut_size(100000)
+        ... except ValueError as e:
+        ...     print(str(e).split(" of memory")[0])
+        the split-sum BRDF table of size 100000 needs about 819.6 GiB
+    """
+    check_size(size, "size")
+    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
+        raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+    check_memory(_lut_bytes(size, torch.empty((), dtype=dtype).element_size()),
+                 f"the split-sum BRDF table of size {size}", device)
+    return size
 
 
 @constant_cache(maxsize=8)
@@ -183,9 +215,7 @@ def brdf_lut(
         >>> bool((lut[0] + lut[1] <= 1).all())
         True
     """
-    check_size(size, "size")
-    if not isinstance(dtype, torch.dtype) or not dtype.is_floating_point:
-        raise TypeError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+    check_lut_size(size, device, dtype)
     return _lut_table(size).to(device=device, dtype=dtype, copy=True)
 
 

@@ -80,6 +80,7 @@ __all__ = [
     "specular_level_sizes",
     "check_roughness_values",
     "check_unit_range",
+    "check_prefilter_size",
 ]
 
 DEFAULT_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
@@ -258,18 +259,26 @@ def _convolve(src: Tensor, h_out: int, alpha: float) -> Tensor:
     table = _kernel_table(h_src, h_out, alpha, src.device, src.dtype)  # (h_src + 1, hh, h_src)
     m = torch.arange(h_src + 1, device=src.device, dtype=src.dtype)
     # Spectra with the source texels' true longitudes (centres at (j + 1/2) 2pi / W): a half-texel phase.
-    spec = torch.fft.rfft(src, dim=-1) * torch.polar(torch.ones_like(m), -m * (math.pi / w_src))
+    spec = torch.fft.rfft(src, dim=-1).mul_(torch.polar(torch.ones_like(m), -m * (math.pi / w_src)))
     x = torch.view_as_real(spec).permute(2, 1, 0, 3).reshape(h_src + 1, h_src, 2 * n)  # (M, h_src, 2N)
+    del spec  # each intermediate is freed once used: the working set is a few copies of the source's spectra
     # Row i of the south half uses the north table of row h_out - 1 - i with the source rows flipped.
     y = torch.bmm(table, torch.cat([x, x.flip(1)], -1))  # (M, hh, 4N)
-    north, south = y[..., : 2 * n], y[..., 2 * n:]
-    rows = torch.cat([north, south[:, : h_out - hh].flip(1)], 1)  # (M, h_out, 2N)
+    del x
+    rows = torch.cat([y[..., : 2 * n], y[:, : h_out - hh, 2 * n:].flip(1)], 1)  # (M, h_out, 2N)
+    del y
     z = torch.view_as_complex(rows.reshape(h_src + 1, h_out, n, 2).permute(2, 1, 0, 3).contiguous())
-    if h_src != h_out:  # fold: all W_src frequencies (negative ones conjugate), (-1)^t per copy of W_out
-        s = h_src // h_out
-        z = torch.cat([z, z[..., 1:-1].flip(-1).conj()], -1).reshape(n, h_out, s, w_out)
-        sign = torch.tensor([(-1.0) ** t for t in range(s)], device=src.device, dtype=src.dtype)
-        z = (z * sign[:, None]).sum(-2)[..., : h_out + 1]
+    del rows
+    if h_src != h_out:
+        # Fold: output frequency m0 gathers m0 + t W_out (t < W_src / W_out) with the sign (-1)^t; those above
+        # h_src are the conjugates of W_src - (m0 + t W_out) (a real row's negative frequencies).
+        folded = z[..., : h_out + 1].clone()
+        for t in range(1, h_src // h_out):
+            idx = torch.arange(t * w_out, t * w_out + h_out + 1, device=src.device)
+            part = z.index_select(-1, torch.minimum(idx, w_src - idx))
+            part = torch.where(idx > h_src, part.conj(), part)
+            folded = folded.sub_(part) if t % 2 else folded.add_(part)
+        z = folded
     mo = m[: h_out + 1]
     # Output texel centres at (k + 1/2) 2pi / W_out: the opposite half-texel phase; irfft divides by W_out.
     z = z * torch.polar(torch.full_like(mo, float(w_out)), mo * (math.pi / w_out))
@@ -392,13 +401,13 @@ def specular_prefilter(equi: Tensor, roughness: Sequence[float] = DEFAULT_ROUGHN
         raise ValueError(f"min_height must be an int >= 1, got {min_height!r}")
     b, c, h, w = equi.shape
     sizes = [specular_level_sizes(h, r, texels, source_texels, min_height) for r in rough]
+    dt = compute_dtype(equi)
+    check_memory(_prefilter_bytes(b * c, h, rough, sizes, dt.itemsize, equi.element_size()),
+                 f"the specular prefilter of a {tuple(equi.shape)} map", equi.device)
     if any(r > 0 for r in rough):
         check_finite(equi, "equi", "the specular prefilter spreads them over the sphere")
-    dt = compute_dtype(equi)
     depth = max((int(round(math.log2(h / hs))) for r, (_, hs) in zip(rough, sizes, strict=True) if r > 0),
                 default=0)
-    check_memory(4 * b * c * h * w * (dt.itemsize if hasattr(dt, "itemsize") else 4), "the specular prefilter",
-                 equi.device)
     pyramid = pole_aware_pyramid(equi.to(dt), levels=depth + 1) if depth > 0 else [equi.to(dt)]
     levels = []
     for r, (ho, hs) in zip(rough, sizes, strict=True):
@@ -414,6 +423,58 @@ def specular_prefilter(equi: Tensor, roughness: Sequence[float] = DEFAULT_ROUGHN
     if any(r == 0 for r in rough) and equi.dtype != levels[-1].dtype:
         levels = [t.to(equi.dtype) for t in levels]
     return PrefilteredSpecular(rough, tuple(levels))
+
+
+def _prefilter_bytes(n: int, h: int, rough: tuple[float, ...], sizes: list[tuple[int, int]], itemsize: int,
+                     in_itemsize: int) -> int:
+    """Peak memory of :func:`specular_prefilter` for ``n`` = batch x channels maps of ``h`` rows (no autograd).
+
+    The map in the compute dtype and its pyramid (about 3 copies of the map, a materialised copy of an expanded
+    batch included), the levels kept and their lookup atlas, and the largest level's working set: about 8 copies of its source's
+    spectra (:func:`_convolve`), its kernel table and the table's construction (3 tables and the chunk's
+    temporaries; counted even when the table is cached). Measured peak RSS: 0.6 to 0.95 of it.
+    """
+    if n == 0:
+        return 0
+    total = 3 * n * h * 2 * h * itemsize
+    # The levels' lookup atlas (PrefilteredSpecular): each level with a border of one texel, and its assembly.
+    total += 2 * n * sum((ho + 2) * (2 * ho + 2) for ho, _ in sizes) * max(itemsize, in_itemsize)
+    work = 0
+    for r, (ho, hs) in zip(rough, sizes, strict=True):
+        if r == 0:
+            total += n * h * 2 * h * in_itemsize if itemsize != in_itemsize else 0
+            continue
+        total += n * ho * 2 * ho * (itemsize + in_itemsize)
+        table = (hs + 1) * ((ho + 1) // 2) * hs
+        build = 3 * table * itemsize + 6 * min(_CHUNK, table) * max(itemsize, 4)
+        work = max(work, 8 * n * hs * (hs + 1) * itemsize + build)
+    return total + work
+
+
+def check_prefilter_size(shape: Sequence[int], roughness: Sequence[float] = DEFAULT_ROUGHNESS,
+                         texels: float = 2.0, source_texels: float = 6.0, min_height: int = 16,
+                         dtype: torch.dtype = torch.float32, device: torch.device | str | None = None) -> None:
+    """Raise ``ValueError`` (naming the shape and the memory) if :func:`specular_prefilter` of a map of this
+    ``(B, C, H, 2H)`` shape cannot get the memory it needs: the check it makes itself, callable before any work
+    (e.g. before reading the map).
+
+    Example:
+        >>> check_prefilter_size((1, 3, 512, 1024))   # fits
+        >>> try:
+        ...     check_prefilter_size((10**7, 3, 512, 1024))
+        ... except ValueError as e:
+        ...     print(str(e).split(" of memory")[0])
+        the specular prefilter of a (10000000, 3, 512, 1024) map needs about 545023.4 GiB
+    """
+    if len(shape) != 4 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in shape) \
+            or shape[2] < 1 or shape[3] != 2 * shape[2]:
+        raise ValueError(f"shape must be (B, C, H, 2H) ints with H >= 1, got {tuple(shape)!r}")
+    rough = check_roughness_values(roughness)
+    b, c, h, _ = shape
+    sizes = [specular_level_sizes(h, r, texels, source_texels, min_height) for r in rough]
+    item = torch.empty((), dtype=dtype).element_size()
+    check_memory(_prefilter_bytes(b * c, h, rough, sizes, max(item, 4), item),
+                 f"the specular prefilter of a {tuple(shape)} map", device)
 
 
 class SpecularPrefilter(nn.Module):
