@@ -287,9 +287,9 @@ def test_negative_texels_linear() -> None:
 def test_errors() -> None:
     lmap, normals = torch.rand(1, 3, 8, 16), torch.randn(1, 2, 2, 3)
     for bad in (-1, 2.0, True, None):
-        with pytest.raises(ValueError, match="order must be an int >= 0"):
+        with pytest.raises(ValueError, match=r"order must be an int in \[0, 1000\]"):
             DiffuseIrradiance(bad)
-        with pytest.raises(ValueError, match="order must be an int >= 0"):
+        with pytest.raises(ValueError, match=r"order must be an int in \[0, 1000\]"):
             diffuse_irradiance(lmap, normals, order=bad)
     with pytest.raises(ValueError, match="window must be one of"):
         DiffuseIrradiance(2, "hann")

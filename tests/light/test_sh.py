@@ -213,7 +213,7 @@ def test_projection_dtypes_and_empty_batch() -> None:
 def test_projection_errors() -> None:
     x = torch.rand(1, 3, 8, 16)
     for bad in (-1, 1.5, True, "2", None):
-        with pytest.raises(ValueError, match="order must be an int >= 0"):
+        with pytest.raises(ValueError, match=r"order must be an int in \[0, 1000\]"):
             sh_project(x, bad)
     with pytest.raises(ValueError, match=r"\(B, C, H, 2H\)"):
         sh_project(torch.rand(1, 3, 8, 15))
@@ -338,3 +338,56 @@ def test_gradients_finite_at_degenerate_dirs() -> None:
     sh_eval(coeffs, dirs).sum().backward()
     assert bool(torch.isfinite(dirs.grad).all()) and bool(torch.isfinite(coeffs.grad).all())
     assert float(dirs.grad[0, 0, [0, 1, 4]].abs().max()) == 0.0
+
+
+# ------------------------------------------------------------------------------------------------ high orders
+
+
+def _edge_dirs(dtype: torch.dtype) -> torch.Tensor:
+    """Unit directions at the poles, next to them (1e-3 rad), on the equator and the seam, and random ones."""
+    gen = torch.Generator().manual_seed(21)
+    d = torch.randn(12, 3, generator=gen, dtype=torch.float64)
+    d[:6] = torch.tensor([[0, 1, 0], [0, -1, 0], [1e-3, 1, 0], [0, -1, 1e-3], [1, 0, 0], [-1, 0, 1e-7]],
+                         dtype=torch.float64)
+    return (d / d.norm(dim=-1, keepdim=True)).to(dtype)
+
+
+def test_addition_theorem_high_order() -> None:
+    """``sum_m Y_lm(a) Y_lm(b) = (2l + 1) / 4pi P_l(a . b)`` for every band up to order 200 (float64 closed form:
+    nothing lost or overflowed where the unnormalised Legendre part exceeds float32's range)."""
+    order = 200
+    d = _edge_dirs(torch.float64)
+    y = sh_basis(d, order)
+    cos_g = (d @ d.T).clamp(-1, 1).numpy()
+    for l in (0, 1, 50, 185, 190, 199, 200):  # noqa: E741
+        band = y[:, l * l:(l + 1) ** 2]
+        ref = (2 * l + 1) / (4 * math.pi) * legendre.legval(cos_g, [0] * l + [1])
+        # float64 rounding of 2l + 1 products of an l-step recurrence, relative to the band's size
+        tol = (2 * l + 1) * max(l, 1) * 2.2e-16 * (2 * l + 1) / (4 * math.pi)
+        assert np.abs((band @ band.T).numpy() - ref).max() < tol, l
+
+
+@pytest.mark.parametrize("order", [189, 190, 200])
+def test_eval_float32_high_order(order: int) -> None:
+    """float32 at the orders where the Legendre part leaves float32's range (NaN from 190 on before): finite
+    and equal to the float64 evaluation of the same inputs to float32 rounding of the sum."""
+    gen = torch.Generator().manual_seed(order)
+    c = torch.randn(1, 2, sh_count(order), generator=gen)
+    d = _edge_dirs(torch.float32).view(1, 3, 4, 3)
+    got = sh_eval(c, d)
+    assert torch.isfinite(got).all()
+    ref = sh_eval(c.double(), d.double())
+    # float32 rounding of each basis value and of the K-term sum: eps32 K relative to sum |c_k Y_k|
+    basis = sh_basis(d.double(), order)  # (1, 3, 4, K)
+    bound = torch.einsum("bck,bhwk->bchw", c.double().abs(), basis.abs()) * sh_count(order) * 6e-8
+    assert ((got.double() - ref).abs() <= bound).all()
+    b32 = sh_basis(d, order)
+    assert torch.isfinite(b32).all()
+    assert ((b32.double() - basis).abs() <= 6e-8 * basis.abs().clamp_min(1)).all()
+
+
+def test_order_bound() -> None:
+    with pytest.raises(ValueError, match=r"order must be an int in \[0, 1000\], got 1001"):
+        sh_project(torch.rand(1, 1, 4, 8), 1001)
+    with pytest.raises(ValueError, match="orders up to 1000"):
+        sh_eval(torch.zeros(1, 1, 1002 ** 2), torch.randn(1, 1, 1, 3))

@@ -34,8 +34,10 @@ This is the usual graphics table (Sloan's "Stupid SH tricks", z up, no phase) re
 z-up world mapped to ours as ``(X, Y, Z) = (x, -z, y)`` keep their values except those with ``m < 0``
 (``sin(|m| phi)``, odd in ``z``), which change sign.
 
-Higher orders use the stable recurrence of the normalised associated Legendre functions in ``y`` and of
-``(x + i z)^m = sin^m(theta) e^{i m phi}`` (polynomials in ``x, y, z``: no trigonometry per direction).
+Higher orders use the stable recurrence of the normalised associated Legendre functions in ``y`` with
+``sin^m(theta)`` folded in (every value bounded), times ``cos(m phi), sin(m phi)`` from repeated rotation by
+``(x + i z) / sin(theta)`` (no trigonometry per direction), in float64 for every input dtype: orders up to
+``MAX_ORDER = 1000``.
 
 **Projection** :math:`c_k = \int L(\omega) Y_k(\omega) d\omega`. The texel values are taken to be **point samples
 of the radiance at the texel centres** (as :func:`~torchenv.core.sampling.radial_sample` reads them), and the
@@ -77,12 +79,23 @@ _Y00 = 0.5 / math.sqrt(math.pi)
 # Directions per evaluation chunk (eager CPU only): a chunk's planes stay in cache, and the buffers are reused
 # instead of whole-image temporaries, each of which would be allocated and faulted in afresh.
 _CHUNK = 1 << 15
+# Basis values per chunk at high orders (all directions of a batch): the planes of a chunk are held twice (the
+# list and its stack), so chunks of fewer directions keep that to about 2 x 16 MB of float32.
+_PLANES = 1 << 22
+_F32_ORDER = 64  # highest order whose basis float32 holds (see _basis_bands)
+
+
+MAX_ORDER = 1000  # the float64 recurrence is checked to here (the addition theorem to 5e-9, near the poles too)
 
 
 def check_order(order: object) -> int:
-    """An SH order: a Python int ``>= 0`` (bools refused)."""
-    if isinstance(order, bool) or not isinstance(order, int) or order < 0:
-        raise ValueError(f"order must be an int >= 0, got {order!r}")
+    """An SH order: a Python int in ``[0, MAX_ORDER]`` (bools refused).
+
+    Above about order 1400 ``sin^m`` itself leaves float64's range where the bands still have weight; no map or
+    basis of such an order fits in memory anyway (``(order + 1)**2`` coefficients per channel).
+    """
+    if isinstance(order, bool) or not isinstance(order, int) or not 0 <= order <= MAX_ORDER:
+        raise ValueError(f"order must be an int in [0, {MAX_ORDER}], got {order!r}")
     return order
 
 
@@ -103,65 +116,85 @@ def _order_of(k: int, name: str) -> int:
     order = math.isqrt(k) - 1
     if k < 1 or (order + 1) ** 2 != k:
         raise ValueError(f"{name} must have (order + 1)**2 coefficients in its last dimension, got {k}")
+    if order > MAX_ORDER:
+        raise ValueError(f"{name} has order {order} ({k} coefficients): orders up to {MAX_ORDER} are supported")
     return order
 
 
-def _recurrence(order: int) -> list[tuple[int, int, float, float]]:
-    """``(l, m, a, b)`` of ``p_lm = a (y p_{l-1,m} - b p_{l-2,m})`` for ``l >= m + 2``: normalised Legendre."""
-    out = []
+def _scaled_legendre(y: Tensor, rho: Tensor, order: int):
+    """Yields ``(l, m, P_lm)``, the normalised ``N_lm P_l^m(y)`` **with** ``sin^m = rho^m`` folded in, m by m.
+
+    With the ``sin^m`` left out, the polynomial part grows like ``e^(0.48 l)`` (float32's range ends near
+    ``l = 185``: inf times an underflowed ``sin^m`` gave NaN from order 190 on); with it, every value is bounded
+    by ``sqrt((2l + 1) / 4pi)``. The caller passes float64 planes: ``rho^m`` then stays normal far beyond any
+    order :func:`check_order` admits. Only the two previous values of the recurrence are held.
+    """
+    pmm = torch.full_like(y, 1.0 / math.sqrt(4.0 * math.pi))
     for m in range(order + 1):
+        if m:
+            pmm = pmm * rho * math.sqrt((2 * m + 1) / (2 * m))
+        yield m, m, pmm
+        if m + 1 > order:
+            break
+        p2, p1 = pmm, y * (math.sqrt(2 * m + 3) * pmm)
+        yield m + 1, m, p1
         for l in range(m + 2, order + 1):  # noqa: E741
             a = math.sqrt((4 * l * l - 1) / (l * l - m * m))
             b = math.sqrt(((l - 1) ** 2 - m * m) / (4 * (l - 1) ** 2 - 1))
-            out.append((l, m, a, b))
-    return out
+            p2, p1 = p1, torch.addcmul(p2 * (-a * b), y, p1, value=a)
+            yield l, m, p1
 
 
-def _pmm(order: int) -> list[float]:
-    """``p_mm`` (the constant ``N_mm (2m - 1)!!`` without ``sin^m``), computed as a stable product."""
-    p = [1.0 / math.sqrt(4.0 * math.pi)]
+@constant_cache(maxsize=16)
+def _recurrence(order: int) -> tuple[list[float], list[tuple[Tensor, Tensor]]]:
+    """``p_mm`` for every m, and per band ``l >= 2`` the ``(a, b)`` of ``p_lm = a (y p_{l-1,m} - b p_{l-2,m})``
+    for ``m <= l - 2`` (float64 ``(l - 1,)`` each; ``p_mm = N_mm (2m - 1)!!`` as a stable product)."""
+    pmm = [1.0 / math.sqrt(4.0 * math.pi)]
     for m in range(1, order + 1):
-        p.append(p[-1] * math.sqrt((2 * m + 1) / (2 * m)))
-    return p
+        pmm.append(pmm[-1] * math.sqrt((2 * m + 1) / (2 * m)))
+    coef = [(torch.empty(0), torch.empty(0))] * 2
+    for l in range(2, order + 1):  # noqa: E741
+        m = torch.arange(l - 1, dtype=torch.float64)
+        coef.append((torch.sqrt((4 * l * l - 1) / (l * l - m * m)),
+                     torch.sqrt(((l - 1) ** 2 - m * m) / (4 * (l - 1) ** 2 - 1))))
+    return pmm, coef
 
 
-def _legendre(y: Tensor, order: int) -> dict[tuple[int, int], Tensor | float]:
-    """Normalised ``p_lm(y)`` (``Y_lm = sqrt2 p_l|m| sin^|m| trig`` for ``m != 0``, ``p_l0`` for ``m = 0``)."""
-    pmm = _pmm(order)
-    p: dict[tuple[int, int], Tensor | float] = {}
-    rec = {(l, m): (a, b) for l, m, a, b in _recurrence(order)}  # noqa: E741
-    for m in range(order + 1):
-        p[(m, m)] = pmm[m]
-        if m + 1 <= order:
-            p[(m + 1, m)] = y * (math.sqrt(2 * m + 3) * pmm[m])
-        for l in range(m + 2, order + 1):  # noqa: E741
-            a, b = rec[(l, m)]
-            p2 = p[(l - 2, m)]
-            p2 = p2 * (-a * b) if isinstance(p2, Tensor) else torch.full_like(y, p2 * (-a * b))
-            p[(l, m)] = torch.addcmul(p2, y, p[(l - 1, m)], value=a)
-    return p
+def _basis_bands(x: Tensor, y: Tensor, z: Tensor, order: int, dtype: torch.dtype | None = None) -> Tensor:
+    """``((order + 1)**2, *shape)``: the basis at unit ``(x, y, z)`` planes in index order (general orders).
 
-
-def _basis_planes(x: Tensor, y: Tensor, z: Tensor, order: int) -> list[Tensor]:
-    """The ``(order + 1)**2`` basis functions at unit ``(x, y, z)`` planes, in index order (general orders)."""
-    k = (order + 1) ** 2
-    planes: list[Tensor | None] = [None] * k
-    p = _legendre(y, order)
+    ``Y_lm = sqrt2 p_lm(y) Re/Im (x + i z)^m`` with ``p_lm`` the normalised Legendre functions without
+    ``sin^m``: polynomials in ``x, y, z``, so the gradients are exact at the poles too. ``p_lm`` grows up to
+    about ``e^(0.48 l)``: float32's range ends near ``l = 185`` (inf times an underflowed ``(x + i z)^m`` gave NaN
+    from order 190 on), float64's near 1480, so above ``_F32_ORDER`` it all runs in float64 (orders up to
+    ``MAX_ORDER``; below, float32 planes stay in float32: ``e^(0.48 * 64)`` is far inside its range, and where
+    ``(x + i z)^m`` underflows the term is below ``1e-24``). Band by band with every ``m`` at once, each band
+    cast to ``dtype`` (default: the planes' dtype) as it is made.
+    """
+    dtype = y.dtype if dtype is None else dtype
+    work = torch.float64 if order > _F32_ORDER or y.dtype == torch.float64 else torch.float32
+    x, y, z = x.to(work).unsqueeze(0), y.to(work).unsqueeze(0), z.to(work).unsqueeze(0)
+    pmm, coef = _recurrence(order)
     one = torch.ones_like(y)
-    c, s = one, torch.zeros_like(y)
-    for m in range(order + 1):
-        if m == 1:
-            c, s = x, z
-        elif m > 1:
-            c, s = x * c - z * s, torch.addcmul(x * s, z, c)
-        for l in range(m, order + 1):  # noqa: E741
-            plm = p[(l, m)]
-            if m == 0:
-                planes[l * l + l] = one * plm if isinstance(plm, float) else plm
-            else:
-                planes[l * l + l + m] = c * (_SQRT2 * plm) if isinstance(plm, float) else c * plm * _SQRT2
-                planes[l * l + l - m] = s * (_SQRT2 * plm) if isinstance(plm, float) else s * plm * _SQRT2
-    return planes  # type: ignore[return-value]
+    # Re and Im of (x + i z)^m for m = 1..order, (order, *shape).
+    cs, sn = [x], [z]
+    for _ in range(2, order + 1):
+        c, s = cs[-1], sn[-1]
+        cs.append(x * c - z * s)
+        sn.append(torch.addcmul(x * s, z, c))
+    cos_m = torch.cat(cs) * _SQRT2 if order else None
+    sin_m = torch.cat(sn).flip(0) * _SQRT2 if order else None  # m = order..1, the order of the m < 0 half
+    bands, prev2, prev1 = [one * pmm[0]], None, one * pmm[0]  # p_{l-2, m <= l-2}, p_{l-1, m <= l-1}
+    for l in range(1, order + 1):  # noqa: E741
+        top = [y * (math.sqrt(2 * l + 1) * pmm[l - 1]), one * pmm[l]]  # m = l - 1 and m = l
+        if l >= 2:
+            a, b = (t.view(-1, *([1] * (y.dim() - 1))).to(y.device, y.dtype) for t in coef[l])
+            top.insert(0, a * (y * prev1[: l - 1] - b * prev2))
+        p = torch.cat(top)  # (l + 1, *shape): p_lm for m = 0..l
+        bands.append(torch.cat([(sin_m[order - l:] * p[1:].flip(0)), p[:1], cos_m[:l] * p[1:]]).to(dtype))
+        prev2, prev1 = prev1, p
+    bands[0] = bands[0].to(dtype)
+    return torch.cat(bands)
 
 
 # Order <= 2 at a direction: raw monomials, with the constants folded into the coefficients (_FOLD) so that each
@@ -214,10 +247,17 @@ def _contract(coeffs: Tensor, planes: Tensor, out: Tensor | None = None) -> Tens
 
 
 def _eval_chunk(coeffs: Tensor, d: Tensor, order: int, dtype: torch.dtype) -> Tensor:
-    """``(B, C, p)`` of folded ``coeffs (B|1, C, K)`` at directions ``d (B|1, p, 3)`` (the general path)."""
-    (x, y, z), _ = unit_planes(d.to(dtype))
-    planes = _monomial_planes(x, y, z, order) if order <= 2 else _basis_planes(x, y, z, order)
-    return _contract(coeffs, torch.stack(planes, 1))
+    """``(B, C, p)`` of folded ``coeffs (B|1, C, K)`` at directions ``d (B|1, p, 3)`` (the general path).
+
+    Above ``_F32_ORDER`` the basis and the normalisation of the directions run in float64 (see
+    :func:`_basis_bands`; and near a pole a float32 ``y`` is rounded by ``eps / sin(theta)`` radians, while band
+    ``l`` varies by ``l^2`` per radian there).
+    """
+    if order <= 2:
+        (x, y, z), _ = unit_planes(d.to(dtype))
+        return _contract(coeffs, torch.stack(_monomial_planes(x, y, z, order), 1))
+    (x, y, z), _ = unit_planes(d.to(dtype if order <= _F32_ORDER else torch.float64))
+    return _contract(coeffs, _basis_bands(x, y, z, order, dtype).transpose(0, 1))
 
 
 # Squared lengths for which x / |x| is safe and accurate in float32 without unit_planes' rescaling.
@@ -242,6 +282,8 @@ def _lean_chunk(coeffs: Tensor, d: Tensor, order: int, ws: _Workspace, dest: Ten
     ``d / |d|`` needs none of :func:`unit_planes`' guards (its ``where`` passes cost more than the rest of an
     order-2 evaluation). Equal to the general path to rounding. The components are read strided, where they lie.
     """
+    if order > 2:  # the Legendre recurrence dominates there: the general path, in float64
+        return False
     x, y, z = d.unbind(-1)
     s = torch.mul(x, x, out=ws.s).addcmul_(y, y).addcmul_(z, z)
     lo, hi = torch.aminmax(s)
@@ -259,8 +301,6 @@ def _lean_chunk(coeffs: Tensor, d: Tensor, order: int, ws: _Workspace, dest: Ten
         torch.mul(ys, ys, out=buf[:, 6])
         torch.mul(xs, ys, out=buf[:, 7])
         torch.mul(xs, xs, out=buf[:, 8]).addcmul_(zs, zs, value=-1.0)
-    elif order > 2:
-        torch.stack(_basis_planes(xs, ys, zs, order), 1, out=buf)
     _contract(coeffs, buf, dest)
     return True
 
@@ -284,8 +324,8 @@ def sh_basis(dirs: Tensor, order: int = 2) -> Tensor:
     order = check_order(order)
     if dirs.shape[-1:] != (3,):
         raise ValueError(f"dirs must be (..., 3), got shape {tuple(dirs.shape)}")
-    (x, y, z), _ = unit_planes(dirs)
-    return torch.stack(_basis_planes(x, y, z, order), -1).to(dirs.dtype)
+    (x, y, z), _ = unit_planes(dirs.to(torch.float64))
+    return _basis_bands(x, y, z, order, compute_dtype(dirs)).movedim(0, -1).to(dirs.dtype)
 
 
 def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
@@ -337,9 +377,12 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
         if fused is not None:
             return fused.to(coeffs.dtype)
     grad = torch.is_grad_enabled() and (c.requires_grad or d.requires_grad)
-    # Chunks on the CPU only (GPUs gain nothing from them); in autograd the chunks are concatenated, otherwise
-    # each is copied into its slice of the output while it is still in cache.
-    step = n if d.device.type != "cpu" else max(1, _CHUNK // max(1, bd))
+    # Chunks on the CPU (GPUs gain nothing from them, unless the basis of all directions would be large); in
+    # autograd the chunks are concatenated, otherwise each is copied into its slice of the output while it is
+    # still in cache.
+    step = _eval_step(n, bd, order, d.device)
+    check_memory(_eval_bytes(b, coeffs.shape[1], n, bd, order, step, dtype.itemsize, grad),
+                 f"SH evaluation of order {order} at {bd * n} directions", d.device)
     if grad or d.device.type != "cpu":
         if n <= step:
             out = _eval_chunk(c, d, order, dtype)
@@ -356,6 +399,23 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
                 continue
             dest.copy_(_eval_chunk(c, di, order, dtype))
     return out.reshape(b, coeffs.shape[1], h, w).to(coeffs.dtype)
+
+
+def _eval_step(n: int, bd: int, order: int, device: torch.device) -> int:
+    """Directions per chunk of :func:`sh_eval`."""
+    k = (order + 1) ** 2
+    if device.type != "cpu" and bd * n * k <= 16 * _PLANES:
+        return max(1, n)
+    return max(1, min(_CHUNK, _PLANES // k) // max(1, bd))
+
+
+def _eval_bytes(b: int, c: int, n: int, bd: int, order: int, step: int, itemsize: int, grad: bool) -> int:
+    """Peak memory of :func:`sh_eval`: the output (twice: it is cast at the end) and a chunk's basis (its
+    planes, their stack, float64 recurrence planes); with autograd every chunk's basis is kept for the backward
+    pass."""
+    k = (order + 1) ** 2
+    per_dir = bd * (3 * k * itemsize + 16 * 8) + (2 * c * itemsize if order > 2 else 0)
+    return 2 * b * c * n * itemsize + per_dir * (n if grad else min(step, n))
 
 
 # ------------------------------------------------------------------------------------------------ projection
@@ -391,10 +451,9 @@ def _lat_table(height: int, order: int, device: torch.device, dtype: torch.dtype
     theta = (torch.arange(height, dtype=torch.float64) + 0.5) * (math.pi / height)
     y, s = torch.cos(theta), torch.sin(theta)
     w = fejer_weights(height)
-    p = _legendre(y, order)
     t = torch.zeros(2 * order + 1, height, order + 1, dtype=torch.float64)
-    for (l, m), v in p.items():  # noqa: E741
-        col = w * (s ** m) * v * (_SQRT2 if m else 1.0)
+    for l, m, v in _scaled_legendre(y, s, order):  # noqa: E741
+        col = w * v * (_SQRT2 if m else 1.0)
         t[order + m, :, l] = col
         if m:
             t[order - m, :, l] = col
@@ -408,6 +467,16 @@ def _gather_index(order: int, device: torch.device) -> Tensor:
     return torch.tensor(idx, dtype=torch.int64, device=device)
 
 
+def _project_bytes(b: int, c: int, h: int, order: int, itemsize: int) -> int:
+    """Peak memory of :func:`sh_project`: the tables (built in float64, the row table twice), the map in the
+    compute dtype (a copy when cast or expanded), the longitude transform, and the coefficients (three
+    copies: the per-frequency products, their stack, the gather)."""
+    n, w = order + 1, 2 * h
+    tables = (2 * n - 1) * (w * (16 + itemsize) + h * n * (8 + itemsize) + 4 * h * 8)
+    data = b * c * h * (w + 2 * n - 1) * itemsize
+    return tables + data + 3 * b * c * (2 * n - 1) * n * itemsize
+
+
 def sh_project(equi: Tensor, order: int = 2) -> Tensor:
     r"""SH coefficients of an equirect map: :math:`c_k = \int L(\omega) Y_k(\omega) d\omega`.
 
@@ -416,8 +485,8 @@ def sh_project(equi: Tensor, order: int = 2) -> Tensor:
 
     Args:
         equi: ``(B, C, H, 2H)`` finite map (negative values allowed).
-        order: highest band, an int ``>= 0`` (``(order + 1)**2`` coefficients). Any order runs; the result is
-            exact for radiance of degree ``<= H - 1 - order`` (so ``H >= 2 order + 1`` for a map of degree
+        order: highest band, an int in ``[0, 1000]`` (``(order + 1)**2`` coefficients). The result is exact
+            for radiance of degree ``<= H - 1 - order`` (so ``H >= 2 order + 1`` for a map of degree
             ``order``); beyond that, frequencies above the map's sampling alias.
 
     Returns:
@@ -434,9 +503,8 @@ def sh_project(equi: Tensor, order: int = 2) -> Tensor:
     equi = check_equirect(equi)
     order = check_order(order)
     b, c, h, w = equi.shape
-    itemsize = 8 if equi.dtype == torch.float64 else 4
-    check_memory(((2 * order + 1) * (h * (order + 1) + w) + b * c * h * (2 * order + 1)) * itemsize,
-                 f"SH projection of order {order}", equi.device)
+    check_memory(_project_bytes(b, c, h, order, compute_dtype(equi).itemsize),
+                 f"SH projection of order {order} of a {tuple(equi.shape)} map", equi.device)
     check_finite(equi, "equirect map", "an SH projection mixes every texel into every coefficient")
     dtype = compute_dtype(equi)
     f = equi.to(dtype).reshape(b * c * h, w) @ _lon_table(w, order, equi.device, dtype)  # (BCH, 2N+1)

@@ -430,9 +430,9 @@ def _prefilter_bytes(n: int, h: int, rough: tuple[float, ...], sizes: list[tuple
     """Peak memory of :func:`specular_prefilter` for ``n`` = batch x channels maps of ``h`` rows (no autograd).
 
     The map in the compute dtype and its pyramid (about 3 copies of the map, a materialised copy of an expanded
-    batch included), the levels kept and their lookup atlas, and the largest level's working set: about 8 copies of its source's
-    spectra (:func:`_convolve`), its kernel table and the table's construction (3 tables and the chunk's
-    temporaries; counted even when the table is cached). Measured peak RSS: 0.6 to 0.95 of it.
+    batch included), the levels kept and their lookup atlas, and the largest level's working set: about 8
+    copies of its source's spectra (:func:`_convolve`), its kernel table and the table's construction (3 tables
+    and the chunk's temporaries; counted even when the table is cached). Measured peak RSS: 0.6 to 0.95 of it.
     """
     if n == 0:
         return 0
