@@ -391,3 +391,52 @@ def test_order_bound() -> None:
         sh_project(torch.rand(1, 1, 4, 8), 1001)
     with pytest.raises(ValueError, match="orders up to 1000"):
         sh_eval(torch.zeros(1, 1, 1002 ** 2), torch.randn(1, 1, 1, 3))
+
+
+# ------------------------------------------------------------------------------------------------ near float max
+
+
+def _huge_maps() -> list[torch.Tensor]:
+    """float32 maps with texels of 3e38 (float32's largest is 3.4e38): one texel, one whole row."""
+    one = torch.ones(1, 2, 16, 32)
+    one[0, :, 5, 7] = 3e38
+    row = torch.ones(1, 2, 16, 32)
+    row[0, :, 8] = 3e38
+    return [one, row]
+
+
+@pytest.mark.parametrize("order", [2, 8])
+def test_project_near_float_max(order: int) -> None:
+    """Sums of 3e38 texels overflowed (inf, NaN from inf - inf): the coefficients and their evaluation are
+    finite and as accurate (against float64) as those of the same map scaled down to ordinary values by 2^-100
+    (exact); coefficients beyond float32's range are refused, naming the range."""
+    d = torch.randn(1, 3, 5, 3, generator=torch.Generator().manual_seed(order))
+
+    def errors(x: torch.Tensor) -> tuple[float, float]:
+        got, ref = sh_project(x, order), sh_project(x.double(), order)
+        assert torch.isfinite(got).all()
+        e, e_ref = sh_eval(got, d), sh_eval(got.double(), d.double())
+        assert torch.isfinite(e).all()
+        return float((got.double() - ref).abs().max()), float((e.double() - e_ref).abs().max())
+
+    for x in _huge_maps():
+        huge, ordinary = errors(x), errors(x * 2.0**-100)
+        for a, b in zip(huge, ordinary, strict=True):
+            assert a <= 1.01 * b * 2.0**100 + 1e-30, (a, b * 2.0**100)
+    with pytest.raises(ValueError, match=r"beyond the torch.float32 range .*largest texel is 3e\+38"):
+        sh_project(torch.full((1, 1, 8, 16), 3e38), order)  # c_0 = 3e38 sqrt(4 pi) = 1.06e39
+
+
+def test_eval_near_float_max() -> None:
+    c = torch.zeros(1, 1, 9)
+    c[0, 0, [0, 2]] = 3e38  # 0.28 c_0 + 0.49 c_2 y: up to 2.3e38, partial sums near the range
+    d = torch.tensor([[0.0, 1.0, 0.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]).view(1, 1, 3, 3)
+    got = sh_eval(c, d)
+    assert torch.isfinite(got).all()
+    # As accurate as the same coefficients at an ordinary scale (2^-100: exact).
+    err = (got.double() - sh_eval(c.double(), d.double())).abs().max()
+    small = c * 2.0**-100
+    err_small = (sh_eval(small, d).double() - sh_eval(small.double(), d.double())).abs().max() * 2.0**100
+    assert err <= 1.01 * err_small + 1e-30
+    with pytest.raises(ValueError, match="exceed the torch.float32 range"):
+        sh_eval(torch.full((1, 1, 9), 3e38), d)  # 1.4 x 3e38 at +Y

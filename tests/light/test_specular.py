@@ -160,6 +160,26 @@ def test_levels_within_map_range_float32(h: int) -> None:
     _assert_in_range(x, specular_prefilter(x, (0.05, 0.2, 0.5, 1.0), min_height=4).levels, 1e-6)
 
 
+def test_near_float_max() -> None:
+    """Texels of 3e38 (float32's largest is 3.4e38): the FFT sums overflowed to NaN. The levels are finite, in
+    the map's range up to rounding, and as accurate (against float64) as those of the same map scaled down to
+    ordinary values by 2^-100 (exact)."""
+    one = torch.ones(1, 2, 16, 32)
+    one[0, :, 5, 7] = 3e38
+    full = torch.full((1, 1, 16, 32), 3e38)
+
+    def errors(x: torch.Tensor) -> list[float]:
+        p = specular_prefilter(x, min_height=4)
+        assert all(torch.isfinite(t).all() for t in p.levels)
+        _assert_in_range(x.double(), tuple(t.double() for t in p.levels), 1e-6)
+        ref = specular_prefilter(x.double(), min_height=4)
+        return [float((a.double() - b).abs().max()) for a, b in zip(p.levels, ref.levels, strict=True)]
+
+    for x in (one, full):
+        for a, b in zip(errors(x), errors(x * 2.0**-100), strict=True):
+            assert a <= 1.01 * b * 2.0**100 + 1e-30, (a, b * 2.0**100)
+
+
 def test_linear_negative_texels() -> None:
     x = torch.rand(1, 3, 16, 32, generator=torch.Generator().manual_seed(5), dtype=F64) - 0.5
     p, q = specular_prefilter(x), specular_prefilter(-x)

@@ -305,6 +305,19 @@ def _lean_chunk(coeffs: Tensor, d: Tensor, order: int, ws: _Workspace, dest: Ten
     return True
 
 
+def scale_pow2(t: Tensor, e: int) -> Tensor:
+    """``t * 2^e``, exact (a power of two) unless the result leaves the dtype's range; in two halves, since
+    ``2^e`` itself need not be representable (``2^128`` is not in float32)."""
+    e1 = e // 2
+    return t * 2.0 ** e1 * 2.0 ** (e - e1)
+
+
+def _band_bounds(order: int, device: torch.device) -> Tensor:
+    """``(K,)`` float64: ``sqrt((2l + 1) / 4pi)``, the largest ``|Y_lm|`` of each coefficient's band."""
+    return torch.tensor([math.sqrt((2 * l + 1) / (4 * math.pi)) for l in range(order + 1)  # noqa: E741
+                         for _ in range(2 * l + 1)], dtype=torch.float64, device=device)
+
+
 def sh_basis(dirs: Tensor, order: int = 2) -> Tensor:
     """The real SH basis (see the module docstring) at directions.
 
@@ -347,6 +360,10 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
     Returns:
         ``(B, C, h, w)`` in the dtype of ``coeffs`` (half types computed in float32).
 
+    Raises:
+        ValueError: bad shapes, an order above ``MAX_ORDER``, or values beyond the dtype's range (coefficients
+            near its largest value are evaluated scaled by a power of two, exactly).
+
     Example:
         >>> c = torch.zeros(1, 1, 9)
         >>> c[0, 0, 0] = 2 * math.sqrt(math.pi)   # the constant 1
@@ -360,6 +377,24 @@ def sh_eval(coeffs: Tensor, dirs: Tensor) -> Tensor:
     order = _order_of(coeffs.shape[-1], "coeffs")
     check_dirs(dirs, coeffs.shape[0], coeffs.device)
     dtype = compute_dtype(coeffs)
+    if capturing_graph() or not coeffs.numel():
+        return _sh_eval(coeffs, dirs, order, dtype)
+    # sum |c_k| max|Y_k| bounds every partial sum: near the dtype's largest value, partial sums could reach inf
+    # and then NaN (inf - inf). Such coefficients are evaluated scaled by a power of two (exact) and scaled back.
+    bound = float((coeffs.detach().to(torch.float64).abs() @ _band_bounds(order, coeffs.device)).max())
+    finfo = torch.finfo(dtype)
+    if not bound * 4 >= finfo.max:  # NaN coefficients: the ordinary path (NaN in, NaN out)
+        return _sh_eval(coeffs, dirs, order, dtype)
+    e = math.frexp(bound)[1]
+    out = scale_pow2(_sh_eval(scale_pow2(coeffs.to(dtype), -e), dirs, order, dtype), e)
+    if not bool(torch.isfinite(out).all()):
+        raise ValueError(f"SH evaluation: values exceed the {dtype} range (coefficients up to "
+                         f"{float(coeffs.detach().abs().max()):.3g}, values up to about {bound:.3g}, more than "
+                         f"{finfo.max:.3g}): scale the coefficients down or evaluate in float64")
+    return out.to(coeffs.dtype)
+
+
+def _sh_eval(coeffs: Tensor, dirs: Tensor, order: int, dtype: torch.dtype) -> Tensor:
     bd, h, w, _ = dirs.shape
     c = coeffs.to(dtype)
     if order <= 2:
@@ -494,6 +529,8 @@ def sh_project(equi: Tensor, order: int = 2) -> Tensor:
 
     Raises:
         NonFiniteError: the map holds NaN or inf texels.
+        ValueError: coefficients beyond the dtype's range (texels near its largest value are projected scaled
+            by a power of two, exactly; only coefficients that cannot be represented are refused).
 
     Example:
         >>> c = sh_project(torch.ones(1, 3, 8, 16), order=1)   # L = 1: c_0 = sqrt(4 pi), the rest 0
@@ -506,6 +543,25 @@ def sh_project(equi: Tensor, order: int = 2) -> Tensor:
     check_memory(_project_bytes(b, c, h, order, compute_dtype(equi).itemsize),
                  f"SH projection of order {order} of a {tuple(equi.shape)} map", equi.device)
     check_finite(equi, "equirect map", "an SH projection mixes every texel into every coefficient")
+    out = _project(equi, order)
+    if capturing_graph() or not out.numel() or bool(torch.isfinite(out).all()):
+        return out
+    # Texels near the dtype's largest value: the sums overflowed (inf, or NaN from inf - inf). Project the map
+    # scaled by a power of two (exact) and scale back; coefficients beyond the range are refused.
+    e = math.frexp(float(equi.detach().abs().amax()))[1]
+    scaled = _project(scale_pow2(equi.to(compute_dtype(equi)), -e), order)
+    out = scale_pow2(scaled, e)
+    if not bool(torch.isfinite(out).all()):
+        finfo = torch.finfo(out.dtype)
+        raise ValueError(f"SH projection of order {order}: coefficients reach about "
+                         f"{float(scaled.abs().max()) * 2.0 ** e:.3g}, beyond the {out.dtype} range "
+                         f"(+-{finfo.max:.3g}; the map's largest texel is {float(equi.detach().abs().max()):.3g}): "
+                         "scale the map down or project it in float64")
+    return out
+
+
+def _project(equi: Tensor, order: int) -> Tensor:
+    b, c, h, w = equi.shape
     dtype = compute_dtype(equi)
     f = equi.to(dtype).reshape(b * c * h, w) @ _lon_table(w, order, equi.device, dtype)  # (BCH, 2N+1)
     f = f.reshape(b * c, h, 2 * order + 1)

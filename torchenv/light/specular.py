@@ -68,6 +68,7 @@ from torchenv.core.finite import check_finite
 from torchenv.core.geometry import equirect_texel_solid_angle
 from torchenv.core.mip import pole_aware_pyramid
 from torchenv.core.sampling import PreparedTexture, prepare_texture, radial_sample
+from torchenv.light.sh import scale_pow2
 
 __all__ = [
     "DEFAULT_ROUGHNESS",
@@ -384,7 +385,9 @@ def specular_prefilter(equi: Tensor, roughness: Sequence[float] = DEFAULT_ROUGHN
         (half types computed in float32), differentiable with respect to ``equi``.
 
     Raises:
-        NonFiniteError: NaN/inf texels. ValueError: bad shapes or settings.
+        NonFiniteError: NaN/inf texels. ValueError: bad shapes or settings, or more memory than is available
+        (:func:`check_prefilter_size`). Texels near the dtype's largest value are filtered scaled by a power of
+        two (exact): the levels stay finite and within the map's range.
 
     Example:
         >>> p = specular_prefilter(torch.full((1, 3, 32, 64), 2.0), (0.0, 0.5, 1.0))
@@ -408,21 +411,36 @@ def specular_prefilter(equi: Tensor, roughness: Sequence[float] = DEFAULT_ROUGHN
         check_finite(equi, "equi", "the specular prefilter spreads them over the sphere")
     depth = max((int(round(math.log2(h / hs))) for r, (_, hs) in zip(rough, sizes, strict=True) if r > 0),
                 default=0)
-    pyramid = pole_aware_pyramid(equi.to(dt), levels=depth + 1) if depth > 0 else [equi.to(dt)]
-    levels = []
-    for r, (ho, hs) in zip(rough, sizes, strict=True):
-        if r == 0:
-            levels.append(equi)
-            continue
-        src = pyramid[int(round(math.log2(h / hs)))]
-        if b * c == 0:
-            levels.append(equi.new_zeros(b, c, ho, 2 * ho))
-            continue
-        out = _convolve(src.reshape(b * c, hs, 2 * hs), ho, r * r)
-        levels.append(out.reshape(b, c, ho, 2 * ho).to(equi.dtype))
+    levels = _filter(equi.to(dt), rough, sizes, depth)
+    if not capturing_graph() and not all(bool(torch.isfinite(t).all()) for t in levels if t is not None):
+        # Texels near the largest float: the sums overflowed (NaN from inf - inf) though every level, a weighted
+        # mean, lies within the map's range. Filter the map scaled by a power of two (exact), then scale back.
+        e = math.frexp(float(equi.detach().abs().amax()))[1]
+        levels = [None if t is None else scale_pow2(t, e)
+                  for t in _filter(scale_pow2(equi.to(dt), -e), rough, sizes, depth)]
+        if not all(bool(torch.isfinite(t).all()) for t in levels if t is not None):  # rounding past the range
+            raise ValueError(f"specular prefilter: levels exceed the {dt} range (the map's largest texel is "
+                             f"{float(equi.detach().abs().max()):.3g}): scale the map down or filter in float64")
+    levels = [equi if t is None else t.to(equi.dtype) for t in levels]
     if any(r == 0 for r in rough) and equi.dtype != levels[-1].dtype:
         levels = [t.to(equi.dtype) for t in levels]
     return PrefilteredSpecular(rough, tuple(levels))
+
+
+def _filter(x: Tensor, rough: tuple[float, ...], sizes: list[tuple[int, int]], depth: int) -> list[Tensor | None]:
+    """The levels of ``x`` (compute dtype) for each roughness, ``None`` for roughness 0 (the map itself)."""
+    b, c, h, _ = x.shape
+    pyramid = pole_aware_pyramid(x, levels=depth + 1) if depth > 0 else [x]
+    levels: list[Tensor | None] = []
+    for r, (ho, hs) in zip(rough, sizes, strict=True):
+        if r == 0:
+            levels.append(None)
+        elif b * c == 0:
+            levels.append(x.new_zeros(b, c, ho, 2 * ho))
+        else:
+            src = pyramid[int(round(math.log2(h / hs)))]
+            levels.append(_convolve(src.reshape(b * c, hs, 2 * hs), ho, r * r).reshape(b, c, ho, 2 * ho))
+    return levels
 
 
 def _prefilter_bytes(n: int, h: int, rough: tuple[float, ...], sizes: list[tuple[int, int]], itemsize: int,
