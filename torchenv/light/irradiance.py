@@ -283,6 +283,17 @@ def _exact_weights(n: Tensor, height: int) -> Tensor:
     return wts
 
 
+_EXACT_CHUNK_BYTES = 1 << 28  # working set of one chunk of normals in method="exact"
+
+
+def _exact_pair_bytes(height: int) -> int:
+    """Bytes per texel-normal pair in :func:`_exact_weights`: its float64 ``(p, T)`` tables, and for the pairs
+    the horizon crosses (about ``2.7 / H`` of them, all below 4 rows) about 28 float64 temporaries per piece and
+    Gauss node (5 pieces). Measured peaks: within 1.5x of the estimate."""
+    crossed = min(1.0, 3.0 / height)
+    return int(64 + crossed * 5 * _gauss_nodes(height) * 8 * 28)
+
+
 def _exact(equi: Tensor, normals: Tensor) -> Tensor:
     b, c, h, w = equi.shape
     bn, hn, wn, _ = normals.shape
@@ -295,8 +306,10 @@ def _exact(equi: Tensor, normals: Tensor) -> Tensor:
     n = torch.stack([x, y, z], -1).reshape(bn, hn * wn, 3)
     lmap = equi.to(torch.float64).reshape(b, c, texels) / math.pi
     # Chunks of normals: the pair tables of the crossed texels stay bounded.
-    step = hn * wn if capturing_graph() else max(1, (1 << 22) // texels)
-    check_memory(min(step, hn * wn) * texels * 8 * 4 * max(1, bn), "the exact irradiance's weights", equi.device)
+    pair = _exact_pair_bytes(h)
+    step = hn * wn if capturing_graph() else max(1, _EXACT_CHUNK_BYTES // (pair * texels * max(1, bn)))
+    check_memory(min(step, hn * wn) * max(1, bn) * texels * pair + (b * c * texels + 2 * max(b, bn) * c * hn * wn) * 8,
+                 f"the exact irradiance of a {tuple(equi.shape)} map at {pixels} normals", equi.device)
     outs = []
     for lo in range(0, hn * wn, step):
         chunk = n[:, lo:lo + step]

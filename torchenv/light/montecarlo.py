@@ -27,7 +27,7 @@ import math
 import torch
 from torch import Tensor
 
-from torchenv.core._checks import check_float, check_size
+from torchenv.core._checks import check_float, check_memory, check_size
 from torchenv.core.geometry import normalize
 from torchenv.core.sampling import radial_sample
 from torchenv.light.sampler import EnvironmentSampler
@@ -113,6 +113,8 @@ def monte_carlo_shade(
     if bool((rough <= 0).any()):
         raise ValueError("roughness must be > 0 for Monte-Carlo shading (r = 0 is a mirror: use the lookup)")
 
+    check_memory(_shade_bytes(b, c, h * w, sampler.batch, samples, dtype.itemsize),
+                 f"Monte-Carlo shading of {b} x {h} x {w} pixels with {samples} samples", like.device)
     dirs, pdf = sampler.sample(samples, generator)  # (Bs, N, 3), (Bs, N)
     dirs, pdf = dirs.to(dtype), pdf.to(dtype)
     radiance = radial_sample(env.to(dtype), dirs[:, None], "nearest")[:, :, 0]  # (Bs, C, N)
@@ -138,6 +140,15 @@ def monte_carlo_shade(
             lo = (cos_d @ wk) * (diffuse[sl] / math.pi) + (scale @ wk) * f0[sl] + bias @ wk
             out[k, :, idx[sl]] = lo.T
     return out.view(b, c, h, w)
+
+
+def _shade_bytes(b: int, c: int, pixels: int, bs: int, samples: int, itemsize: int) -> int:
+    """Peak memory of :func:`monte_carlo_shade`: the sampler's draws (``EnvironmentSampler.sample``), the
+    looked-up radiance and weights per sample, the per-pixel buffers (materials, normals, views, output), and a
+    chunk's ``(P, N)`` integrands (about 20 of them)."""
+    draws = bs * samples * (160 + 4 * c * itemsize)
+    per_pixel = b * pixels * (4 * c + 16) * itemsize
+    return draws + per_pixel + 20 * min(_PAIRS, max(1, pixels) * samples) * itemsize
 
 
 def _integrals(n: Tensor, v: Tensor, alpha: Tensor, l: Tensor) -> tuple[Tensor, Tensor, Tensor]:  # noqa: E741

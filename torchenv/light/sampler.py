@@ -67,7 +67,7 @@ class EnvironmentSampler:
     """Draws directions with density proportional to the luminance of equirect maps (see the module docstring).
 
     The tables are built once here, in float64: 16 bytes per texel are kept (32 MB for a 1024 x 2048 map), about
-    50 are used while building.
+    80 (and a float32 copy of the map) are used while building.
 
     Args:
         equi: ``(B, C, H, 2H)`` floating maps with finite, non-negative values (any channel count; B may be 0).
@@ -89,6 +89,9 @@ class EnvironmentSampler:
     def __init__(self, equi: Tensor) -> None:
         check_equirect(equi, "equirect map")
         equi = equi.detach()
+        b, _, h, w = equi.shape
+        check_memory(b * h * w * (80 + equi.shape[1] * 4), f"importance-sampling tables of {b} maps of {h} x {w}",
+                     equi.device)  # before the scans below, which allocate too
         check_finite(equi, "equirect map", "importance sampling sums over the whole map")
         negative = int((equi < 0).sum()) if equi.numel() and bool(equi.amin() < 0) else 0  # the count only if any
         if negative:
@@ -96,8 +99,6 @@ class EnvironmentSampler:
                 f"equirect map has {negative} negative values: importance sampling needs non-negative radiance "
                 "(clamp them, e.g. equi.clamp_min(0), if they are ringing or noise)"
             )
-        b, _, h, w = equi.shape
-        check_memory(b * h * w * 56, f"importance-sampling tables of {b} maps of {h} x {w}", equi.device)
         self._batch, self._height, self._width = b, h, w
         self._device = equi.device
         self._dtype = compute_dtype(equi)

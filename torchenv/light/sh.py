@@ -400,24 +400,24 @@ def _sh_eval(coeffs: Tensor, dirs: Tensor, order: int, dtype: torch.dtype) -> Te
     if order <= 2:
         c = c @ _fold_matrix(order, c.device, dtype)
     n = h * w
-    d = dirs.reshape(bd, n, 3).to(dtype)
     if capturing_graph():
-        out = _eval_chunk(c, d, order, dtype)
+        out = _eval_chunk(c, dirs.reshape(bd, n, 3).to(dtype), order, dtype)
         return out.reshape(out.shape[0], coeffs.shape[1], h, w).to(coeffs.dtype)
     b = coeffs.shape[0] if bd == 1 else bd
     if b == 0 or n == 0:
         return coeffs.new_zeros(b, coeffs.shape[1], h, w)
+    grad = torch.is_grad_enabled() and (c.requires_grad or dirs.requires_grad)
+    step = _eval_step(n, bd, order, dirs.device)
+    check_memory(_eval_bytes(b, coeffs.shape[1], n, bd, order, step, dtype.itemsize, grad),
+                 f"SH evaluation of order {order} at {bd * n} directions", dirs.device)
+    d = dirs.reshape(bd, n, 3).to(dtype)
     if order <= 2:  # the fused CPU kernel where the dispatch takes it (float32, no gradient)
         fused = dispatch.sh_eval(c, dirs)
         if fused is not None:
             return fused.to(coeffs.dtype)
-    grad = torch.is_grad_enabled() and (c.requires_grad or d.requires_grad)
     # Chunks on the CPU (GPUs gain nothing from them, unless the basis of all directions would be large); in
     # autograd the chunks are concatenated, otherwise each is copied into its slice of the output while it is
     # still in cache.
-    step = _eval_step(n, bd, order, d.device)
-    check_memory(_eval_bytes(b, coeffs.shape[1], n, bd, order, step, dtype.itemsize, grad),
-                 f"SH evaluation of order {order} at {bd * n} directions", d.device)
     if grad or d.device.type != "cpu":
         if n <= step:
             out = _eval_chunk(c, d, order, dtype)
@@ -445,12 +445,12 @@ def _eval_step(n: int, bd: int, order: int, device: torch.device) -> int:
 
 
 def _eval_bytes(b: int, c: int, n: int, bd: int, order: int, step: int, itemsize: int, grad: bool) -> int:
-    """Peak memory of :func:`sh_eval`: the output (twice: it is cast at the end) and a chunk's basis (its
-    planes, their stack, float64 recurrence planes); with autograd every chunk's basis is kept for the backward
-    pass."""
+    """Peak memory of :func:`sh_eval`: the output (twice: it is cast at the end), the directions in the compute
+    dtype (a copy of an expanded or cast tensor) and a chunk's basis (its planes, their stack, float64
+    recurrence planes); with autograd every chunk's basis is kept for the backward pass."""
     k = (order + 1) ** 2
     per_dir = bd * (3 * k * itemsize + 16 * 8) + (2 * c * itemsize if order > 2 else 0)
-    return 2 * b * c * n * itemsize + per_dir * (n if grad else min(step, n))
+    return 2 * b * c * n * itemsize + bd * n * 3 * itemsize + per_dir * (n if grad else min(step, n))
 
 
 # ------------------------------------------------------------------------------------------------ projection
