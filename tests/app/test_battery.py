@@ -346,3 +346,29 @@ def test_shade_refuses_an_exposure_that_would_blacken_the_image(files: Files, ca
     out = files.root / "o.png"
     _refused(capsys, files, ["shade", "--normals", str(files.normals), "--mask", str(files.mask), "--out",
                              str(out), "--env-size", "16", "--exposure", value], "--exposure", value)
+
+
+def test_bake_refuses_a_table_or_a_map_it_has_no_memory_for_before_any_work(files: Files, capsys):
+    _refused(capsys, files, ["bake", str(files.env), str(files.root / "out"), "--lut-size", "100000"],
+             "--lut-size", "needs about", "GiB")
+    # A map whose prefilter needs more than this process may map (RLIMIT_AS): refused from its header alone.
+    big = files.root / "big.exr"
+    import OpenImageIO as oiio
+
+    spec = oiio.ImageSpec(8192, 4096, 3, "half")
+    spec.tile_width = spec.tile_height = 64
+    out = oiio.ImageOutput.create(str(big))
+    assert out.open(str(big), spec)
+    out.close()  # no tiles written: a small file with a large header
+    code = f"""
+import resource, sys
+from torchenv.app.cli import main
+vm = next(int(ln.split()[1]) * 1024 for ln in open("/proc/self/status") if ln.startswith("VmSize"))
+resource.setrlimit(resource.RLIMIT_AS, (vm + (1 << 30), resource.RLIM_INFINITY))
+sys.exit(main(["bake", {str(big)!r}, {str(files.root / "out2")!r}, "--quiet"]))
+"""
+    before = files.snapshot()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "big.exr" in lines[0] and "needs about" in lines[0], r.stderr
+    assert files.snapshot() == before and not (files.root / "out2").exists()

@@ -150,14 +150,12 @@ def test_sh_layers_are_finite(equi, d, order, dtype):
 # --------------------------------------------------------------------------------------------- specular
 
 
-@pytest.mark.xfail(strict=False, reason="known specular prefilter bug, being fixed on another branch: "
-                                        "levels leave the source range")
 @given(equi=equirect_maps(heights=st.sampled_from([2, 4, 8, 16])), rough=ROUGH, dtype=DTYPES)
 @NO_SHRINK
 def test_specular_prefilter_preserves_range(equi, rough, dtype):
     """Each level ``P_r`` is the GGX lobe's normalised, non-negative average of the map (``integral L D w /
-    integral D w``): within each ``(b, c)`` slice's range. Fails today (the known bug): levels overshoot the map's
-    range by up to 0.1 on maps in ``[0, 1]`` (H = 4 to 16, r <= 0.3)."""
+    integral D w``): within each ``(b, c)`` slice's range (levels once overshot it by up to 0.1 on maps in
+    ``[0, 1]`` at H = 4 to 16, and reached -613 next to a one-texel sun)."""
     equi = equi.to(dtype)
     p = specular_prefilter(equi, rough)
     assert p.roughness == tuple(rough)
@@ -192,15 +190,11 @@ def test_specular_prefilter_is_finite_and_keeps_constants(equi, rough, dtype):
     _check_finite_and_constant(equi.to(dtype), rough)
 
 
-@pytest.mark.xfail(strict=True, reason="float32 specular_prefilter gives NaN levels for roughness <= ~0.01: "
-                                       "_kernel_table's q = (alpha^2 + 1)/2 + (alpha^2 - 1)/2 c loses alpha^2 "
-                                       "in float32 and is 0 at c ~ 1 (D = c / q^2 = inf, then inf - inf)")
 @given(equi=MAPS, rough=st.floats(1e-4, 0.05, exclude_max=True), dtype=st.just(torch.float32))
 @NO_SHRINK
 def test_specular_prefilter_is_finite_at_small_roughness(equi, rough, dtype):
-    """As above for roughness in ``(0, 0.05)``. Fails in float32 (a finding, reported; ``torchenv/light``):
-    ``specular_prefilter(torch.rand(1, 1, 2, 4), (0.01,)).levels[0]`` is all NaN (float64 is finite; at H = 16
-    too, for r <= 0.01)."""
+    """As above for roughness in ``(0, 0.05)`` in float32, where the GGX denominator must keep ``alpha^2`` (once
+    ``specular_prefilter(torch.rand(1, 1, 2, 4), (0.01,))`` was all NaN)."""
     _check_finite_and_constant(equi.to(dtype), [rough])
 
 

@@ -209,6 +209,24 @@ def _complete(paths: dict[str, Path], rough: Sequence[float], lut_size: int) -> 
     return True
 
 
+def _check_memory(src: str, layout: str | None, roughness: Sequence[float]) -> None:
+    """Refuse, before any work, a map whose specular prefilter cannot get its memory (from its header: the
+    prefilter runs on the equirect map, a cube map's at height S). An unreadable header fails its input alone."""
+    from torchenv import io as tio
+    from torchenv.app.options import UsageError
+    from torchenv.light.specular import check_prefilter_size
+
+    try:
+        kind, size = tio.peek_env(src, layout=layout)
+        channels = tio.image_shape(tio.env_files(src, layout=layout)[0])[0]
+    except (OSError, ValueError):
+        return
+    try:
+        check_prefilter_size((1, channels, size, 2 * size), roughness=roughness)
+    except ValueError as e:
+        raise UsageError(f"{src}: {e}") from None
+
+
 def plan_bake(args):
     """Plan ``torchenv bake``: one output directory per input (``OUT_DIR/<stem>/`` for a directory of inputs),
     every file planned (:class:`torchenv._files.OutputPlan`) before any work.
@@ -251,6 +269,7 @@ def plan_bake(args):
             for f in tio.env_files(src, layout=args.layout):
                 if not many or os.path.lexists(f):
                     files.read(f, src)
+            _check_memory(src, args.layout, roughness)
         paths = bake_paths(dst, roughness)
         for f in paths.values():
             files.write(f, src)

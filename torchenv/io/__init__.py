@@ -8,6 +8,7 @@ May import: the library layers and :mod:`torchenv._files`; never the application
 from torchenv._files import write_json
 from torchenv.io.images import (
     IMAGE_EXTS,
+    image_shape,
     linear_to_srgb,
     read_image,
     set_threads,
@@ -40,6 +41,7 @@ __all__ = [
     "FixedNonFiniteWarning",
     "cube_files",
     "env_files",
+    "image_shape",
     "layout_grid",
     "linear_to_srgb",
     "load_env",

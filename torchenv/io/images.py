@@ -40,6 +40,7 @@ __all__ = [
     "IMAGE_EXTS",
     "srgb_to_linear",
     "linear_to_srgb",
+    "image_shape",
     "read_image",
     "write_image",
     "write_images",
@@ -155,6 +156,11 @@ def _read_strips(name: str, sink: Callable[[int, int, Tensor], None] | None = No
         return c, h, w
     finally:
         inp.close()
+
+
+def image_shape(path: PathLike) -> tuple[int, int, int]:
+    """``(C, H, W)`` of the first subimage of ``path``, from its header alone (no pixels read)."""
+    return _read_strips(os.fspath(path))
 
 
 def read_image(path: PathLike, *, srgb: bool = False) -> Tensor:

@@ -301,10 +301,3 @@ class BrdfLutSample(nn.Module):
 
     def forward(self, lut: Tensor, n_dot_v: Tensor, roughness: Tensor) -> tuple[Tensor, Tensor]:
         return brdf_lut_sample(lut, n_dot_v, roughness)
-
-
-def check_lut_size(size: object) -> int:
-    """A table size the split-sum table can be built at: an int >= 1 (placeholder until the memory bound)."""
-    if isinstance(size, bool) or not isinstance(size, int) or size < 1:
-        raise ValueError(f"lut_size must be an int >= 1, got {size!r}")
-    return size

@@ -92,10 +92,20 @@ _CHUNK = 1 << 22  # kernel samples evaluated per pass (float64 temporaries of ab
 # --------------------------------------------------------------------------------------------- the lobe
 
 
+# The smallest alpha the lobe is computed at: its half-width (about 1.3 alpha) is then far inside a texel of any
+# map that fits in memory, and alpha^2 stays a normal float64 number (roughness 1e-112 would underflow it to 0).
+_ALPHA_MIN = 1e-12
+
+
+def _alpha(roughness: float) -> float:
+    """``alpha = roughness^2``, at least :data:`_ALPHA_MIN`."""
+    return max(float(roughness) ** 2, _ALPHA_MIN)
+
+
 def _weight(c: Tensor | float, alpha: float):
     """``w(c) = D max(c, 0)`` with ``(R . h)^2 = (1 + c) / 2`` (un-normalised: only ratios matter)."""
     a2 = alpha * alpha
-    q = (1 + c) / 2 * (a2 - 1) + 1
+    q = (1 + c) / 2 * a2 + (1 - c) / 2  # = (R.h)^2 (alpha^2 - 1) + 1, without losing a small alpha^2
     if isinstance(c, Tensor):
         return a2 / (math.pi * q * q) * c.clamp_min(0.0)
     return a2 / (math.pi * q * q) * max(c, 0.0)
@@ -111,7 +121,7 @@ def ggx_lobe_half_width(roughness: float) -> float:
         >>> round(ggx_lobe_half_width(1.0), 6) == round(math.pi / 3, 6)
         True
     """
-    alpha = float(roughness) ** 2
+    alpha = _alpha(roughness)
     if alpha == 0:
         return 0.0
     peak = _weight(1.0, alpha)
@@ -223,7 +233,11 @@ def _kernel_table(h_src: int, h_out: int, alpha: float, device: torch.device, dt
     a = (torch.cos(t_out)[:, None] * torch.cos(t_src)[None, :]).to(ev)  # (hh, h_src)
     b = (torch.sin(t_out)[:, None] * torch.sin(t_src)[None, :]).to(ev)
     a2 = alpha * alpha
-    slope, offset = (a2 - 1) / 2, (a2 + 1) / 2  # q = (R.h)^2 (alpha^2 - 1) + 1 = offset + slope c
+    # q / alpha^2 = (1 + c) / 2 + (1 - c) / (2 alpha^2), with q = (R.h)^2 (alpha^2 - 1) + 1: as a sum of two
+    # non-negative terms it keeps alpha^2 in float32 (the form offset + slope c cancels to 0 at c = 1 once
+    # alpha^2 < 1e-7, and D = inf - inf then), and w = c / (q / alpha^2)^2 <= 1 cannot overflow. Below
+    # roughness 1e-7 or so the lobe is far inside one texel: the ratio is bounded where 1 / alpha^2 would overflow.
+    inv = min(0.5 / a2, 1e30)
     coef = torch.zeros(hh, h_src, h_src + 1, dtype=ev)
     m = torch.arange(h_src + 1, dtype=f64)
     shift = torch.polar(torch.ones_like(m), -m * (half * 2 * math.pi / w_src)).to(
@@ -234,8 +248,8 @@ def _kernel_table(h_src: int, h_out: int, alpha: float, device: torch.device, dt
         # Source rows within 90 degrees of colatitude of some output row of the chunk (the others have c <= 0).
         j0 = max(0, int(math.floor((float(t_out[lo]) - math.pi / 2) / (math.pi / h_src))))
         j1 = min(h_src, int(math.ceil((float(t_out[hi - 1]) + math.pi / 2) / (math.pi / h_src))) + 1)
-        c = torch.addcmul(a[lo:hi, j0:j1, None], b[lo:hi, j0:j1, None], cos_d)  # (r, j, n_half)
-        q = (c * slope).add_(offset).square_()
+        c = torch.addcmul(a[lo:hi, j0:j1, None], b[lo:hi, j0:j1, None], cos_d).clamp_(max=1.0)  # (r, j, n_half)
+        q = (1 - c).mul_(inv).add_((1 + c).mul_(0.5)).square_()
         w = c.clamp_min_(0).div_(q)  # D max(c, 0) up to the constant alpha^2 / pi
         # The W_src samples on the whole circle (even: mirrored), their spectrum at the samples' own offsets.
         full = torch.cat([w, w[..., 1:-1].flip(-1)] if half == 0 else [w, w.flip(-1)], -1)
@@ -439,7 +453,7 @@ def _filter(x: Tensor, rough: tuple[float, ...], sizes: list[tuple[int, int]], d
             levels.append(x.new_zeros(b, c, ho, 2 * ho))
         else:
             src = pyramid[int(round(math.log2(h / hs)))]
-            levels.append(_convolve(src.reshape(b * c, hs, 2 * hs), ho, r * r).reshape(b, c, ho, 2 * ho))
+            levels.append(_convolve(src.reshape(b * c, hs, 2 * hs), ho, _alpha(r)).reshape(b, c, ho, 2 * ho))
     return levels
 
 
