@@ -63,34 +63,56 @@ def _target(tmp_path: Path, kind: str) -> tuple[Path, list[Path]]:
     return tmp_path / name, [tmp_path / name]
 
 
-def _racer(kind: str, path: str, k: int, start, results) -> None:
-    start.wait()
-    try:
-        WRITERS[kind][0](Path(path), k, False)
-        results.put((k, "won"))
-    except FileExistsError:
-        results.put((k, "refused"))
-    except BaseException as e:  # anything else is a failure of the test
-        results.put((k, repr(e)))
+# One racer: a fresh interpreter (as a separate command would be) that writes ``path`` as soon as ``go`` exists.
+_RACER = """
+import os, sys, time
+from pathlib import Path
+import torch
+kind, path, k, go = sys.argv[1], Path(sys.argv[2]), int(sys.argv[3]), sys.argv[4]
+from torchenv import _files, io
+def write():
+    if kind == "image":
+        io.write_image(path, torch.full((3, 4, 4), float(k)))
+    elif kind == "faces":
+        io.write_cube(path, torch.full((6, 1, 4, 4), float(k)), layout="faces")
+    elif kind == "json":
+        _files.write_json(path, {"writer": k})
+    elif kind == "bytes":
+        _files.write_bytes(path, f"writer {k}".encode() * 1000, mode=0o644)
+    else:
+        from torchenv.export import export_onnx
+        class Add(torch.nn.Module):
+            def forward(self, x):
+                return x + k
+        export_onnx(Add(), (torch.ones(2),), path)
+print("ready", flush=True)
+while not os.path.exists(go):
+    time.sleep(0.001)
+try:
+    write()
+    print("won")
+except FileExistsError:
+    print("refused")
+"""
 
 
 @pytest.mark.parametrize("kind", list(WRITERS))
 def test_of_concurrent_writers_of_a_new_path_exactly_one_wins(tmp_path: Path, kind: str):
-    import multiprocessing
-
-    path, made = _target(tmp_path, kind)
-    ctx = multiprocessing.get_context("fork")  # separate processes, as separate commands would be
-    n = 4
-    start, results = ctx.Barrier(n), ctx.Queue()
-    procs = [ctx.Process(target=_racer, args=(kind, str(path), k, start, results)) for k in range(n)]
+    out_dir = tmp_path / "out"
+    out_dir.mkdir()
+    path, made = _target(out_dir, kind)
+    go = tmp_path / "go"
+    procs = [subprocess.Popen([sys.executable, "-c", _RACER, kind, str(path), str(k), str(go)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for k in range(4)]
+    for p in procs:  # every racer imported and ready: then they start at once
+        assert p.stdout.readline().strip() == "ready", p.stderr.read()
+    go.touch()
+    outcomes = []
     for p in procs:
-        p.start()
-    got = sorted(results.get(timeout=180) for _ in procs)
-    for p in procs:
-        p.join(60)
-    outcomes = [o for _, o in got]
-    assert outcomes.count("won") == 1 and outcomes.count("refused") == n - 1, got
-    assert sorted(os.listdir(tmp_path)) == sorted(p.name for p in made)  # no temporary file left behind
+        out, err = p.communicate(timeout=300)
+        outcomes.append(out.strip() or err[-2000:])
+    assert outcomes.count("won") == 1 and outcomes.count("refused") == 3, outcomes
+    assert sorted(os.listdir(out_dir)) == sorted(p.name for p in made)  # no temporary file left behind
 
 
 def _dead_pid() -> int:

@@ -164,8 +164,8 @@ class OutputPlan:
         >>> src = os.path.join(d, "sky.exr"); open(src, "wb").close()
         >>> plan = OutputPlan()
         >>> plan.read(src)
-        >>> plan.write(src)
-        >>> plan.check()
+        >>> _ = plan.write(src)
+        >>> plan.check()  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
         torchenv._files.PlanError: output ... is the input ...: inputs are never overwritten; choose another output
@@ -439,7 +439,7 @@ def write_json(path: PathLike, obj: object, *, overwrite: bool = False, indent: 
         >>> write_json(p, {"ok": True})
         >>> json.load(open(p))
         {'ok': True}
-        >>> write_json(p, {"ok": False})
+        >>> write_json(p, {"ok": False})  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
         FileExistsError: [Errno 17] refusing to overwrite (pass overwrite=True): '...r.json'

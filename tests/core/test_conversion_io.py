@@ -13,11 +13,12 @@ import torch
 
 import torchenv.io as tio
 from torchenv.core.conversion import cube_to_equirect, equirect_to_cube
+from torchenv.core.finite import NonFiniteError
 
 
 @pytest.fixture
 def tiny_strips(monkeypatch):
-    monkeypatch.setattr(tio, "_STRIP_BYTES", 700)  # a few rows per strip, and every image over one strip
+    monkeypatch.setattr(tio.images, "_STRIP_BYTES", 700)  # a few rows per strip, and every image over one strip
 
 
 def _whole(path) -> np.ndarray:
@@ -101,7 +102,7 @@ def test_non_finite_texels_found_across_check_slices(tmp_path, monkeypatch):
     equi = torch.ones(1, 3, 8, 16)
     equi[0, 2, 7, 15] = float("nan")
     tio.write_equirect(tmp_path / "n.exr", equi)
-    with pytest.raises(tio.NonFiniteError, match="1 NaN"):
+    with pytest.raises(NonFiniteError, match="1 NaN"):
         tio.read_equirect(tmp_path / "n.exr")
 
 

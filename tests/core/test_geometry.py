@@ -149,5 +149,3 @@ def test_package_exports_resolve():
 
     for name in torchenv.__all__:
         assert getattr(torchenv, name) is not None, name
-    for name, module in torchenv._SUBMODULES.items():
-        assert getattr(torchenv, name).__name__ == module

@@ -102,7 +102,7 @@ def bake(
         ValueError: bad shapes or settings.
 
     Example:
-        >>> import tempfile
+        >>> import tempfile, torch
         >>> paths = bake(torch.rand(1, 3, 16, 32), tempfile.mkdtemp(), roughness=(0.0, 1.0), lut_size=8,
         ...              progress=False)
         >>> sorted(p.name for p in paths.values())

@@ -98,8 +98,9 @@ _ALPHA_MIN = 1e-12
 
 
 def _alpha(roughness: float) -> float:
-    """``alpha = roughness^2``, at least :data:`_ALPHA_MIN`."""
-    return max(float(roughness) ** 2, _ALPHA_MIN)
+    """``alpha = roughness^2``, at least :data:`_ALPHA_MIN` for a rough surface (0 for the mirror, roughness 0)."""
+    r = float(roughness)
+    return 0.0 if r == 0 else max(r * r, _ALPHA_MIN)
 
 
 def _weight(c: Tensor | float, alpha: float):
