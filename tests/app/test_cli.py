@@ -239,7 +239,10 @@ def test_concurrent_writers_of_one_new_path_exactly_one_succeeds(tmp_path: Path)
         assert p.exitcode == 0
     for r in range(ROUNDS):
         conv = [g for g in got if g[:2] == ("convert", r)]
-        assert sorted(g[3] for g in conv) == [0] + [1] * (WRITERS - 1), conv
+        # one wins; a loser that planned after the winner published is refused before any work (2), one that
+        # lost the race to publish fails (1)
+        codes = sorted(g[3] for g in conv)
+        assert codes[0] == 0 and all(c in (1, 2) for c in codes[1:]), conv
         assert all("refusing to overwrite" in g[4] for g in conv if g[3])
         assert io.read_cube(out / f"r{r}.exr").shape == (1, 6, 3, 8, 8)
         faces = [g for g in got if g[:2] == ("faces", r)]
