@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from torchenv._runtime import constant_cache
 from torchenv.core._checks import check_choice, check_dirs, check_float, check_size, compute_dtype
 from torchenv.core.geometry import dir_to_uv as _equirect_dir_to_uv
 from torchenv.core.geometry import (
@@ -181,7 +182,7 @@ class Projection:
 
     def valid_mask(self, size: int) -> Tensor:
         """``(h, w)`` bool: texels whose footprint holds directions (positive solid angle)."""
-        return self.texel_solid_angle(size) > 0
+        return _solid_angle(self, size) > 0
 
     def taps(self, d: Tensor, size: int) -> list[tuple[int, Tensor, Tensor | None]]:
         """Lookup coordinates in a map of ``size``: ``(tile, uv within the tile, weight or None)`` per tap,
@@ -191,7 +192,7 @@ class Projection:
             uv = _disc_to_uv(*_clamp_disc(*_uv_to_disc(uv)))
         return [(0, uv, None)]
 
-    def edge_source(self, size: int) -> Tensor:
+    def edge_source(self, size: int) -> Tensor:  # built once per format and size: see _edge_source
         """``(S + 2, tiles (S + 2))`` long: the texel (flat index into the map) each padded texel reads.
 
         The map padded by one texel around each square, as the format's edges connect; every entry is a valid
@@ -227,7 +228,7 @@ class Projection:
 
     def pad(self, tex: Tensor) -> Tensor:
         """``(B, C, S + 2, tiles (S + 2))``: the map with each square padded by its edge rule."""
-        src = self.edge_source(tex.shape[-2]).to(tex.device)
+        src = _edge_source(self, tex.shape[-2]).to(tex.device)
         b, c = tex.shape[:2]
         return tex.reshape(b, c, -1)[:, :, src.reshape(-1)].reshape(b, c, *src.shape)
 
@@ -245,6 +246,23 @@ class Projection:
             val = val if weight is None else val * weight.unsqueeze(1).to(val.dtype)
             out = val if out is None else out + val
         return out
+
+
+# Constant tables per (format, size): built once (thread-safe), and outside any tracer while a graph is exported
+# (they enter it as constants; the fill rule's checks are data-dependent). Callers must not modify them.
+@constant_cache(64)
+def _edge_source(proj: Projection, size: int) -> Tensor:
+    return proj.edge_source(size)
+
+
+@constant_cache(64)
+def _solid_angle(proj: Projection, size: int) -> Tensor:
+    return proj.texel_solid_angle(size)
+
+
+@constant_cache(16)
+def _texel_dirs(proj: Projection, size: int) -> Tensor:
+    return proj.texel_dirs(size, torch.float64)
 
 
 def wrap_equal_area_square(u: Tensor, v: Tensor) -> tuple[Tensor, Tensor]:
@@ -378,7 +396,8 @@ class _Angular(Projection):
     def dir_to_uv(self, d: Tensor) -> Tensor:
         a, b, c = _frame(d, _RIGHT, _UP, _FORWARD)
         ca, cb, q, _ = _safe_ratio(a, b)
-        rho = torch.atan2(q, c) / math.pi
+        # abs: q >= 0, and exported graphs give atan2(q, -0) as -pi/2 (no signed zeros in ONNX).
+        rho = torch.atan2(q, c).abs() / math.pi
         return _disc_to_uv(rho * ca, rho * cb)
 
     def uv_to_dir(self, uv: Tensor) -> Tensor:
@@ -415,7 +434,7 @@ class _MirrorBall(Projection):
     def dir_to_uv(self, d: Tensor) -> Tensor:
         a, b, c = _frame(d, _RIGHT, _UP, _BALL_BACK)
         ca, cb, q, _ = _safe_ratio(a, b)
-        rho = torch.sin(torch.atan2(q, c) / 2)
+        rho = torch.sin(torch.atan2(q, c).abs() / 2)  # abs: as the angular map's (ONNX, signed zeros)
         return _disc_to_uv(rho * ca, rho * cb)
 
     def uv_to_dir(self, uv: Tensor) -> Tensor:
@@ -511,7 +530,9 @@ class _Octahedral(Projection):
     1 - |p_x|) signNotZero(p)``; ``u = (p_x + 1) / 2`` (columns), ``v = (p_y + 1) / 2`` (rows). The centre is
     +Y, the inner diamond the upper hemisphere, the four corners -Y. Each edge folds onto itself at its
     midpoint (pbrt's ``WrapEqualAreaSquare``). The map is linear on each of the eight triangles, so a texel's
-    solid angle is that of two spherical triangles (split along the diagonal parallel to the fold).
+    solid angle is that of two spherical triangles (split along the diagonal parallel to the fold). The
+    mapping has kinks on the folds (the diamond and the square's midlines): bilinear filtering is only
+    first-order accurate across them.
     """
 
     def dir_to_uv(self, d: Tensor) -> Tensor:
@@ -647,7 +668,7 @@ def _check_mask(mask: object, tex: Tensor, proj: Projection, size: int) -> Tenso
     if mask.shape not in ((h, w), (1, 1, h, w), (tex.shape[0], 1, h, w)):
         raise ValueError(f"mask must be (h, w) or (B, 1, h, w) = ({h}, {w}) / ({tex.shape[0]}, 1, {h}, {w}), "
                          f"got shape {tuple(mask.shape)}")
-    m = mask.to(tex.device).reshape(-1, 1, h, w) & proj.valid_mask(size).to(tex.device)
+    m = mask.to(tex.device).reshape(-1, 1, h, w) & (_solid_angle(proj, size) > 0).to(tex.device)
     empty = ~m.flatten(1).any(1)
     if bool(empty.any()):
         raise ValueError(f"the {proj.name!r} map's mask has no valid pixel inside the format's region "
@@ -662,7 +683,7 @@ def _lookup(tex: Tensor, d: Tensor, proj: Projection, mode: str, mask: Tensor | 
     if mask is None:
         return proj.sample(t, d, mode)
     m = mask.expand(t.shape[0], 1, *t.shape[-2:])
-    num = proj.sample(t * m, d, mode)
+    num = proj.sample(torch.where(m > 0, t, torch.zeros_like(t)), d, mode)  # 0 * NaN would be NaN
     den = proj.sample(m, d, mode)
     ok = den > 1e-6
     return torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(num))
@@ -763,13 +784,13 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     if b == 0:
         return src.new_zeros(0, c, h, w)
     fine = size if mode == "bilinear" else n * size
-    dirs = dst_p.texel_dirs(fine, torch.float64).to(dt).to(src.device)
+    dirs = _texel_dirs(dst_p, fine).to(device=src.device, dtype=dt)
     x = src.to(dt)
     if src_p.name == "equirect":
         vals = radial_sample(x, dirs.unsqueeze(0).expand(b, -1, -1, -1), "bilinear")
     else:
         vals = _lookup(x, dirs.unsqueeze(0).expand(b, -1, -1, -1), src_p, "bilinear", m)
-    weight = dst_p.texel_solid_angle(fine).to(device=src.device)
+    weight = _solid_angle(dst_p, fine).to(device=src.device)
     if mode == "bilinear":
         out = vals * (weight > 0).to(dt)
     else:
