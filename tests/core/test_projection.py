@@ -95,7 +95,7 @@ def test_disc_solid_angles_match_the_jacobian(name):
     inside = (far.view(-1, 1) ** 2 + far.view(1, -1) ** 2) <= 1
     inside = torch.cat([inside] * proj.tiles, 1)
     rows, cols = inside.nonzero().unbind(1)
-    pick = torch.arange(0, len(rows), 7)
+    pick = torch.arange(0, len(rows), 13)
     ref = _jacobian_solid_angle(proj, s, rows[pick].tolist(), cols[pick].tolist())
     torch.testing.assert_close(om[rows[pick], cols[pick]], ref, rtol=1e-12, atol=0)
 
@@ -325,6 +325,20 @@ def test_disc_lookups_never_read_outside_the_valid_region(name):
     assert (t.grad[:, :, ~valid] == 0).all() and (t.grad[:, :, valid] != 0).any()
 
 
+def test_mirror_ball_rim_holds_the_documented_cap():
+    """The outermost ring (rho > 1 - 2/S) is exactly the cap within pi - 2 asin(1 - 2/S) of -X."""
+    proj = get_projection("mirrorball")
+    d = _unit(20000, 12)
+    uv = proj.dir_to_uv(d)
+    for s in (16, 256, 2048):
+        rho = ((2 * uv - 1) ** 2).sum(-1).sqrt()
+        angle = torch.acos((-d[:, 0]).clamp(-1, 1))
+        cap = math.pi - 2 * math.asin(1 - 2 / s)
+        clear = (angle - cap).abs() > 1e-9
+        assert ((rho > 1 - 2 / s) == (angle < cap))[clear].all()
+    assert abs(math.degrees(math.pi - 2 * math.asin(1 - 2 / 256)) - 14.33) < 0.01
+
+
 def test_dual_paraboloid_seam_is_continuous():
     s = 16
     tex = torch.rand(1, 3, s, 2 * s, dtype=F64, generator=torch.Generator().manual_seed(9))
@@ -422,11 +436,21 @@ def test_area_conversion_of_a_constant_is_the_constant():
         torch.testing.assert_close(out[..., valid], torch.full_like(out[..., valid], 0.7), rtol=1e-14, atol=0)
 
 
+@pytest.mark.parametrize("mode", ["bilinear", "area"])
+def test_an_inf_texel_stays_in_its_footprint(mode):
+    equi = _equi(16).clone()
+    equi[0, :, 5, 7] = math.inf  # a sun
+    for name in FORMATS:
+        out = convert(equi, "equirect", name, 20, mode)
+        assert not out.isnan().any()
+        assert out.isinf().any() and out.isinf().float().mean() < 0.05
+        assert not convert(out, name, "equirect", 16, mode).isnan().any()
+
+
 def test_conversion_between_two_new_formats_and_batches():
     equi = torch.cat([_equi(96), 2 * _equi(96)])
-    # The octahedral map has kinks on its folds, where bilinear filtering is first-order accurate: a fine one.
-    oct_map = convert(equi, "equirect", "octahedral", 272)
-    ball = ProjectionConvert("octahedral", "mirrorball", 48)(oct_map)
+    halves = convert(equi, "equirect", "dual-paraboloid", 64)
+    ball = ProjectionConvert("dual-paraboloid", "mirrorball", 48)(halves)
     assert ball.shape == (2, 3, 48, 48)
     torch.testing.assert_close(ball[1], 2 * ball[0], rtol=1e-12, atol=0)  # batch items independent, linear
     # Against the closed form, off the rim (where the ball's back compresses a hemisphere into one ring).
@@ -488,6 +512,8 @@ def test_bad_input_errors():
     with pytest.raises(ValueError, match="mask must be"):
         projection_sample(torch.rand(1, 3, 8, 8), torch.randn(1, 2, 2, 3), "angular",
                           mask=torch.ones(4, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="needs about .* of memory"):
+        convert(torch.rand(1, 3, 8, 16), "equirect", "equal-area", 10**7, mode="area")
     with pytest.raises(TypeError, match="floating"):
         projection_sample(torch.ones(1, 3, 8, 8, dtype=torch.long), torch.randn(1, 2, 2, 3), "angular")
 

@@ -40,7 +40,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from torchenv._runtime import constant_cache
-from torchenv.core._checks import check_choice, check_dirs, check_float, check_size, compute_dtype
+from torchenv.core._checks import (
+    check_choice,
+    check_dirs,
+    check_float,
+    check_memory,
+    check_size,
+    compute_dtype,
+)
 from torchenv.core.geometry import dir_to_uv as _equirect_dir_to_uv
 from torchenv.core.geometry import (
     equirect_dirs,
@@ -59,6 +66,7 @@ __all__ = [
     "ProjectionSample",
     "ProjectionConvert",
     "AREA_SUPERSAMPLING",
+    "wrap_equal_area_square",
 ]
 
 SAMPLE_MODES = ("bilinear", "nearest")
@@ -243,7 +251,9 @@ class Projection:
             gy = (1 + uv[..., 1] * s) / (s + 2) * 2 - 1
             val = F.grid_sample(padded, torch.stack([gx, gy], -1).to(tex.dtype), mode=mode,
                                 padding_mode="border", align_corners=False)
-            val = val if weight is None else val * weight.unsqueeze(1).to(val.dtype)
+            if weight is not None:  # where: a half's inf texel must not become NaN where its weight is 0
+                wt = weight.unsqueeze(1).to(val.dtype)
+                val = torch.where(wt > 0, val * wt, torch.zeros_like(val))
             out = val if out is None else out + val
         return out
 
@@ -323,44 +333,49 @@ def _disc_solid_angle(size: int, g_over_r2, g_rim: float) -> Tensor:
     """``(S, S)`` float64: the solid angle of each texel's part inside the unit disc, exactly.
 
     A radial format has ``d omega = G'(r) dr dphi`` (``G(r)``: the solid angle within radius ``r`` over
-    ``2pi``), so by Green's theorem a region's solid angle is the boundary integral of ``G(r) dphi``. For a
-    texel inside the disc that is the sum over its four edges of ``cross * integral G(r) / r^2 dt``
-    (``cross = p0 x e``, constant along the edge ``p0 + t e``); for a texel cut by the rim the arcs of the
-    circle contribute ``G(1)`` times their angle, which is minus the angle the edges' inside parts subtend (the
-    origin is outside such a texel). ``g_over_r2(r2)`` gives ``G(r) / r^2`` (analytic at 0).
+    ``2pi``), so by Green's theorem a region's solid angle is the boundary integral of ``G(r) dphi``. Along an
+    edge ``p0 + t e`` that is ``cross * integral G(r) / r^2 dt`` (``cross = p0 x e``, constant), by
+    Gauss-Legendre; ``g_over_r2(r2)`` gives ``G(r) / r^2`` (analytic at 0). A texel cut by the rim is bounded
+    by the inside parts of its edges and arcs of the circle, where ``G = G(1)``; the arcs turn by minus the
+    angle the inside parts subtend (the origin is outside such a texel), in closed form. Each edge is
+    integrated once, for the two texels it bounds.
     """
     s = size
-    x = -1 + 2 * torch.arange(s + 1, dtype=torch.float64) / s  # column edges, left to right
-    y = 1 - 2 * torch.arange(s + 1, dtype=torch.float64) / s  # row edges, top to bottom (t up)
-    x0, x1 = x[:-1].view(1, s), x[1:].view(1, s)
-    y0, y1 = y[1:].view(s, 1), y[:-1].view(s, 1)  # y0 < y1
-    x0, x1, y0, y1 = (t.expand(s, s) for t in (x0, x1, y0, y1))
-    # Counter-clockwise edges p0 -> p1.
-    edges = [((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))]
-    near = torch.clamp(torch.zeros_like(x0), x0, x1) ** 2 + torch.clamp(torch.zeros_like(y0), y0, y1) ** 2
-    far = torch.maximum(x0.abs(), x1.abs()) ** 2 + torch.maximum(y0.abs(), y1.abs()) ** 2
-    inside, cut = far <= 1, (near < 1) & (far > 1)
+    xs = -1 + 2 * torch.arange(s + 1, dtype=torch.float64) / s  # column lines, left to right
+    ys = -xs  # row lines, top to bottom (t up)
     gx, gw = torch.from_numpy(_GL_X), torch.from_numpy(_GL_W)
-    total = torch.zeros(s, s, dtype=torch.float64)
-    for (ax, ay), (bx, by) in edges:
+
+    def edge(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> tuple[Tensor, Tensor]:
+        """Over the part inside the disc of the directed segment a -> b: the G dphi integral and the angle."""
         ex, ey = bx - ax, by - ay
         cross = ax * ey - ay * ex
-        # Texels inside the disc: the whole edge.
-        px, py = ax[..., None] + gx * ex[..., None], ay[..., None] + gx * ey[..., None]
-        full = cross * (g_over_r2(px * px + py * py) * gw).sum(-1)
-        # Texels cut by the rim: the part of the edge inside the disc, |p0 + t e|^2 <= 1.
         ee, pe, pp = ex * ex + ey * ey, ax * ex + ay * ey, ax * ax + ay * ay
-        disc = pe * pe - ee * (pp - 1)
+        disc = pe * pe - ee * (pp - 1)  # |a + t e|^2 <= 1 between the roots
         root = torch.sqrt(disc.clamp_min(0))
-        t0 = ((-pe - root) / ee).clamp(0, 1)
-        t1 = ((-pe + root) / ee).clamp(0, 1)
+        t0, t1 = ((-pe - root) / ee).clamp(0, 1), ((-pe + root) / ee).clamp(0, 1)
         length = torch.where(disc > 0, (t1 - t0).clamp_min(0), torch.zeros_like(t0))
         tt = t0[..., None] + gx * length[..., None]
         px, py = ax[..., None] + tt * ex[..., None], ay[..., None] + tt * ey[..., None]
-        r2 = (px * px + py * py).clamp_min(1e-300)
-        part = cross * length * ((g_over_r2(r2) - g_rim / r2) * gw).sum(-1)
-        total = total + torch.where(inside, full, torch.where(cut, part, torch.zeros_like(full)))
-    return total
+        g = cross * length * (g_over_r2(px * px + py * py) * gw).sum(-1)
+        qx, qy = ax + t0 * ex, ay + t0 * ey
+        rx, ry = ax + (t0 + length) * ex, ay + (t0 + length) * ey
+        return g, torch.atan2(qx * ry - qy * rx, qx * rx + qy * ry)
+
+    # Horizontal edges (s + 1, s) left to right; vertical edges (s, s + 1) upwards.
+    hg, ha = edge(xs[:-1].view(1, s), ys.view(-1, 1), xs[1:].view(1, s), ys.view(-1, 1))
+    vg, va = edge(xs.view(1, -1), ys[1:].view(s, 1), xs.view(1, -1), ys[:-1].view(s, 1))
+
+    def around(h: Tensor, v: Tensor) -> Tensor:  # counter-clockwise: bottom, right, top, left
+        return h[1:] + v[:, 1:] - h[:-1] - v[:, :-1]
+
+    g, angle = around(hg, vg), around(ha, va)
+    # Per axis, the texel's nearest and farthest coordinate from the centre (squared).
+    lo, hi = xs[:-1], xs[1:]
+    near = torch.clamp(torch.zeros_like(lo), lo, hi) ** 2
+    far = torch.maximum(lo.abs(), hi.abs()) ** 2  # the same along rows: the grid is symmetric
+    inside = (far.view(-1, 1) + far.view(1, -1)) <= 1
+    cut = ((near.view(-1, 1) + near.view(1, -1)) < 1) & ~inside
+    return torch.where(inside, g, torch.where(cut, g - g_rim * angle, torch.zeros_like(g)))
 
 
 def _angular_g(r2: Tensor) -> Tensor:
@@ -425,7 +440,7 @@ class _MirrorBall(Projection):
     ``rho = sin(theta / 2)`` with ``theta`` the angle from +X, and the rim circle is the one direction -X.
     ``d omega = 4 ds dt``: the solid angle is four times the disc area, so the outermost ring of texels
     (``rho > 1 - 2/S``) holds the cap of about ``4 / sqrt(S)`` radians around -X: the back keeps a radial
-    resolution of that ring, ``pi - 2 asin(1 - 2/S)`` (19 degrees at S = 256, 6.6 at S = 2048), against
+    resolution of that ring, ``pi - 2 asin(1 - 2/S)`` (14.3 degrees at S = 256, 5.1 at S = 2048), against
     ``2 / S`` radians at the centre.
     """
 
@@ -784,6 +799,9 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     if b == 0:
         return src.new_zeros(0, c, h, w)
     fine = size if mode == "bilinear" else n * size
+    fh, fw = dst_p.shape(fine)
+    check_memory(fh * fw * (4 * 8 + 3 * b * c * torch.finfo(dt).bits // 8),
+                 f"converting to a {h} x {w} {dst_p.name!r} map (mode {mode!r})", src.device)
     dirs = _texel_dirs(dst_p, fine).to(device=src.device, dtype=dt)
     x = src.to(dt)
     if src_p.name == "equirect":
@@ -791,11 +809,12 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     else:
         vals = _lookup(x, dirs.unsqueeze(0).expand(b, -1, -1, -1), src_p, "bilinear", m)
     weight = _solid_angle(dst_p, fine).to(device=src.device)
+    # where, not products with 0: an inf texel (a sun) must not turn the texels outside the region into NaN.
     if mode == "bilinear":
-        out = vals * (weight > 0).to(dt)
+        out = torch.where(weight > 0, vals, torch.zeros_like(vals))
     else:
         wt = weight.to(dt)
-        num = (vals * wt).reshape(b, c, h, n, w, n).sum((3, 5))
+        num = torch.where(wt > 0, vals * wt, torch.zeros_like(vals)).reshape(b, c, h, n, w, n).sum((3, 5))
         den = wt.reshape(h, n, w, n).sum((1, 3))
         ok = den > 0
         out = torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(num))
