@@ -144,7 +144,7 @@ class Projection:
 
     Attributes:
         name: the format's name in :data:`PROJECTIONS`.
-        tiles: how many ``S x S`` squares lie side by side (0 for equirect, which is ``H x 2H``).
+        tiles: how many ``S x S`` squares lie side by side (2 for equirect: ``H x 2H``, looked up as a whole).
         disc: whether each square holds directions only inside its inscribed disc.
     """
 
