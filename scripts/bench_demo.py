@@ -195,7 +195,7 @@ def bench(quick: bool) -> dict:
     if not quick:
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.perf_counter()
-            subprocess.run([sys.executable, "-m", "torchenv.cli", "demo", "--out", f"{tmp}/demo", "--quiet"],
+            subprocess.run([sys.executable, "-m", "torchenv.app.cli", "demo", "--out", f"{tmp}/demo", "--quiet"],
                            cwd=ROOT, check=True)
             res["seconds"]["demo_command_total"] = round(time.perf_counter() - t0, 2)
             summary = json.loads(Path(f"{tmp}/demo/summary.json").read_text())

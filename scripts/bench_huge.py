@@ -74,7 +74,7 @@ def main() -> None:
     p.add_argument("--keep", help="directory to keep the files in (default: a temporary one, removed)")
     args = p.parse_args()
     h, s = args.height, args.height // 2
-    cli = [sys.executable, "-m", "torchenv.cli", "convert"]
+    cli = [sys.executable, "-m", "torchenv.app.cli", "convert"]
     with tempfile.TemporaryDirectory(prefix="torchenv_huge_") as tmp:
         d = Path(args.keep or tmp)
         d.mkdir(parents=True, exist_ok=True)

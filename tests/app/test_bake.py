@@ -1,4 +1,4 @@
-"""``torchenv.bake``: the files, their contents against the layers that make them, atomic writes, refusals."""
+"""``torchenv.app.bake``: the files, their contents against the layers that make them, atomic writes, refusals."""
 
 from __future__ import annotations
 
