@@ -39,7 +39,7 @@ import secrets
 import socket
 import stat
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 __all__ = [
@@ -52,7 +52,6 @@ __all__ = [
     "publish_all",
     "write_bytes",
     "write_json",
-    "exists_error",
     "check_target",
 ]
 
@@ -190,9 +189,6 @@ class OutputPlan:
         """A directory the job creates if missing (:meth:`make_dirs`)."""
         self.dirs.append(os.fspath(path))
 
-    def outputs(self) -> list[str]:
-        return [w[0] for w in self.writes]
-
     def check(self) -> None:
         """Refuse the plan (:class:`PlanError`) if any output is an input, has two writers, exists without
         overwrite, or is not a writable regular-file path; and if any input is not a regular file."""
@@ -290,7 +286,7 @@ def _remove_stale_temps(path: str, dir_fd: int | None = None) -> None:
                 os.remove(entry.path if dir_fd is None else entry.name, dir_fd=dir_fd)
 
 
-def exists_error(path: str) -> FileExistsError:
+def _exists_error(path: str) -> FileExistsError:
     return FileExistsError(errno.EEXIST, "refusing to overwrite (pass overwrite=True)", path)
 
 
@@ -305,14 +301,14 @@ def _link_new(tmp: str, path: str, dir_fd: int | None = None) -> None:
     try:
         os.link(tmp, path, **at)  # fails if path exists, however many writers race for it
     except FileExistsError:
-        raise exists_error(path) from None
+        raise _exists_error(path) from None
     except OSError as e:
         if e.errno not in _NO_HARD_LINKS:
             raise
         try:  # no hard links here: claim the name with an exclusive create, then rename over the claim
             os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666, dir_fd=dir_fd))
         except FileExistsError:
-            raise exists_error(path) from None
+            raise _exists_error(path) from None
         os.replace(tmp, path, **at)
         return
     os.remove(tmp, dir_fd=dir_fd)
@@ -339,7 +335,7 @@ def check_target(path: PathLike, overwrite: bool, dir_fd: int | None = None) -> 
     if not (stat.S_ISREG(st.st_mode) or stat.S_ISLNK(st.st_mode)):  # a link is replaced, never written through
         raise IsADirectoryError(errno.EISDIR, f"cannot write {path}: it is {_kind(st.st_mode)}", path)
     if not overwrite:
-        raise exists_error(path)
+        raise _exists_error(path)
 
 
 def publish_all(items: Sequence[tuple[PathLike, Callable[[str], None]]], *, overwrite: bool = False,
@@ -446,9 +442,3 @@ def write_json(path: PathLike, obj: object, *, overwrite: bool = False, indent: 
     """
     data = json.dumps(obj, indent=indent).encode("utf-8")
     write_bytes(path, data, overwrite=overwrite, sync=sync, clean=clean)
-
-
-def remove_quietly(paths: Iterable[PathLike]) -> None:
-    for p in paths:
-        with contextlib.suppress(OSError):
-            os.remove(p)
