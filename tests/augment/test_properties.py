@@ -32,23 +32,12 @@ from torchenv.augment import (  # noqa: E402
 from torchenv.core.geometry import equirect_dirs  # noqa: E402
 from torchenv.core.sampling import radial_sample  # noqa: E402
 from torchenv.nn import perspective_cameras  # noqa: E402
+from torchenv.testing import assert_in_range  # noqa: E402
 from torchenv.testing.strategies import direction_images, equirect_maps  # noqa: E402
 
 F64 = torch.float64
 DTYPES = st.sampled_from([torch.float32, torch.float64])
 ANGLES = st.tuples(st.floats(-360, 360), st.floats(-90, 90), st.floats(-180, 180))
-
-
-def assert_in_range(out: torch.Tensor, src: torch.Tensor, ulps: float = 8.0) -> None:
-    """Each ``(b, c)`` slice of ``out`` within that slice's range in ``src`` (batch 1 broadcasts), up to the rounding
-    of a convex combination (``ulps`` of the largest magnitude, one subnormal spacing per texel)."""
-    lo, hi = src.flatten(2).amin(-1, keepdim=True), src.flatten(2).amax(-1, keepdim=True)
-    o = out.flatten(2)
-    fi = torch.finfo(src.dtype)
-    tol = ulps * fi.eps * float(src.abs().max()) + src[0, 0].numel() * fi.smallest_normal * fi.eps
-    assert torch.isfinite(o).all(), "non-finite output from finite input"
-    worst = max((lo - o).max().item(), (o - hi).max().item()) if o.numel() else 0.0
-    assert worst <= tol, f"out of range by {worst:.3g} (slack {tol:.3g})"
 
 
 def rotations(angles: list[tuple[float, float, float]], dtype: torch.dtype) -> torch.Tensor:
@@ -154,7 +143,7 @@ def test_rotation_preserves_range(equi, angles, mode, samples, dtype):
     rot = rotations(angles[: equi.shape[0]] if len(angles) > equi.shape[0] else angles[:1], dtype)
     out = rotate_equirect(equi, rot, mode, samples)
     assert out.shape == equi.shape and out.dtype == dtype
-    assert_in_range(out, equi)
+    assert_in_range(out, equi, subnormals=equi[0, 0].numel())
     if mode == "nearest":
         assert torch.isin(out, equi).all()
     assert torch.equal(EquirectRotation(rot, mode, samples)(equi), out)
@@ -188,7 +177,7 @@ def test_perspective_view_preserves_range_and_reports_its_cameras(equi, angles, 
     views, K, R_wc = perspective_view(equi, rot, fovs, size, mode, antialias)
     assert views.shape == (b, equi.shape[1], *size)
     ulps = 8 * math.log2(2 * equi.shape[-1]) if antialias and mode == "bilinear" else 8  # the pyramid's FFTs
-    assert_in_range(views, equi, ulps)
+    assert_in_range(views, equi, ulps, subnormals=equi[0, 0].numel())
     K2, R2 = perspective_cameras(rot, fovs, size)
     assert torch.allclose(K, K2.to(K.dtype)) and torch.allclose(R_wc, R2.to(R_wc.dtype))
 
@@ -229,6 +218,7 @@ def test_environment_lighting_preserves_range(bank, normals, seed, lod):
         assert (img[~inside] == 0).all()
         src = bank.movedim(0, 1).flatten(1).unsqueeze(0)  # the whole bank, per channel
         ulps = 8 * math.log2(2 * bank.shape[-1]) if lod != "none" else 8
-        assert_in_range(torch.where(inside, img, src.amin(-1)[..., None, None]), src, ulps)
+        assert_in_range(torch.where(inside, img, src.amin(-1)[..., None, None]), src, ulps,
+                        subnormals=src[0, 0].numel())
         img2, _ = light(n, mask, params)
         assert torch.equal(img2, img)

@@ -54,6 +54,7 @@ from torchenv.core.sampling import (  # noqa: E402
     prepare_texture,
     radial_sample,
 )
+from torchenv.testing import assert_in_range as in_range  # noqa: E402
 from torchenv.testing import assert_same_lookup  # noqa: E402
 from torchenv.testing.reference import cube_bilinear_reference, radial_bilinear_reference  # noqa: E402
 from torchenv.testing.strategies import (  # noqa: E402
@@ -93,22 +94,9 @@ def slack(x: torch.Tensor, ulps: float = 8.0) -> float:
 
 
 def assert_in_range(out: torch.Tensor, src: list[torch.Tensor], dims: int, ulps: float = 8.0) -> None:
-    """Each ``(b, c)`` slice of ``out`` lies within the range of the same slice of the sources.
-
-    ``dims``: how many leading dims index the slice (2 for ``(B, C, ...)``); cube sources ``(B, 6, C, S, S)`` are
-    passed face-moved to ``(B, C, 6, S, S)``.
-    """
-    lo = torch.stack([s.flatten(dims).amin(-1) for s in src]).amin(0)
-    hi = torch.stack([s.flatten(dims).amax(-1) for s in src]).amax(0)
-    o = out.flatten(dims)
-    # Plus one subnormal spacing per source texel of a slice: each rounded product of a sum of subnormal content
-    # may lose up to half of one (the relative slack cannot see them).
-    fi = torch.finfo(src[0].dtype)
-    tol = max(slack(s, ulps) for s in src) + sum(s[0, 0].numel() for s in src) * fi.smallest_normal * fi.eps
-    assert torch.isfinite(o).all(), "non-finite output from finite input"
-    below = (lo.unsqueeze(-1) - o).max().item() if o.numel() else 0.0
-    above = (o - hi.unsqueeze(-1)).max().item() if o.numel() else 0.0
-    assert below <= tol and above <= tol, f"out of range by {max(below, above):.3g} (slack {tol:.3g})"
+    """:func:`torchenv.testing.assert_in_range` over the first ``dims`` dims (cube sources ``(B, 6, C, S, S)`` are
+    passed face-moved to ``(B, C, 6, S, S)``), with one subnormal spacing more per source texel of a slice."""
+    in_range(out, src, ulps, dims=dims, subnormals=ulps + sum(s[0, 0].numel() for s in src))
 
 
 def random_pyramid(equi: torch.Tensor, g: torch.Generator) -> list[torch.Tensor]:

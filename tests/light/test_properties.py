@@ -38,6 +38,7 @@ from torchenv.light import (  # noqa: E402
     specular_prefilter,
     specular_sample,
 )
+from torchenv.testing import assert_in_range  # noqa: E402
 from torchenv.testing.strategies import direction_images, equirect_maps, strided  # noqa: E402
 
 F64 = torch.float64
@@ -54,21 +55,6 @@ def slack(x: torch.Tensor, ulps: float = 64.0) -> float:
     """``ulps`` units in the last place of ``x``'s largest magnitude, and as many subnormal spacings."""
     fi = torch.finfo(x.dtype)
     return ulps * fi.eps * float(x.abs().max()) + ulps * fi.smallest_normal * fi.eps
-
-
-def assert_in_range(out: torch.Tensor, src: list[torch.Tensor], ulps: float = 8.0, rel: float = 0.0) -> None:
-    """Each ``(b, c)`` slice of ``out`` within the range of that slice over ``src``, up to the rounding of a convex
-    combination (``ulps`` units in the last place of the largest magnitude, plus the subnormal spacing) or a
-    documented relative accuracy ``rel`` of the weights, whichever is larger."""
-    lo = torch.stack([s.flatten(2).amin(-1) for s in src]).amin(0).unsqueeze(-1)
-    hi = torch.stack([s.flatten(2).amax(-1) for s in src]).amax(0).unsqueeze(-1)
-    o = out.flatten(2)
-    fi = torch.finfo(src[0].dtype)
-    scale = max(float(s.abs().max()) for s in src)
-    tol = max(ulps * fi.eps, rel) * scale + ulps * fi.smallest_normal * fi.eps
-    assert torch.isfinite(o).all(), "non-finite output from finite input"
-    worst = max((lo - o).max().item(), (o - hi).max().item())
-    assert worst <= tol, f"out of range by {worst:.3g} (slack {tol:.3g})"
 
 
 # --------------------------------------------------------------------------------------------- irradiance

@@ -30,23 +30,12 @@ from torchenv.nn import (  # noqa: E402
     spherical_conv2d,
     spherical_pad,
 )
+from torchenv.testing import assert_in_range  # noqa: E402
 from torchenv.testing.strategies import cube_maps, equirect_maps, strided  # noqa: E402
 
 F64 = torch.float64
 DTYPES = st.sampled_from([torch.float32, torch.float64])
 ANGLES = st.tuples(st.floats(-360, 360), st.floats(-90, 90), st.floats(-180, 180))
-
-
-def assert_in_range(out: torch.Tensor, src: torch.Tensor, ulps: float = 8.0) -> None:
-    """Each ``(b, c)`` slice of ``out`` ``(B, C, ...)`` within the range of the same slice of ``src`` (same layout,
-    broadcast over batch 1), up to the rounding of a convex combination."""
-    lo, hi = src.flatten(2).amin(-1, keepdim=True), src.flatten(2).amax(-1, keepdim=True)
-    o = out.flatten(2)
-    fi = torch.finfo(src.dtype)
-    tol = ulps * fi.eps * float(src.abs().max()) + ulps * fi.smallest_normal * fi.eps
-    assert torch.isfinite(o).all(), "non-finite output from finite input"
-    worst = max((lo - o).max().item(), (o - hi).max().item()) if o.numel() else 0.0
-    assert worst <= tol, f"out of range by {worst:.3g} (slack {tol:.3g})"
 
 
 # --------------------------------------------------------------------------------------------- padding

@@ -6,6 +6,6 @@ check: they use only the conventions of ``torchenv.core.geometry``.
 May import: ``torchenv.core`` and ``torchenv.render``.
 """
 
-from torchenv.testing.fixtures import assert_same_lookup, native_off, shared_data_dir, smooth_env
+from torchenv.testing.fixtures import assert_in_range, assert_same_lookup, native_off, shared_data_dir, smooth_env
 
-__all__ = ["assert_same_lookup", "native_off", "shared_data_dir", "smooth_env"]
+__all__ = ["assert_in_range", "assert_same_lookup", "native_off", "shared_data_dir", "smooth_env"]

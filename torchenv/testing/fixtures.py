@@ -6,7 +6,7 @@ Import these from :mod:`torchenv.testing`, not from a ``conftest``.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TypeVar
 
@@ -60,3 +60,22 @@ def assert_same_lookup(got: torch.Tensor, want: torch.Tensor, ulps: int = 4) -> 
 def shared_data_dir() -> Path:
     """``../shared/data`` beside a source checkout (it may not exist: callers skip without it)."""
     return Path(__file__).resolve().parents[3] / "shared" / "data"
+
+
+def assert_in_range(out: torch.Tensor, src: torch.Tensor | Sequence[torch.Tensor], ulps: float = 8.0, *,
+                    dims: int = 2, rel: float = 0.0, subnormals: float | None = None) -> None:
+    """Assert that each slice of ``out`` (its first ``dims`` dims index it: ``(B, C, ...)``) is finite and lies
+    within the range of the same slice over ``src`` (a tensor or several; batch 1 broadcasts), up to the rounding
+    of a convex combination: ``max(ulps eps, rel)`` of the largest source magnitude (``rel``: a documented
+    relative accuracy of the weights) plus ``subnormals`` subnormal spacings (default ``ulps``; a sum of
+    subnormal content may lose up to one per source texel, which a relative slack cannot see)."""
+    srcs = [src] if isinstance(src, torch.Tensor) else list(src)
+    lo = torch.stack([s.flatten(dims).amin(-1) for s in srcs]).amin(0).unsqueeze(-1)
+    hi = torch.stack([s.flatten(dims).amax(-1) for s in srcs]).amax(0).unsqueeze(-1)
+    o = out.flatten(dims)
+    fi = torch.finfo(srcs[0].dtype)
+    scale = max(float(s.abs().max()) if s.numel() else 0.0 for s in srcs)
+    tol = max(ulps * fi.eps, rel) * scale + (ulps if subnormals is None else subnormals) * fi.smallest_normal * fi.eps
+    assert torch.isfinite(o).all(), "non-finite output from finite input"
+    worst = max((lo - o).max().item(), (o - hi).max().item()) if o.numel() else 0.0
+    assert worst <= tol, f"out of range by {worst:.3g} (slack {tol:.3g})"
