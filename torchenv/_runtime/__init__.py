@@ -155,8 +155,8 @@ def _register(fn: Callable) -> int:
     with registry.LOCK:
         registry.SOURCES.append(fn)
         mark = getattr(sys.modules.get("torchenv._runtime.compile_marks"), "mark", None)
-        if mark is not None:  # the marks were made: mark the newcomers too (the lists stay aligned by index)
-            registry.MARKED.extend(mark(f) for f in registry.SOURCES[len(registry.MARKED):])
+        if mark is not None:  # the marks were made: mark the newcomer too
+            registry.catch_up(mark)
         return len(registry.SOURCES) - 1
 
 

@@ -24,4 +24,4 @@ def mark(fn: Callable) -> Callable:
 
 
 with registry.LOCK:
-    registry.MARKED.extend(mark(fn) for fn in registry.SOURCES[len(registry.MARKED):])
+    registry.catch_up(mark)

@@ -14,3 +14,9 @@ from collections.abc import Callable
 SOURCES: list[Callable] = []  # the cached functions, by registration index
 MARKED: list[Callable] = []  # their twins marked by torch.compiler.assume_constant_result, once marking began
 LOCK = threading.Lock()
+
+
+def catch_up(mark: Callable[[Callable], Callable]) -> None:
+    """Mark the functions registered since the last marking (the caller holds :data:`LOCK`): the two lists stay
+    aligned by index."""
+    MARKED.extend(mark(fn) for fn in SOURCES[len(MARKED):])

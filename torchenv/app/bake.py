@@ -209,7 +209,7 @@ def _complete(paths: dict[str, Path], rough: Sequence[float], lut_size: int) -> 
     return True
 
 
-def _check_memory(src: str, layout: str | None, roughness: Sequence[float]) -> None:
+def _check_memory(src: str, first_file: str, layout: str | None, roughness: Sequence[float]) -> None:
     """Refuse, before any work, a map whose specular prefilter cannot get its memory (from its header: the
     prefilter runs on the equirect map, a cube map's at height S). An unreadable header fails its input alone."""
     from torchenv import io as tio
@@ -218,7 +218,7 @@ def _check_memory(src: str, layout: str | None, roughness: Sequence[float]) -> N
 
     try:
         kind, size = tio.peek_env(src, layout=layout)
-        channels = tio.image_shape(tio.env_files(src, layout=layout)[0])[0]
+        channels = tio.image_shape(first_file)[0]
     except (OSError, ValueError):
         return
     try:
@@ -237,7 +237,7 @@ def plan_bake(args):
     ``--overwrite`` (``--resume`` skips complete bakes), a ``--report`` that is an input or an output."""
     from torchenv import io as tio
     from torchenv._files import OutputPlan
-    from torchenv.app.convert import check_dirs, input_stem, job_inputs
+    from torchenv.app.convert import DEFAULT_FACE, check_dirs, input_stem, job_inputs
     from torchenv.app.jobs import JobPlan
     from torchenv.app.options import UsageError
     from torchenv.light.brdf import check_lut_size
@@ -266,10 +266,11 @@ def plan_bake(args):
         dst = out / input_stem(src) if many else out
         files.directory(dst)
         if src != tio.DEFAULT_ENV:
-            for f in tio.env_files(src, layout=args.layout):
+            reads = tio.env_files(src, layout=args.layout)
+            for f in reads:
                 if not many or os.path.lexists(f):
                     files.read(f, src)
-            _check_memory(src, args.layout, roughness)
+            _check_memory(src, reads[0], args.layout, roughness)
         paths = bake_paths(dst, roughness)
         for f in paths.values():
             files.write(f, src)
@@ -282,7 +283,7 @@ def plan_bake(args):
         if resume and _complete(paths, roughness, args.lut_size):
             plan.skipped.append(src)
             continue
-        plan.tasks.append({"src": src, "dst": str(dst), "layout": args.layout, "face_size": 256,
+        plan.tasks.append({"src": src, "dst": str(dst), "layout": args.layout, "face_size": DEFAULT_FACE,
                            "fix_nan": args.fix_nan, "order": order, "roughness": list(roughness),
                            "lut_size": args.lut_size, "window": args.window, "overwrite": files.overwrite,
                            "progress": not many and not args.quiet and args.engine == "local"})

@@ -18,10 +18,10 @@ from pathlib import Path
 from torchenv._files import OutputPlan
 from torchenv.app.jobs import JobPlan
 from torchenv.app.options import UsageError, add_engine_options, add_fix_nan, add_output_options
+from torchenv.core.procedural import DEFAULT_ENV
 
 __all__ = ["DEFAULT_FACE", "plan_convert", "convert_task", "job_inputs", "add_parser"]
 
-DEFAULT_ENV = "@default"  # the embedded procedural environment (torchenv.io.DEFAULT_ENV)
 DEFAULT_FACE = 256  # face size of the embedded environment for convert, unless --face-size
 _FACE = re.compile(r"^(?P<stem>.+)_(?:px|nx|py|ny|pz|nz)$")
 

@@ -124,6 +124,9 @@ def cmd_shade(args: argparse.Namespace) -> int:
 
     try:
         check_exposure(args.exposure)
+    except ValueError as e:
+        raise UsageError(f"--exposure: {e}") from None
+    try:
         for name in ("eye", "target", "up"):
             v = getattr(args, name)
             if v is not None and not all(map(math.isfinite, v)):
@@ -132,7 +135,7 @@ def cmd_shade(args: argparse.Namespace) -> int:
             if not math.isfinite(getattr(args, name)):
                 raise ValueError(f"--{name} must be a finite number, got {getattr(args, name)}")
     except ValueError as e:
-        raise UsageError(str(e).replace("exposure must", "--exposure must")) from None
+        raise UsageError(str(e)) from None
     shade_files(args.normals, args.mask, args.out, args.env, args.env_size, args.layout, args.eye,
                 args.target, args.up, args.fov, args.overwrite, args.exposure, args.fix_nan, source=args.source,
                 lod=args.lod, bias=args.bias, lookup=args.lookup, fresnel=args.fresnel)

@@ -16,7 +16,9 @@ from torch import Tensor
 from torchenv.core._checks import check_float, check_memory, check_size
 from torchenv.core.geometry import components, cube_to_dir, sanitize_dirs
 
-__all__ = ["SUN_DIRECTION", "sky", "default_cube_map"]
+__all__ = ["DEFAULT_ENV", "SUN_DIRECTION", "sky", "default_cube_map"]
+
+DEFAULT_ENV = "@default"  # the name by which files and the command line ask for this environment
 
 SUN_DIRECTION = (0.4, 0.45, 0.8)  # up and ahead of +Z, off the seam and the poles
 _SUN_RADIUS = math.radians(1.5)

@@ -27,6 +27,7 @@ from torch import Tensor
 from torchenv._files import PathLike
 from torchenv.core.finite import NonFiniteError, count_nonfinite, describe, fix_nonfinite
 from torchenv.core.geometry import FACE_NAMES
+from torchenv.core.procedural import DEFAULT_ENV
 from torchenv.io.images import (
     _check_float,
     _encode,
@@ -54,7 +55,6 @@ __all__ = [
     "FixedNonFiniteWarning",
 ]
 
-DEFAULT_ENV = "@default"  # the name of the embedded procedural environment (torchenv.core.procedural)
 
 # Layout -> (tile columns, tile rows, (row, column) of each GL face, faces stored rotated by 180 degrees).
 _GRIDS: dict[str, tuple[int, int, tuple[tuple[int, int], ...], tuple[int, ...]]] = {
