@@ -18,10 +18,12 @@ conductor and plastic, pbrt-v4)::
 
 ``masking="smith"`` (the default everywhere) is the height-correlated Smith term above: the exact
 masking-shadowing of a GGX surface with correlated heights, which Heitz (2014) shows is the physically right
-choice and which Filament and glTF use. ``masking="smith-schlick"`` is Karis' (2013) image-based-lighting
-approximation ``G1(x) = x / (x (1 - k) + k)``, ``k = alpha / 2``, separable ``G2 = G1(n.l) G1(n.v)``: kept only
-for assets tuned to it (at ``n.v = 0.5``, ``alpha = 0.36`` its ``G1`` is 0.847 where Smith's is 0.918, so it is
-darker than a path tracer).
+choice and which Filament and glTF use. ``masking="smith-separable"`` is the uncorrelated product
+``G1(n.l) G1(n.v)`` of the same Smith ``G1``, the term of Mitsuba 3's microfacet distribution
+(``MicrofacetDistribution::G``): a named option so that comparisons with it can tell the model from the
+estimator. ``masking="smith-schlick"`` is Karis' (2013) image-based-lighting approximation
+``G1(x) = x / (x (1 - k) + k)``, ``k = alpha / 2``, separable: kept only for assets tuned to it (at
+``n.v = 0.5``, ``alpha = 0.36`` its ``G1`` is 0.847 where Smith's is 0.918, so it is darker than a path tracer).
 
 Sampling: :func:`sample_vndf` draws half vectors from the distribution of visible normals (Heitz 2018),
 ``pdf(h) = G1(n.v) max(v.h, 0) D(h) / (n.v)``, so ``pdf(l) = pdf(h) / (4 v.h)``
@@ -50,9 +52,10 @@ __all__ = [
     "fresnel_schlick",
     "sample_vndf",
     "vndf_pdf",
+    "multiple_scattering",
 ]
 
-MASKING = ("smith", "smith-schlick")
+MASKING = ("smith", "smith-separable", "smith-schlick")
 
 # alpha^2 is kept at least this (a mirror's lobe far inside any texel; D stays a finite float32 number).
 _ALPHA2_MIN = 1e-12
@@ -117,6 +120,8 @@ def smith_g2(n_dot_l: Tensor, n_dot_v: Tensor, alpha: Tensor | float, masking: s
     check_masking(masking)
     if masking == "smith":
         g = 1 / (1 + smith_lambda(n_dot_l, alpha) + smith_lambda(n_dot_v, alpha))
+    elif masking == "smith-separable":
+        g = 1 / ((1 + smith_lambda(n_dot_l, alpha)) * (1 + smith_lambda(n_dot_v, alpha)))
     else:
         g = smith_g1(n_dot_l, alpha, masking) * smith_g1(n_dot_v, alpha, masking)
     return torch.where(n_dot_l > 0, g, torch.zeros_like(g))
@@ -126,6 +131,7 @@ def visibility(n_dot_l: Tensor, n_dot_v: Tensor, alpha: Tensor | float, masking:
     """``V = G2 / (4 (n.l) (n.v))``, finite at the horizon; 0 where ``n.l <= 0``. ``n.v`` should be > 0.
 
     Smith: ``0.5 / ((n.l) sqrt((n.v)^2 (1 - a2) + a2) + (n.v) sqrt((n.l)^2 (1 - a2) + a2))``;
+    Smith-separable: ``1 / ((n.l + sqrt((n.l)^2 (1 - a2) + a2)) (n.v + sqrt((n.v)^2 (1 - a2) + a2)))``;
     Smith-Schlick: ``1 / (4 ((n.l)(1 - k) + k) ((n.v)(1 - k) + k))``.
 
     Example:
@@ -140,6 +146,9 @@ def visibility(n_dot_l: Tensor, n_dot_v: Tensor, alpha: Tensor | float, masking:
         a2 = _a2(alpha)
         den = nl * torch.sqrt(nv * nv * (1 - a2) + a2) + nv * torch.sqrt(nl * nl * (1 - a2) + a2)
         v = 0.5 / den.clamp_min(1e-30)
+    elif masking == "smith-separable":
+        a2 = _a2(alpha)
+        v = 1 / ((nl + torch.sqrt(nl * nl * (1 - a2) + a2)) * (nv + torch.sqrt(nv * nv * (1 - a2) + a2)))
     else:
         k = alpha / 2
         v = 0.25 / ((nl * (1 - k) + k) * (nv * (1 - k) + k))
@@ -201,3 +210,30 @@ def vndf_pdf(n_dot_v: Tensor, n_dot_h: Tensor, v_dot_h: Tensor, alpha: Tensor | 
     g1 = smith_g1(n_dot_v, alpha, "smith")
     pdf = g1 * ggx_ndf(n_dot_h, alpha) / (4 * n_dot_v.clamp_min(1e-7))
     return torch.where(v_dot_h > 0, pdf, torch.zeros_like(pdf))
+
+
+def multiple_scattering(f0: Tensor | float, a: Tensor, b: Tensor) -> tuple[Tensor, Tensor]:
+    """Energy compensation for image-based lighting (Fdez-Aguera 2019, "A Multiple-Scattering Microfacet
+    Model for Real-Time Image-based Lighting"): the weights ``(single, multiple)`` of
+
+        Lo_spec = single * P_r(R) + multiple * E(n),   single = F0 A + B,   multiple = F_ms E_ms
+
+    with ``(A, B)`` the split-sum terms at ``(n.v, r)`` (:func:`~torchenv.light.brdf.brdf_lut`),
+    ``E_ss = A + B``, ``E_ms = 1 - E_ss``, ``F_avg = F0 + (1 - F0) / 21`` and
+    ``F_ms = (F0 A + B) F_avg / (1 - E_ms F_avg)``; ``P_r`` the prefiltered radiance and ``E`` the
+    cosine-weighted irradiance over pi (what the diffuse term reads). The multiple-scattering lobe is that
+    diffuse-like lobe ``F_ms E_ms / pi``, so a path-traced estimate of the same model adds
+    ``F_ms E_ms L(l) (n.l) / pi`` to the single-scattering integrand. With ``F0 = 1`` the weights sum to 1: a
+    white furnace reflects all the light.
+
+    Example:
+        >>> s, m = multiple_scattering(1.0, torch.tensor(0.6), torch.tensor(0.1))
+        >>> round(float(s + m), 6)
+        1.0
+    """
+    e_ss = a + b
+    e_ms = 1 - e_ss
+    f_avg = f0 + (1 - f0) / 21
+    single = f0 * a + b
+    f_ms = single * f_avg / (1 - e_ms * f_avg)
+    return single, f_ms * e_ms
