@@ -61,6 +61,13 @@ MASKING = ("smith", "smith-separable", "smith-schlick")
 _ALPHA2_MIN = 1e-12
 
 
+def _k(alpha: Tensor | float) -> Tensor | float:
+    """Smith-Schlick's ``k = alpha / 2``, kept off 0 so that ``x / (x (1 - k) + k)`` is finite at ``x = 0``."""
+    if isinstance(alpha, Tensor):
+        return (alpha / 2).clamp_min(_ALPHA2_MIN)
+    return max(float(alpha) / 2, _ALPHA2_MIN)
+
+
 def check_masking(masking: object) -> str:
     """``masking`` if it names a masking-shadowing term of :data:`MASKING`, else ``ValueError`` listing them."""
     if masking not in MASKING:
@@ -110,7 +117,7 @@ def smith_g1(cos_theta: Tensor, alpha: Tensor | float, masking: str = "smith") -
     if masking == "smith":
         return 1 / (1 + smith_lambda(cos_theta, alpha))
     x = cos_theta.clamp_min(0.0)
-    k = alpha / 2
+    k = _k(alpha)
     return x / (x * (1 - k) + k)
 
 
@@ -150,7 +157,7 @@ def visibility(n_dot_l: Tensor, n_dot_v: Tensor, alpha: Tensor | float, masking:
         a2 = _a2(alpha)
         v = 1 / ((nl + torch.sqrt(nl * nl * (1 - a2) + a2)) * (nv + torch.sqrt(nv * nv * (1 - a2) + a2)))
     else:
-        k = alpha / 2
+        k = _k(alpha)
         v = 0.25 / ((nl * (1 - k) + k) * (nv * (1 - k) + k))
     return torch.where(n_dot_l > 0, v, torch.zeros_like(v))
 
