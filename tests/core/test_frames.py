@@ -12,13 +12,16 @@ resamples (Blender's mirror ball).
 
 from __future__ import annotations
 
+import importlib.util
 import math
+from pathlib import Path
 
 import pytest
 import torch
 from torch.autograd import gradcheck
 
 from torchenv.core.frames import FRAME_NAMES, FRAMES, ConvertFrame, convert_frame, frame_matrix, frame_rotation
+from torchenv.core.metrics import psnr
 from torchenv.core.projection import PROJECTIONS, projection_sample
 from torchenv.core.sampling import radial_sample
 
@@ -447,3 +450,27 @@ def test_same_frame_and_empty_batch():
 def test_gradients(a, b, p, shape):
     tex = _rand(*shape).requires_grad_(True)
     assert gradcheck(lambda t: convert_frame(t, a, b, p), (tex,))
+
+
+# ----------------------------------------------------------------------------- Mitsuba 3 itself, rendering
+
+
+def test_mitsuba_renders_the_converted_map_as_torchenv_views_the_original():
+    # A small version of scripts/verify_frames_mitsuba.py: Mitsuba's envmap, seen by its perspective camera with
+    # no geometry (16 stratified samples per pixel), against torchenv's pinhole view of the original (the mean
+    # of 4 x 4 rays per pixel). The views along the axes see the blobs; the limit is the pixel sampling.
+    mi = pytest.importorskip("mitsuba")
+    path = Path(__file__).resolve().parents[2] / "scripts" / "verify_frames_mitsuba.py"
+    spec = importlib.util.spec_from_file_location("verify_frames_mitsuba", path)
+    verify = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(verify)
+    mi.set_variant("scalar_rgb")
+    tex = verify.marked_map(64)
+    conv = convert_frame(tex, "torchenv", "mitsuba")
+    peak = float(tex.max())
+    for forward, up in (((1, 0, 0), (0, 1, 0)), ((0, 1, 0), (0, 0, 1)), ((0, 0, -1), (0, 1, 0))):
+        ref = verify.torchenv_view(tex, forward, up, 16, 70.0, 4)
+        got = verify.mitsuba_view(mi, conv, forward, up, 16, 70.0, 16)
+        raw = verify.mitsuba_view(mi, tex, forward, up, 16, 70.0, 16)
+        assert psnr(got, ref, peak=peak) > 45
+        assert psnr(raw, ref, peak=peak) < 35  # the control
