@@ -31,7 +31,7 @@ from torch import Tensor, nn
 from torchenv._runtime import constant_cache
 from torchenv.core._checks import check_cube, check_float, compute_dtype
 from torchenv.core.geometry import cube_dirs, dir_to_cube
-from torchenv.core.projection import PROJECTIONS, get_projection, projection_sample
+from torchenv.core.projection import PROJECTIONS, projection_sample
 
 __all__ = ["Frame", "Lookup", "FRAMES", "FRAME_NAMES", "frame_matrix", "frame_rotation", "convert_frame",
            "ConvertFrame"]
@@ -155,14 +155,10 @@ def _lookup(frame: Frame, projection: str) -> Lookup:
 
 
 def _projection_name(projection: object) -> str:
-    if projection == _CUBE:
-        return _CUBE
-    if not isinstance(projection, str):
-        return get_projection(projection).name  # a Projection object, or the error naming the formats
-    if projection not in PROJECTIONS:
-        names = ", ".join(map(repr, (*PROJECTIONS, _CUBE)))
-        raise ValueError(f"unknown projection {projection!r}: expected one of {names}")
-    return projection
+    if projection == _CUBE or (isinstance(projection, str) and projection in PROJECTIONS):
+        return projection  # type: ignore[return-value]
+    names = ", ".join(map(repr, (*PROJECTIONS, _CUBE)))
+    raise ValueError(f"unknown projection {projection!r}: expected one of {names}")
 
 
 def _mat(m: Matrix) -> Tensor:
