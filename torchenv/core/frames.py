@@ -83,9 +83,11 @@ FRAMES: dict[str, Frame] = {f.name: f for f in (
     # Blender's glTF exporter writes (x, z, -y) of Blender's Z-up coordinates (io_scene_gltf2,
     # convert_swizzle_location): Blender's world is (x, -z, y) of ours.
     Frame("blender", _axes("x", "-z", "y"), "Blender Z-up -> Y-up as its glTF exporter (x_b, y_b, z_b) = (x, -z, y)", {
-        # Cycles: u = (atan2(y, x) - pi) / -2pi, v = 1 - acos(z) / pi with v up (Blender images are bottom-up).
+        # Cycles: u = (atan2(y, x) - pi) / -2pi, v = 1 - acos(z) / pi with v up (Blender images are bottom-up),
+        # of the normalised world direction (svm/image.h: svm_node_tex_environment).
         "equirect": Lookup(_axes("-x", "z", "y"), "blender/blender 10d8c389b396 intern/cycles/kernel/camera/"
-                           "projection.h: direction_to_equirectangular"),
+                           "projection.h: direction_to_equirectangular; kernel/svm/image.h: "
+                           "svm_node_tex_environment"),
         # Cycles: the ball seen from -Y_b along +Y_b, u right = +X_b, v up = +Z_b; the centre reflects -Y_b.
         "mirrorball": Lookup(_axes("-z", "-x", "y"), "blender/blender 10d8c389b396 intern/cycles/kernel/camera/"
                              "projection.h: direction_to_mirrorball"),
