@@ -82,6 +82,10 @@ COMMANDS = [
             lambda f: f.env, False, None, ("--report", "--resume")),
     Command("convert-dir", lambda f, s, o: ["convert", str(s), str(o), "--quiet"], lambda f: f.maps, True,
             "e0.exr", ("--report", "--resume")),
+    # a square image read as a perspective mirror ball through a mask: the mask is an input as well
+    Command("convert-ball", lambda f, s, o: ["convert", str(s), str(o), "--from", "mirrorball", "--ball-fov", "30",
+                                             "--mask", str(f.mask), "--to", "cube", "--quiet"],
+            lambda f: f.normals, False, None, ("--report", "--resume")),
     Command("bake", lambda f, s, o: ["bake", str(s), str(o), "--roughness", "0", "1", "--lut-size", "4",
                                      "--quiet"], lambda f: f.env, True, "brdf_lut.exr", ("--report", "--resume")),
     Command("demo", lambda f, s, o: ["demo", "--env", str(s), "--out", str(o), *DEMO], lambda f: f.env, True,
@@ -240,7 +244,7 @@ def test_a_fifo_or_a_directory_as_the_input_is_refused_without_hanging(cmd: Comm
         assert code == 0 and sorted(os.listdir(files.root / "out")) == ["e0.exr", "e1.exr"], err
         return
     # convert and bake take a directory of inputs; where a command reads a file, a directory is refused too
-    for kind in ("fifo",) if cmd.name in ("convert", "bake") else ("fifo", "directory"):
+    for kind in ("fifo",) if cmd.name.split("-")[0] in ("convert", "bake") else ("fifo", "directory"):
         src = files.root / f"in_{kind}.exr"
         os.mkfifo(src) if kind == "fifo" else src.mkdir()
         out = files.root / ("out" if cmd.out_is_dir else "out.exr")

@@ -329,7 +329,7 @@ class _Equirect(Projection):
 # ------------------------------------------------------------------------------------------- disc formats
 
 
-def _disc_solid_angle(size: int, g_over_r2, g_rim: float) -> Tensor:
+def _disc_solid_angle(size: int, g_over_r2, g_rim: float, nodes: tuple[Tensor, Tensor] | None = None) -> Tensor:
     """``(S, S)`` float64: the solid angle of each texel's part inside the unit disc, exactly.
 
     A radial format has ``d omega = G'(r) dr dphi`` (``G(r)``: the solid angle within radius ``r`` over
@@ -338,12 +338,13 @@ def _disc_solid_angle(size: int, g_over_r2, g_rim: float) -> Tensor:
     Gauss-Legendre; ``g_over_r2(r2)`` gives ``G(r) / r^2`` (analytic at 0). A texel cut by the rim is bounded
     by the inside parts of its edges and arcs of the circle, where ``G = G(1)``; the arcs turn by minus the
     angle the inside parts subtend (the origin is outside such a texel), in closed form. Each edge is
-    integrated once, for the two texels it bounds.
+    integrated once, for the two texels it bounds. ``nodes``: other quadrature nodes and weights on ``[0, 1]``
+    (for a ``G`` that is not analytic at the rim).
     """
     s = size
     xs = -1 + 2 * torch.arange(s + 1, dtype=torch.float64) / s  # column lines, left to right
     ys = -xs  # row lines, top to bottom (t up)
-    gx, gw = torch.from_numpy(_GL_X), torch.from_numpy(_GL_W)
+    gx, gw = (torch.from_numpy(_GL_X), torch.from_numpy(_GL_W)) if nodes is None else nodes
 
     def edge(ax: Tensor, ay: Tensor, bx: Tensor, by: Tensor) -> tuple[Tensor, Tensor]:
         """Over the part inside the disc of the directed segment a -> b: the G dphi integral and the angle."""

@@ -53,6 +53,13 @@ __all__ = [
     "cube_files",
     "verify_map",
     "FixedNonFiniteWarning",
+    "MAP_FORMATS",
+    "AmbiguousFormatError",
+    "guess_format",
+    "peek_map",
+    "read_map",
+    "write_map",
+    "map_files",
 ]
 
 
@@ -88,8 +95,10 @@ class FixedNonFiniteWarning(UserWarning):
         return self.nan + self.inf
 
 
-def _finite_map(x: Tensor, name: str, fix: bool) -> Tensor:
-    """Check a map ``(1, C, H, 2H)`` or ``(1, 6, C, S, S)`` read from ``name``; fix it or raise (module docstring)."""
+def _finite_map(x: Tensor, name: str, fix: bool, wrap: bool | None = None) -> Tensor:
+    """Check a map ``(1, C, H, 2H)`` or ``(1, 6, C, S, S)`` read from ``name``; fix it or raise (module docstring).
+
+    ``wrap``: whether columns wrap when fixing (default: an equirect map's do, a cube face's do not)."""
     flat = x.reshape(-1)  # the check in slices: a huge map is not followed by a mask of its size
     step = 1 << 24
     if all(bool(torch.isfinite(flat[i : i + step]).all()) for i in range(0, flat.numel(), step)):
@@ -108,7 +117,7 @@ def _finite_map(x: Tensor, name: str, fix: bool) -> Tensor:
             "fix_nonfinite=True (command line: --fix-nan) to replace each by the mean of its finite neighbours"
         )
     # Longitude wraps in an equirect map; a cube face is fixed on its own (its borders clamped).
-    fixed, _ = fix_nonfinite(x, wrap=not cube)
+    fixed, _ = fix_nonfinite(x, wrap=not cube if wrap is None else wrap)
     n = nan + inf
     warnings.warn(
         FixedNonFiniteWarning(
@@ -429,11 +438,14 @@ def peek_env(path: PathLike, *, layout: str | None = None) -> tuple[str, int]:
 
 
 def verify_map(path: PathLike, kind: str, size: int, *, layout: str | None = None) -> str | None:
-    """Why the map files at ``path`` are not a complete ``kind`` map (``'equirect'`` of height ``size``, or
-    ``'cube'`` of face ``size`` in ``layout``), or ``None``: every file as :func:`torchenv.io.images.verify_image`
-    verifies it, at the planned size."""
+    """Why the map files at ``path`` are not a complete ``kind`` map (``'equirect'`` of height ``size``,
+    ``'cube'`` of face ``size`` in ``layout``, or another of :data:`MAP_FORMATS` of size ``size``), or ``None``:
+    every file as :func:`torchenv.io.images.verify_image` verifies it, at the planned size."""
     if kind == "equirect":
         return verify_image(path, (2 * size, size))
+    if kind != "cube":
+        h, w = _projection(kind).shape(size)
+        return verify_image(path, (w, h))
     layout = layout or "hcross"
     cols, rows = layout_grid(layout)
     for f in cube_files(path, layout):
@@ -441,3 +453,189 @@ def verify_map(path: PathLike, kind: str, size: int, *, layout: str | None = Non
         if why is not None:
             return why
     return None
+
+
+# --------------------------------------------------------------------------------------- the other formats
+
+#: Every map format a file may hold: equirect, cube (any layout of :data:`CUBE_LAYOUTS`), and the formats of
+#: :mod:`torchenv.core.projection` (plain images: ``S x S``, or ``2S x S`` for ``dual-paraboloid``).
+MAP_FORMATS: tuple[str, ...] = ("equirect", "cube", "angular", "mirrorball", "octahedral", "equal-area",
+                                "dual-paraboloid")
+_SQUARE_FORMATS = ("angular", "mirrorball", "octahedral", "equal-area")
+# File-name words that name a format (the stem lowercased, split at anything but letters and digits), and
+# compound names matched with the separators removed ("mirror_ball", "equal-area").
+_NAME_WORDS = {
+    "angular": ("angular", "probe", "lightprobe", "angmap"),
+    "mirrorball": ("ball", "mirrorball", "chromeball", "mirror", "chrome"),
+    "octahedral": ("oct", "octa", "octahedral", "octahedron"),
+    "equal-area": ("equalarea",),
+    "dual-paraboloid": ("dp", "paraboloid", "dualparaboloid", "parabolic"),
+}
+_NAME_COMPOUNDS = {"mirrorball": "mirrorball", "chromeball": "mirrorball", "lightprobe": "angular",
+                   "equalarea": "equal-area", "dualparaboloid": "dual-paraboloid"}
+HINTS = "*_angular / *_probe, *_ball / *_mirrorball, *_oct / *_octahedral, *_equalarea / *_equal-area"
+
+
+class AmbiguousFormatError(ValueError):
+    """A map whose format its shape and name do not tell (a square image with no format word in its name)."""
+
+
+def _projection(fmt: str):
+    from torchenv.core.projection import get_projection
+
+    if fmt not in MAP_FORMATS or fmt in ("equirect", "cube"):
+        raise ValueError(f"unknown map format {fmt!r}; use one of {', '.join(MAP_FORMATS)}")
+    return get_projection(fmt)
+
+
+def _name_formats(name: str) -> set[str]:
+    stem = os.path.basename(name).split(".")[0].lower()
+    words = set(re.split(r"[^a-z0-9]+", stem))
+    joined = re.sub(r"[^a-z0-9]+", "", stem)
+    found = {fmt for fmt, ws in _NAME_WORDS.items() if words & set(ws)}
+    found |= {fmt for word, fmt in _NAME_COMPOUNDS.items() if word in joined}
+    return found
+
+
+def _shape_text(fmt: str) -> str:
+    return {"equirect": "2H x H (width twice the height)", "dual-paraboloid": "2S x S (two S x S halves side by "
+            "side)"}.get(fmt, "S x S (square)")
+
+
+def guess_format(path: PathLike, width: int, height: int) -> str:
+    """The format of a ``width x height`` image named ``path``, from its shape and name where they tell.
+
+    * a ``{face}`` or ``*_px.*`` path: ``'cube'`` (face files);
+    * 2:1: ``'equirect'``, or ``'dual-paraboloid'`` when the name says so (a word ``dp``, ``paraboloid``,
+      ``dualparaboloid``, ``parabolic``);
+    * the cube layouts' aspects (4:3, 3:4, 6:1, 1:6, 3:2): ``'cube'``;
+    * square: the one square format the name names: ``angular`` (words ``angular``, ``probe``,
+      ``lightprobe``, ``angmap``), ``mirrorball`` (``ball``, ``mirrorball``, ``chromeball``, ``mirror``,
+      ``chrome``; also ``mirror_ball``), ``octahedral`` (``oct``, ``octa``, ``octahedral``, ``octahedron``),
+      ``equal-area`` (``equalarea``, also ``equal-area`` / ``equal_area``). Words are the file name's parts
+      between non-alphanumeric characters, case ignored (``grace_probe.hdr``, ``studio-ball.exr``).
+
+    Raises:
+        AmbiguousFormatError: a square image whose name names no square format, or several.
+        ValueError: a shape no format has.
+
+    Example:
+        >>> guess_format("grace_probe.hdr", 1000, 1000), guess_format("sky.exr", 64, 32)
+        ('angular', 'equirect')
+        >>> guess_format("sky_dp.exr", 64, 32)
+        'dual-paraboloid'
+    """
+    name = os.fspath(path)
+    if _face_template(name) is not None:
+        return "cube"
+    named = _name_formats(name)
+    if width == 2 * height and height > 0:
+        return "dual-paraboloid" if "dual-paraboloid" in named else "equirect"
+    if width == height and height > 0:
+        square = sorted(named & set(_SQUARE_FORMATS))
+        if len(square) == 1:
+            return square[0]
+        why = f"its name names {' and '.join(square)}" if square else "its name names none of them"
+        raise AmbiguousFormatError(
+            f"{name!r} is a square image ({width}x{height}): an angular, mirrorball, octahedral or equal-area map, "
+            f"and {why}; say which with --from (or name the file {HINTS})")
+    _detect_layout(width, height, name)  # a cube layout, or the error naming the accepted aspects
+    return "cube"
+
+
+def peek_map(path: PathLike, *, fmt: str | None = None, layout: str | None = None) -> tuple[str, int]:
+    """What :func:`read_map` would read, from the file header only: ``(format, size)``.
+
+    ``size`` is the height of an equirect map, the face size of a cube map, the side ``S`` of a square format
+    (of each half of a dual paraboloid). ``fmt`` None: :func:`guess_format` (``layout`` as in :func:`peek_env`).
+
+    Raises:
+        AmbiguousFormatError: the format cannot be told. ValueError: a shape that is not ``fmt``'s (naming
+        the expected shape), an unknown format. OSError: an unreadable file.
+    """
+    name = os.fspath(path)
+    template = _face_template(name)
+    if fmt is None:
+        if layout == "equirect":
+            return peek_env(name, layout="equirect")
+        if layout is not None or template is not None:
+            return peek_env(name, layout=layout)
+        fmt = guess_format(name, *_header_size(name))
+    if fmt == "equirect":
+        return peek_env(name, layout="equirect")
+    if fmt == "cube":
+        if layout == "equirect":
+            raise ValueError("layout 'equirect' is not a cube layout")
+        if layout is None and template is None:  # a 2:1 image is no cube map when one is asked for
+            layout = _detect_layout(*_header_size(name), name)
+        return peek_env(name, layout=layout)
+    w, h = _header_size(name)
+    proj = _projection(fmt)
+    if h < 1 or w != proj.tiles * h:
+        article = "an" if fmt[0] in "aeio" else "a"
+        raise ValueError(f"{name!r} is {w}x{h}; {article} {fmt} map must be {_shape_text(fmt)}")
+    return fmt, h
+
+
+def read_map(path: PathLike, fmt: str | None = None, *, layout: str | None = None, srgb: bool = False,
+             fix_nonfinite: bool = False, valid: Tensor | None = None) -> tuple[str, Tensor]:
+    """Read a map of any of :data:`MAP_FORMATS`, checked for NaN/inf once: ``(format, map)``.
+
+    Equirect and cube maps as :func:`read_env` (``(1, C, H, 2H)``, ``(1, 6, C, S, S)``); the other formats are
+    plain images, ``(1, C, S, S)`` (``(1, C, S, 2S)`` for ``dual-paraboloid``). ``fmt`` None: guessed from the
+    shape and the name (:func:`guess_format`).
+
+    Args:
+        path: the file (face files as for :func:`read_cube`).
+        fmt: one of :data:`MAP_FORMATS`, or None.
+        layout, srgb, fix_nonfinite: as for :func:`read_env` (a square format's columns do not wrap).
+        valid: for the formats of :mod:`torchenv.core.projection`, bool ``(h, w)``: the texels a lookup may
+            read (the format's region, a mask). The others are never read, so they are set to 0 and not
+            checked: a photo's NaN corners outside its ball are no error.
+
+    Raises:
+        AmbiguousFormatError, ValueError: as :func:`peek_map`. NonFiniteError: NaN/inf values that are read,
+        and ``fix_nonfinite`` is False.
+
+    Example:
+        >>> import tempfile, os
+        >>> path = os.path.join(tempfile.mkdtemp(), "studio_ball.exr")
+        >>> write_map(path, "mirrorball", torch.ones(1, 3, 8, 8))
+        >>> fmt, ball = read_map(path)
+        >>> fmt, tuple(ball.shape)
+        ('mirrorball', (1, 3, 8, 8))
+    """
+    name = os.fspath(path)
+    fmt, _ = peek_map(name, fmt=fmt, layout=layout)
+    if fmt == "equirect":
+        return read_env(name, layout="equirect", srgb=srgb, fix_nonfinite=fix_nonfinite)
+    if fmt == "cube":
+        return "cube", read_cube(name, layout=layout, srgb=srgb, fix_nonfinite=fix_nonfinite)
+    img = read_image(name, srgb=srgb)[None]
+    if valid is not None:
+        if tuple(valid.shape) != tuple(img.shape[-2:]):
+            raise ValueError(f"valid must be ({img.shape[-2]}, {img.shape[-1]}) for {name!r}, got "
+                             f"{tuple(valid.shape)}")
+        img = torch.where(valid, img, torch.zeros_like(img))
+    return fmt, _finite_map(img, name, fix_nonfinite, wrap=False)
+
+
+def write_map(path: PathLike, fmt: str, tex: Tensor, *, layout: str = "hcross", overwrite: bool = False,
+              srgb: bool = False, dtype: str | None = None) -> None:
+    """Write a map of any of :data:`MAP_FORMATS`: :func:`write_equirect`, :func:`write_cube` (``layout``), or
+    one image ``(1, C, h, w)`` / ``(C, h, w)`` of the format's shape. Other arguments as :func:`write_image`."""
+    if fmt == "equirect":
+        return write_equirect(path, tex, overwrite=overwrite, srgb=srgb, dtype=dtype)
+    if fmt == "cube":
+        return write_cube(path, tex, layout=layout, overwrite=overwrite, srgb=srgb, dtype=dtype)
+    proj = _projection(fmt)
+    shape = tuple(_check_float(tex, f"{fmt} map", "(1, C, h, w)").shape)
+    if len(shape) not in (3, 4) or (len(shape) == 4 and shape[0] != 1):
+        raise ValueError(f"a {fmt} map must have shape (1, C, h, w) or (C, h, w), got {shape}")
+    proj.size_of(shape[-2], shape[-1])
+    write_image(path, tex.reshape(shape[-3:]), overwrite=overwrite, srgb=srgb, dtype=dtype)
+
+
+def map_files(path: PathLike, fmt: str, layout: str = "hcross") -> list[str]:
+    """The files :func:`write_map` writes for ``path``: six face files for a cube in ``'faces'``, else one."""
+    return cube_files(path, layout) if fmt == "cube" else [os.fspath(path)]
