@@ -198,6 +198,8 @@ def test_an_ambiguous_square_image_is_refused_naming_from_and_the_candidates(tmp
     ("mirrorball", (8, 16), "a mirrorball map must be S x S (square)"),
     ("dual-paraboloid", (8, 8), "a dual-paraboloid map must be 2S x S"),
     ("octahedral", (6, 8), "an octahedral map must be S x S"),
+    ("equirect", (8, 8), "an equirect map must be 2:1"),
+    ("cube", (8, 16), "fits no cube layout"),
 ])
 def test_a_wrong_aspect_for_from_is_refused_naming_the_expected_shape(fmt, shape, words, tmp_path: Path, capsys):
     src = tmp_path / "x.exr"

@@ -132,6 +132,10 @@ def test_orthographic_is_the_limit_of_a_distant_camera():
 # --------------------------------------------------------------------------------------- solid angles
 
 
+def ortho_valid(size: int) -> torch.Tensor:
+    return PROJECTIONS["mirrorball"].valid_mask(size)
+
+
 def _polar_solid_angle(ball: PerspectiveMirrorBall, size: int, i: int, j: int, n: int = 20000) -> float:
     """A texel's solid angle by a polar midpoint rule over its angular range: the integral of
     ``G(rho_out) - G(rho_in)`` with ``G = 1 - cos(theta)`` from the traced directions (origin outside it)."""
@@ -172,6 +176,7 @@ def test_texel_solid_angles_are_exact(fov):
     for i, j in ((0, 6), (1, 3), (2, 2), (3, 1), (5, 0), (1, 5), (6, 6)):
         assert float(sa[i, j]) == pytest.approx(_polar_solid_angle(ball, s, i, j), rel=2e-7), (i, j)
     assert float(sa[0, 0]) == 0  # the corner texel lies outside the disc
+    assert torch.equal(ball.valid_mask(s), sa > 0) and torch.equal(ball.valid_mask(s), ortho_valid(s))
     # The rim ring holds more of the back than the orthographic ball's ring does.
     ortho = PROJECTIONS["mirrorball"].texel_solid_angle(s)
     assert float(sa[0, 7]) > float(ortho[0, 7])

@@ -187,7 +187,7 @@ def _plan_one(src: str, dst: Path, args: argparse.Namespace) -> _Job:
         except io.AmbiguousFormatError as e:
             raise UsageError(str(e)) from None
         except ValueError as e:
-            if given is not None and not native:  # the shape is not the one --from names
+            if given is not None:  # the shape is not the one --from names
                 raise UsageError(f"--from {given}: {e}") from None
             kind, size = None, None
         except OSError:
@@ -528,7 +528,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--ball-fov", type=float, metavar="DEG",
         help="a mirror-ball input photographed by a perspective camera: the full angle DEG the ball subtends at "
         "the camera (2 asin(1/d), d the distance in ball radii), which is the image's field of view when the "
-        "ball fills it (crop the photo to the ball's bounding square); without it the ball is orthographic",
+        "ball fills it (crop the photo to the ball's bounding square); without it the ball is orthographic (as "
+        "a mirrorball output always is)",
     )
     c.add_argument(
         "--mask", metavar="FILE",

@@ -22,9 +22,12 @@ rho^2)``: ``sin(i) = rho / q``, ``cos(i) = c sqrt(1 - rho^2) / q``, ``sin(beta) 
   ``2 pi (1 + cos(alpha))`` of the sphere's ``4 pi``. Lookups of hidden directions read the rim (the nearest
   seen direction); :meth:`PerspectiveMirrorBall.sees` tells them apart.
 * ``d omega = (sin(theta) theta'(rho) / rho) ds dt``; ``theta'`` grows like ``1 / sqrt(1 - rho^2)`` at the rim
-  when ``alpha > 0``, so the outermost ring of texels holds more of the back than the orthographic ball's does.
-  A texel's solid angle is the boundary integral of ``G(rho) = 1 - cos(theta(rho))`` (as for every disc
-  format), with a quadrature that absorbs the square root at the rim (float64 rounding).
+  when ``alpha > 0``, so a rim texel subtends more than the orthographic ball's. The outermost ring of texels
+  (``rho > 1 - 2 / S``) spans a band about as wide as the orthographic ball's ring does (13.7 degrees at
+  S = 256 and a 30-degree ball, 14.3 orthographic; 6.9 and 7.2 at S = 1024), but around the hidden cap's circle
+  instead of one point: that is the radial resolution the back keeps. A texel's solid angle is the boundary
+  integral of ``G(rho) = 1 - cos(theta(rho))`` (as for every disc format), with a quadrature that absorbs the
+  square root at the rim (float64 rounding).
 * ``alpha -> 0`` (``d -> inf``) is the orthographic ball exactly: ``q = 1``, ``theta = 2 asin(rho)``.
 
 From a direction back to the image there is no closed form: with the camera at a finite distance it is
@@ -61,8 +64,9 @@ __all__ = ["PerspectiveMirrorBall", "perspective_mirrorball"]
 _NEWTON_STEPS = 6  # from theta / 2 the error squares each step: below float64 rounding after 4 at any fov
 
 # Gauss-Legendre on [0, 1] through t = 3x^2 - 2x^3: the edge integrand has a square root where an edge meets the
-# rim (an end of its inside part); the substitution makes it analytic there, so 32 nodes reach float64 rounding.
-_X, _W = np.polynomial.legendre.leggauss(32)
+# rim (an end of its inside part); the substitution makes it analytic there, so 16 nodes reach float64 rounding
+# (3e-13 relative on the rim's smallest slivers, against 1e-5 for plain Gauss-Legendre with 24).
+_X, _W = np.polynomial.legendre.leggauss(16)
 _X, _W = (_X + 1) / 2, _W / 2
 _NODES = (torch.from_numpy(3 * _X**2 - 2 * _X**3), torch.from_numpy(_W * 6 * _X * (1 - _X)))
 
@@ -152,6 +156,13 @@ class PerspectiveMirrorBall(Projection):
         si = torch.sin(i)
         rho = si * c / torch.sqrt(1 - (e * si) ** 2)  # sin(i) = rho / q solved for rho
         return _disc_to_uv(rho * ca, rho * cb)
+
+    def valid_mask(self, size: int) -> Tensor:
+        """``(S, S)`` bool: texels whose footprint meets the open disc (those of positive solid angle), from the
+        texel's nearest point to the centre: a lookup needs no solid-angle table."""
+        edges = -1 + 2 * torch.arange(size + 1, dtype=torch.float64) / size
+        near = torch.clamp(torch.zeros(size, dtype=torch.float64), edges[:-1], edges[1:]) ** 2
+        return (near.view(-1, 1) + near.view(1, -1)) < 1
 
     def texel_solid_angle(self, size: int) -> Tensor:
         e, c = self._ec()
