@@ -87,7 +87,7 @@ def test_the_embedded_environment_in_every_format_is_the_scene_at_each_texel(fmt
     torch.testing.assert_close(area[:, ok], (num / den.clamp_min(1e-300))[:, ok], rtol=1e-4, atol=1e-4)
 
 
-def test_the_embedded_environment_as_a_cube_and_an_equirect_map_is_as_before(tmp_path: Path, capsys):
+def test_the_embedded_environment_as_a_cube_map_is_the_scene_at_each_texel(tmp_path: Path, capsys):
     assert _run(capsys, "convert", "@default", tmp_path / "c.exr", "--to", "cube", "--face-size", 8)[0] == 0
     cube = io.read_cube(tmp_path / "c.exr")
     want = sky(cube_dirs(8)).permute(0, 3, 1, 2)
@@ -237,8 +237,7 @@ def test_size_options_apply_to_their_own_formats_only(tmp_path: Path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["m_oct.exr", "sky.exr"]
     # The same size is a copy, not a resize.
     assert _run(capsys, "convert", oct_, tmp_path / "same.exr", "--to", "octahedral", "--size", 12)[0] == 0
-    assert (tmp_path / "same.exr").read_bytes() != b"" and torch.equal(_read(tmp_path / "same.exr", "octahedral"),
-                                                                       _read(oct_, "octahedral"))
+    assert torch.equal(_read(tmp_path / "same.exr", "octahedral"), _read(oct_, "octahedral"))
 
 
 # --------------------------------------------------------------------------------------------- balls and masks

@@ -253,7 +253,7 @@ def _check_format_options(jobs: list[_Job], args: argparse.Namespace) -> None:
     if mask is None:
         return
     for job in jobs:
-        if job.kind is not None and job.kind not in _MASKABLE or job.src == DEFAULT_ENV:
+        if job.src == DEFAULT_ENV or (job.kind is not None and job.kind not in _MASKABLE):
             raise UsageError(f"--mask is for {', '.join(_MASKABLE)} inputs, but {job.src} is "
                              f"{_a(job.kind or 'unreadable')} map")
     try:

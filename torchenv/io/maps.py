@@ -473,7 +473,7 @@ _NAME_WORDS = {
 }
 _NAME_COMPOUNDS = {"mirrorball": "mirrorball", "chromeball": "mirrorball", "lightprobe": "angular",
                    "equalarea": "equal-area", "dualparaboloid": "dual-paraboloid"}
-HINTS = "*_angular / *_probe, *_ball / *_mirrorball, *_oct / *_octahedral, *_equalarea / *_equal-area"
+_HINTS = "*_angular / *_probe, *_ball / *_mirrorball, *_oct / *_octahedral, *_equalarea / *_equal-area"
 
 
 class AmbiguousFormatError(ValueError):
@@ -538,7 +538,7 @@ def guess_format(path: PathLike, width: int, height: int) -> str:
         why = f"its name names {' and '.join(square)}" if square else "its name names none of them"
         raise AmbiguousFormatError(
             f"{name!r} is a square image ({width}x{height}): an angular, mirrorball, octahedral or equal-area map, "
-            f"and {why}; say which with --from (or name the file {HINTS})")
+            f"and {why}; say which with --from (or name the file {_HINTS})")
     _detect_layout(width, height, name)  # a cube layout, or the error naming the accepted aspects
     return "cube"
 
