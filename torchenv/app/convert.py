@@ -234,6 +234,31 @@ def _check_sizes(job: _Job, args: argparse.Namespace) -> None:
                          f"it, which is not a conversion ({how}); leave {opt} out, or {other}")
 
 
+def _check_frames(jobs: list[_Job], args: argparse.Namespace) -> None:
+    """``--from-frame`` against each input's format and ``--frame`` against each output's: the tool must read
+    that format (:func:`torchenv.core.frames.frame_matrix` refuses the others); a perspective ball has no
+    tool frame (tools read orthographic balls)."""
+    from torchenv.core.frames import frame_matrix
+
+    for opt, tool, side in (("--from-frame", getattr(args, "from_frame", None), "input"),
+                            ("--frame", getattr(args, "frame", None), "output")):
+        if tool is None:
+            continue
+        for job in jobs:
+            fmt = job.kind if side == "input" else job.to
+            if fmt is None:  # an unreadable input fails on its own
+                continue
+            if side == "input" and job.src == DEFAULT_ENV:
+                raise UsageError(f"{opt} {tool}: the embedded environment is in torchenv's frame; leave it out")
+            if side == "input" and getattr(args, "ball_fov", None) is not None:
+                raise UsageError(f"{opt} {tool} reads an orthographic mirror ball; a --ball-fov photo is in no "
+                                 "tool's frame: leave one of them out")
+            try:
+                frame_matrix(tool, fmt)
+            except ValueError as e:
+                raise UsageError(f"{opt} {tool}: the {side} of {job.src} is {_a(fmt)} map, but {e}") from None
+
+
 def _check_format_options(jobs: list[_Job], args: argparse.Namespace) -> None:
     """``--layout``, ``--ball-fov`` and ``--mask`` against the inputs' formats; the mask's size and pixels."""
     given = getattr(args, "from_fmt", None)
@@ -249,6 +274,7 @@ def _check_format_options(jobs: list[_Job], args: argparse.Namespace) -> None:
             if job.kind is not None and job.kind != "mirrorball":
                 raise UsageError(f"--ball-fov is for mirror-ball inputs, but {job.src} is {_a(job.kind)} map "
                                  "(--from mirrorball if it is one)")
+    _check_frames(jobs, args)
     mask = getattr(args, "mask", None)
     if mask is None:
         return
@@ -394,6 +420,7 @@ def _task(job: _Job, args: argparse.Namespace, overwrite: bool) -> dict:
             "from": getattr(args, "from_fmt", None), "to": args.to, "height": args.height,
             "face_size": args.face_size, "size": getattr(args, "size", None), "mode": args.mode,
             "ball_fov": getattr(args, "ball_fov", None), "mask": getattr(args, "mask", None),
+            "from_frame": getattr(args, "from_frame", None), "frame": getattr(args, "frame", None),
             "fix_nan": args.fix_nan, "overwrite": overwrite}
 
 
@@ -469,11 +496,17 @@ def convert_task(task: dict) -> dict:
                 mask = _read_mask(task["mask"])
                 valid = valid & mask
         _, env = io.read_map(src, kind, layout=task["layout"], fix_nonfinite=task["fix_nan"], valid=valid)
-    # --frame (torchenv.core.frames, another tool's frame) belongs here: the map turned after reading, before
-    # converting, with its option beside --ball-fov in add_parser and its value in _task.
+    if task.get("from_frame"):  # another tool's map: into torchenv's frame in its own format, then converted
+        from torchenv.core.frames import convert_frame
+
+        env = convert_frame(env, task["from_frame"], "torchenv", kind)
     if kind == to and _ball(task, kind) is None and out_size != env.shape[-2]:  # planned from the header
         raise ValueError(f"the input is already {_a(kind)} map of another size (resizing is not a conversion)")
     out = _convert(env, kind, to, out_size, task, mask)
+    if task.get("frame"):  # the output for another tool: turned in its own format, which that tool reads
+        from torchenv.core.frames import convert_frame
+
+        out = convert_frame(out, "torchenv", task["frame"], to)
     layout = task["out_layout"]
     io.write_map(dst, to, out, layout=layout, overwrite=task["overwrite"])
     shape = f"{out.shape[-1]}^2 ({layout})" if to == "cube" else f"{tuple(out.shape[-2:])}"
@@ -484,6 +517,12 @@ def cmd_convert(args: argparse.Namespace) -> int:
     from torchenv.app.jobs import run_planned
 
     return run_planned("convert", args, plan_convert, convert_task, "converted")
+
+
+def _frame_names() -> tuple[str, ...]:
+    from torchenv.core.frames import FRAME_NAMES
+
+    return FRAME_NAMES
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -530,6 +569,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "the camera (2 asin(1/d), d the distance in ball radii), which is the image's field of view when the "
         "ball fills it (crop the photo to the ball's bounding square); without it the ball is orthographic (as "
         "a mirrorball output always is)",
+    )
+    c.add_argument(
+        "--frame", choices=_frame_names(), metavar="TOOL",
+        help="write the output for another tool's frame (one of %(choices)s): it renders in that tool what the "
+        "map renders here, under the tool's usual axis conversion (docs/conventions.md, Other tools' frames); "
+        "the tool must read the output's format",
+    )
+    c.add_argument(
+        "--from-frame", choices=_frame_names(), metavar="TOOL",
+        help="the input is a map made for another tool (one of %(choices)s): turned into torchenv's frame first",
     )
     c.add_argument(
         "--mask", metavar="FILE",
