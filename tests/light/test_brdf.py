@@ -1,4 +1,5 @@
-"""The split-sum BRDF table and its lookup, against independent float64 quadratures and closed forms."""
+"""The split-sum BRDF table and its lookup, against independent float64 quadratures, closed forms and a published
+table (the glTF sample viewer's ``lut_ggx``)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import torch
 
 import torchenv
 from torchenv.light.brdf import BrdfLutSample, _lut_table, brdf_integral, brdf_lut, brdf_lut_sample
+from torchenv.light.microfacet import smith_g1
 
 SIZE = 64
 TOL = 2e-3  # the issue's bound for the table against a much denser quadrature
@@ -24,16 +26,30 @@ def _centres(idx: torch.Tensor, size: int = SIZE) -> torch.Tensor:
     return (idx.double() + 0.5) / size
 
 
-def _half_vector_reference(nv: torch.Tensor, r: torch.Tensor, n: int = 256, m: int = 128):
+def _g2(nl: torch.Tensor, nv: torch.Tensor, a: torch.Tensor | float, masking: str) -> torch.Tensor:
+    """The masking-shadowing terms, written here from their papers (not torchenv.light.microfacet): Smith's GGX
+    ``Lambda = (sqrt(1 + alpha^2 tan^2) - 1) / 2`` (Walter et al. 2007, Heitz 2014), height-correlated
+    ``1 / (1 + Lambda_l + Lambda_v)`` or separable ``1 / ((1 + Lambda_l)(1 + Lambda_v))``; Smith-Schlick
+    ``x / (x (1 - k) + k)`` per direction, ``k = alpha / 2`` (Karis 2013). 0 below the horizon."""
+    if masking == "smith-schlick":
+        k = a / 2
+        return nl.clamp_min(0) / (nl.clamp_min(0) * (1 - k) + k) * (nv / (nv * (1 - k) + k))
+    c = nl.clamp_min(1e-300)
+    lam_l = (torch.sqrt(1 + a * a * (1 - c * c) / (c * c)) - 1) / 2
+    lam_v = (torch.sqrt(1 + a * a * (1 - nv * nv) / (nv * nv)) - 1) / 2
+    g = 1 / (1 + lam_l + lam_v) if masking == "smith" else 1 / ((1 + lam_l) * (1 + lam_v))
+    return torch.where(nl > 0, g, torch.zeros_like(g))
+
+
+def _half_vector_reference(nv: torch.Tensor, r: torch.Tensor, masking: str = "smith", n: int = 256, m: int = 128):
     """(A, B) by a dense Gauss-Legendre rule over the half vector, the horizon n.l > 0 as a mask.
 
     The half vector's polar angle is ``atan(alpha tan(psi))`` (so that ``D (n.h) dh`` is uniform in
     ``sin^2 psi``), its azimuth ``phi`` runs over ``[0, pi]`` (the integrand is even in ``phi``). With
     ``dl = 4 (v.h) dh``: ``f cos dl = G F (v.h) / ((n.v) (n.h)) d(sin^2 psi) dphi / pi``. Written apart from the
-    library (no horizon split, another rule, 15 times the nodes).
+    library (no horizon split, another rule, 15 times the nodes, its own G).
     """
     a = (r * r).view(-1, 1, 1)
-    k = a / 2
     nv = nv.view(-1, 1, 1)
     psi, wpsi = _gl(n, 0.0, math.pi / 2)
     phi, wphi = _gl(m, 0.0, math.pi)
@@ -42,21 +58,20 @@ def _half_vector_reference(nv: torch.Tensor, r: torch.Tensor, n: int = 256, m: i
     ch, sh = torch.cos(th), torch.sin(th)
     sv = torch.sqrt(1 - nv * nv)
     vh = sv * sh * torch.cos(phi) + nv * ch
-    nl = (2 * vh * ch - nv).clamp_min(0)
-    g = nl / (nl * (1 - k) + k) * (nv / (nv * (1 - k) + k))
+    nl = 2 * vh * ch - nv
+    g = _g2(nl, nv, a, masking)
     f = g * vh / (nv * ch) * (2 * torch.sin(psi) * torch.cos(psi) * wpsi * wphi / math.pi)
     fc = (1 - vh).clamp_min(0) ** 5
     return (f * (1 - fc)).sum((1, 2)), (f * fc).sum((1, 2))
 
 
-def _light_reference(nv: float, r: float, n: int = 256, m: int = 128) -> tuple[float, float]:
+def _light_reference(nv: float, r: float, masking: str = "smith", n: int = 256, m: int = 128) -> tuple[float, float]:
     """(A, B) straight from the definition, integrated over the light direction l on the hemisphere.
 
     ``integral D(h) G(l, v) F(v.h) / (4 (n.v)) dl`` with ``l = (theta, phi)`` about the normal (+Z), Gauss-Legendre
     in both angles (``phi`` over ``[0, pi]``, doubled). Resolves GGX lobes of roughness >= 0.25.
     """
     a = r * r
-    k = a / 2
     th, wt = _gl(n, 0.0, math.pi / 2)
     ph, wp = _gl(m, 0.0, math.pi)
     t, p = torch.meshgrid(th, ph, indexing="ij")
@@ -67,7 +82,7 @@ def _light_reference(nv: float, r: float, n: int = 256, m: int = 128) -> tuple[f
     h = h / h.norm(dim=-1, keepdim=True)
     nh, vh, nl = h[..., 2], (h * v).sum(-1), l[..., 2]
     d = a * a / (math.pi * (nh * nh * (a * a - 1) + 1) ** 2)
-    g = nl / (nl * (1 - k) + k) * (nv / (nv * (1 - k) + k))
+    g = _g2(nl, torch.tensor(nv, dtype=torch.float64), a, masking)
     f = d * g / (4 * nv) * st * wt[:, None] * wp[None, :] * 2
     fc = (1 - vh) ** 5
     return float((f * (1 - fc)).sum()), float((f * fc).sum())
@@ -95,26 +110,92 @@ def test_lut_against_light_direction_quadrature() -> None:
             assert abs(float(lut[1, row, col]) - b) <= TOL
 
 
+@pytest.mark.parametrize("masking", ["smith-separable", "smith-schlick"])
+def test_named_options_against_their_quadratures(masking) -> None:
+    """The named options (Mitsuba's separable Smith, Karis' Smith-Schlick) against the same dense rule with their
+    G: the old Smith-Schlick table is still what ``masking="smith-schlick"`` gives."""
+    size = 8
+    lut = brdf_lut(size, dtype=torch.float64, masking=masking)
+    i, j = (t.reshape(-1) for t in torch.meshgrid(torch.arange(size), torch.tensor([0, 3, 7]), indexing="ij"))
+    a, b = _half_vector_reference(_centres(j, size), _centres(i, size), masking)
+    assert float((lut[0, i, j] - a).abs().max()) <= TOL
+    assert float((lut[1, i, j] - b).abs().max()) <= TOL
+    a, b = _light_reference(0.05, 0.9, masking)
+    got = brdf_integral(0.05, 0.9, masking)
+    assert abs(float(got[0]) - a) <= TOL and abs(float(got[1]) - b) <= TOL
+
+
+def test_masking_options_differ_as_their_g1() -> None:
+    """The issue's hand value: at n.v = 0.5, alpha = 0.36 (r = 0.6), Smith's G1 = 1 / (1 + Lambda) with
+    Lambda = (sqrt(1 + 0.1296 * 3) - 1) / 2 is 0.918, Smith-Schlick's 0.5 / (0.5 * 0.82 + 0.18) = 0.847; so the
+    Smith-Schlick table is darker, the separable one (G1 G1 <= the correlated G2) too, and at alpha = 1 (where
+    k = alpha / 2 makes Schlick's G1 = 2x / (1 + x), Smith's exactly) Schlick and the separable term agree."""
+    x = torch.tensor(0.5, dtype=torch.float64)
+    assert float(smith_g1(x, 0.36)) == pytest.approx(1 / (1 + (math.sqrt(1 + 0.1296 * 3) - 1) / 2), abs=1e-12)
+    assert round(float(smith_g1(x, 0.36)), 3) == 0.918
+    assert round(float(smith_g1(x, 0.36, "smith-schlick")), 3) == 0.847
+    e = {m: sum(brdf_integral(0.5, 0.6, m)) for m in ("smith", "smith-separable", "smith-schlick")}
+    assert float(e["smith-schlick"]) < float(e["smith-separable"]) < float(e["smith"])
+    e1 = [brdf_integral(0.4, 1.0, m) for m in ("smith-separable", "smith-schlick")]
+    assert float((e1[0][0] - e1[1][0]).abs()) < 1e-12 and float((e1[0][1] - e1[1][1]).abs()) < 1e-12
+
+
+# The glTF sample viewer's split-sum table ``lut_ggx.png`` (GGX, height-correlated Smith ``V_SmithGGXCorrelated``,
+# Schlick; importance sampled; 8-bit RGB, R = A, G = B), 256 x 256 with n.v along x and roughness along y at texel
+# centres, row 0 roughness 0. Copied from novorender/ts, core3d/lut_ggx.png, commit
+# 5d86eb202529a1ae26abc1801120002343695816 (its "default ibl textures"), as ``PIL.Image.open(...)`` reads it:
+# rows 12, 51, 102, 153, 204, 255 (roughness (i + 0.5) / 256), columns 25, 51, 102, 153, 204, 255 (n.v likewise).
+_GLTF_ROWS = (12, 51, 102, 153, 204, 255)
+_GLTF_COLS = (25, 51, 102, 153, 204, 255)
+_GLTF_A = ((104, 172, 235, 252, 255, 255), (116, 173, 233, 251, 254, 255), (171, 183, 217, 237, 244, 247),
+           (201, 194, 193, 199, 205, 210), (201, 184, 163, 152, 146, 142), (188, 160, 126, 105, 90, 79))
+_GLTF_B = ((151, 83, 20, 3, 0, 0), (119, 75, 20, 3, 0, 0), (54, 38, 14, 3, 0, 0), (24, 16, 7, 2, 0, 0),
+           (11, 7, 3, 1, 0, 0), (6, 4, 1, 0, 0, 0))
+
+
+def test_against_the_gltf_sample_viewer_table() -> None:
+    """Measured over these 36 texels, in 8-bit steps (1/255): within 0.6 of a step for n.v >= 0.2 (rounding: half
+    a step), 1.4 steps at n.v = 0.1 (their importance sampling's noise at grazing angles, where their value is the
+    lower; over the whole 256^2 table at n.v >= 0.05: 1.1e-2 in A at n.v = 0.05, rms 3e-3). The separable and
+    Smith-Schlick terms miss it by 0.19 in A."""
+    nv = torch.tensor([(j + 0.5) / 256 for j in _GLTF_COLS], dtype=torch.float64).expand(6, 6)
+    r = torch.tensor([(i + 0.5) / 256 for i in _GLTF_ROWS], dtype=torch.float64)[:, None].expand(6, 6)
+    want_a = torch.tensor(_GLTF_A, dtype=torch.float64) / 255
+    want_b = torch.tensor(_GLTF_B, dtype=torch.float64) / 255
+    a, b = brdf_integral(nv, r)
+    step = 1 / 255
+    assert float((a - want_a)[:, 1:].abs().max()) <= step and float((b - want_b)[:, 1:].abs().max()) <= step
+    assert float((a - want_a).abs().max()) <= 1.5 * step and float((b - want_b).abs().max()) <= 1.5 * step
+    for masking in ("smith-separable", "smith-schlick"):
+        a, _ = brdf_integral(nv, r, masking)
+        assert float((a - want_a).abs().max()) > 0.1
+
+
 def test_mirror_closed_form() -> None:
-    """Roughness 0: l is the mirror direction, G = 1 (k = 0), so A + B = 1 and B = (1 - n.v)^5 exactly."""
+    """Roughness 0: l is the mirror direction and h = n, so A + B = G2(n.v, n.v) and B = G2 (1 - n.v)^5 exactly; G2
+    is 1 up to the alpha^2 >= 1e-12 that keeps D finite (Lambda = 1e-12 tan^2 / 4: 5e-7 at n.v = 1e-3)."""
     nv = torch.tensor([1e-3, 0.05, 0.3, 0.5, 0.9, 1.0], dtype=torch.float64)
     a, b = brdf_integral(nv, 0.0)
-    torch.testing.assert_close(a + b, torch.ones_like(nv), rtol=0, atol=1e-9)
-    torch.testing.assert_close(b, (1 - nv) ** 5, rtol=0, atol=1e-9)
+    lam = 1e-12 * (1 - nv * nv) / (nv * nv) / 4
+    g = 1 / (1 + 2 * lam)
+    torch.testing.assert_close(a + b, g, rtol=0, atol=1e-9)
+    torch.testing.assert_close(b, g * (1 - nv) ** 5, rtol=0, atol=1e-9)
+    torch.testing.assert_close(a + b, torch.ones_like(nv), rtol=0, atol=6e-7)
 
 
 def test_first_row_is_nearly_the_mirror() -> None:
-    """Row 0 (roughness 0.5/64, alpha 6e-5): the mirror's F times the masking G1(n.v)^2 of its tiny k."""
+    """Row 0 (roughness 0.5/64, alpha 6e-5): the mirror's F times the masking G2(n.v, n.v) of its tiny alpha."""
     lut = brdf_lut(SIZE, dtype=torch.float64)
     nv = _centres(torch.arange(SIZE))
-    k = ((0.5 / SIZE) ** 2) / 2
-    g = (nv / (nv * (1 - k) + k)) ** 2
+    a2 = (0.5 / SIZE) ** 4
+    lam = (torch.sqrt(1 + a2 * (1 - nv * nv) / (nv * nv)) - 1) / 2
+    g = 1 / (1 + 2 * lam)
     fc = (1 - nv) ** 5
     torch.testing.assert_close(lut[0, 0], g * (1 - fc), rtol=0, atol=1e-4)
     torch.testing.assert_close(lut[1, 0], g * fc, rtol=0, atol=1e-4)
-    # and the lookup at roughness 0 reads that row: A + B = 1 up to the masking of n.v -> 0
-    a, b = brdf_lut_sample(brdf_lut(SIZE, dtype=torch.float64), nv[8:], torch.zeros(SIZE - 8, dtype=torch.float64))
-    torch.testing.assert_close(a + b, torch.ones_like(a), rtol=0, atol=2e-3)
+    # and the lookup at roughness 0 reads that row: A + B = 1 up to the masking of n.v -> 0 (1.5e-5 at 1/128)
+    a, b = brdf_lut_sample(brdf_lut(SIZE, dtype=torch.float64), nv, torch.zeros(SIZE, dtype=torch.float64))
+    torch.testing.assert_close(a + b, torch.ones_like(a), rtol=0, atol=1e-4)
 
 
 def test_lut_bounds() -> None:
@@ -149,6 +230,15 @@ def test_lut_texel_centres() -> None:
         assert float(lut[1, i, j]) == pytest.approx(float(b), abs=1e-15)
 
 
+def test_lut_cache_keys_on_masking() -> None:
+    torchenv.clear_caches()
+    smith, schlick = brdf_lut(4), brdf_lut(4, masking="smith-schlick")
+    assert _lut_table.cache_info().currsize == 2
+    assert float((smith - schlick).abs().max()) > 0.01
+    torch.testing.assert_close(brdf_lut(4, masking="smith"), smith, rtol=0, atol=0)
+    torch.testing.assert_close(brdf_lut(4, masking="smith-schlick"), schlick, rtol=0, atol=0)
+
+
 def test_lut_cache_cleared_by_clear_caches() -> None:
     brdf_lut(4)
     assert _lut_table.cache_info().currsize >= 1
@@ -169,6 +259,10 @@ def test_lut_errors() -> None:
         brdf_integral(float("nan"), 0.5)
     with pytest.raises(ValueError, match="roughness"):
         brdf_integral(0.5, 1.5)
+    with pytest.raises(ValueError, match="masking"):
+        brdf_integral(0.5, 0.5, "ggx")
+    with pytest.raises(ValueError, match="masking"):
+        brdf_lut(4, masking="schlick")
 
 
 # ------------------------------------------------------------------------------------------------ the lookup

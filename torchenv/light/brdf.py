@@ -1,24 +1,29 @@
-"""The split-sum BRDF table (Karis 2013): the scale ``A`` and bias ``B`` of the GGX specular integral.
+r"""The split-sum BRDF table (Karis 2013): the scale ``A`` and bias ``B`` of the GGX specular integral.
 
-For a GGX microfacet BRDF with Schlick's Fresnel ``F = F0 + (1 - F0) (1 - v.h)^5`` the directional albedo is
-linear in ``F0``::
+The BRDF is torchenv's one specular BRDF, :mod:`torchenv.light.microfacet` (GGX ``D``, the height-correlated
+Smith masking-shadowing ``G2`` by default, Schlick's Fresnel, ``alpha = r^2``). The table calls that module's
+``visibility`` rather than a copy of its own, so that the split-sum shading, the sampled mode and the
+Monte-Carlo reference integrate the same BRDF, the one of Filament, glTF 2.0 and path tracers (Heitz 2014: the
+height-correlated Smith term is the exact masking-shadowing of a GGX surface). With Schlick's Fresnel
+``F = F0 + (1 - F0) (1 - v.h)^5`` the directional albedo is linear in ``F0``::
 
     integral over the hemisphere of f_spec(l, v) (n.l) dl = F0 * A(n.v, r) + B(n.v, r)
 
-    f_spec = D(h) G(l, v) F(v.h) / (4 (n.l) (n.v)),   h = (l + v) / |l + v|,   alpha = r^2
-    D(h)   = alpha^2 / (pi ((n.h)^2 (alpha^2 - 1) + 1)^2)                       (GGX / Trowbridge-Reitz)
-    G      = G1(n.l) G1(n.v),   G1(x) = x / (x (1 - k) + k),   k = alpha / 2    (Smith-Schlick, the IBL k)
-    A      = integral (1 - Fc) D G / (4 (n.v)) dl,   B = integral Fc D G / (4 (n.v)) dl,   Fc = (1 - v.h)^5
+    f_spec = D(h) G2(l, v) F(v.h) / (4 (n.l) (n.v)) = D(h) V(l, v) F(v.h),   h = (l + v) / |l + v|
+    A      = integral (1 - Fc) D G2 / (4 (n.v)) dl,   B = integral Fc D G2 / (4 (n.v)) dl,   Fc = (1 - v.h)^5
 
-``k = alpha / 2`` is the image-based-lighting choice of Karis' "Real Shading in Unreal Engine 4" (2013); his
-analytic lights use ``k = (r + 1)^2 / 8``, and Filament's DFG table the height-correlated Smith term instead, so
-neither table is this one.
+``masking`` names the ``G2`` (:data:`~torchenv.light.microfacet.MASKING`): ``"smith"`` (height-correlated, the
+default), ``"smith-separable"`` (``G1(n.l) G1(n.v)``, Mitsuba 3's) or ``"smith-schlick"`` (Karis' ``k = alpha / 2``,
+for assets tuned to it; darker than a path tracer: at ``n.v = 0.5``, ``alpha = 0.36`` its ``G1`` is 0.847 where
+Smith's is 0.918). ``A + B`` is the single-scattering albedo ``E_ss`` (``F0 = 1``); ``1 - E_ss`` is the energy a
+rough surface loses, which :func:`~torchenv.light.microfacet.multiple_scattering` puts back.
 
 Layout of :func:`brdf_lut` ``(2, size, size)``: channel 0 is ``A``, channel 1 is ``B``; **rows are roughness**,
 **columns are n.v**, at texel centres as everywhere in torchenv: texel ``(i, j)`` holds roughness
 ``(i + 0.5) / size`` and ``n.v = (j + 0.5) / size`` (so ``n.v`` stays in ``(0, 1]``, where the integral is
 defined, and GPU-style bilinear lookups with clamp-to-edge read it unchanged). :func:`brdf_lut_sample` is that
-lookup.
+lookup. (Filament's DFG texture stores ``(B, A + B)`` instead; the glTF sample viewer's ``lut_ggx`` ``(A, B)``
+with ``n.v`` along x and roughness along y, like this one.)
 
 How it is computed: the integral is written over the half vector ``h`` (``dl = 4 (v.h) dh``) in the angles
 ``(psi, phi)`` with ``tan(theta_h) = alpha tan(psi)``, which makes ``D (n.h) dh`` uniform (``psi`` is GGX's
@@ -26,8 +31,10 @@ inverse CDF in angle form, ``xi = sin^2 psi``), so a fixed rule resolves the lob
 mirror. The horizon ``n.l = 0`` is handled exactly: for ``theta_h < pi/4 - theta_v/2`` the whole ring of ``phi``
 is above it, for ``theta_h > pi/4 + theta_v/2`` none of it, and in between ``phi`` runs to
 ``acos(-cot(theta_v) cot(2 theta_h))``. Each piece is integrated by tanh-sinh in ``psi`` (robust to the
-endpoint behaviour of the cut) and Gauss-Legendre in ``phi``, in float64. Errors are below ``1e-5`` (the tests
-check ``<= 2e-3`` against independent, much denser quadratures over ``h`` and over ``l``).
+endpoint behaviour of the cut) and Gauss-Legendre in ``phi``, in float64. The integrand is
+``G2 F (v.h) / ((n.v)(n.h))`` with ``G2 / (n.v) = 4 (n.l) V``: the visibility is finite as ``n.v -> 0``, where
+``G2`` and ``n.v`` both vanish. Errors are below ``1e-5`` (the tests check ``<= 2e-3`` against independent,
+much denser quadratures over ``h`` and over ``l``, and compare with published tables).
 """
 
 from __future__ import annotations
@@ -40,6 +47,7 @@ from torch import Tensor, nn
 
 from torchenv._runtime import constant_cache
 from torchenv.core._checks import check_float, check_memory, check_size, compute_dtype
+from torchenv.light.microfacet import check_masking, visibility
 
 __all__ = ["brdf_integral", "brdf_lut", "brdf_lut_sample", "BrdfLutSample", "check_lut_size"]
 
@@ -66,13 +74,12 @@ def _gauss_legendre(n: int) -> tuple[Tensor, Tensor]:
     return torch.from_numpy((x + 1) / 2), torch.from_numpy(w / 2)
 
 
-def _pieces(nv: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
+def _pieces(nv: Tensor, alpha: Tensor, masking: str) -> tuple[Tensor, Tensor]:
     """Quadrature over the two pieces of the half-vector domain; ``nv``, ``alpha`` are ``(P, 1, 1)`` float64."""
     xs, ws = _tanh_sinh(_TS_HALF, _TS_STEP)
     xp, wp = _gauss_legendre(_GL_PHI)
     xs, ws = xs.view(-1, 1), ws.view(-1, 1)
     xp, wp = xp.view(1, -1), wp.view(1, -1)
-    k = alpha / 2
     sv = torch.sqrt((1 - nv) * (1 + nv))
     theta_v = torch.atan2(sv, nv)
     # psi of the two horizon breakpoints: tan(psi) = tan(theta_h) / alpha (pi/2 for the mirror, alpha = 0).
@@ -94,10 +101,10 @@ def _pieces(nv: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
         phi = phi_max * xp
         vh = sv * sh * torch.cos(phi) + nv * ch
         nl = (2 * vh * ch - nv).clamp_min(0.0)
-        # D (n.h) dh is uniform in (psi, phi), so the integrand is G F (v.h) / ((n.v) (n.h)) times the Jacobian
-        # 2 sin(psi) cos(psi) dpsi: with n.h = cos(psi) / q that is G F (v.h) / (n.v) * 2 sin(psi) q. G1(n.v) / n.v
-        # is written as 1 / (n.v (1 - k) + k) (finite for n.v -> 0 when k > 0).
-        g = nl / (nl * (1 - k) + k).clamp_min(1e-300) / (nv * (1 - k) + k)
+        # D (n.h) dh is uniform in (psi, phi), so the integrand is G2 F (v.h) / ((n.v) (n.h)) times the Jacobian
+        # 2 sin(psi) cos(psi) dpsi: with n.h = cos(psi) / q that is G2 F (v.h) / (n.v) * 2 sin(psi) q. G2 / n.v is
+        # 4 (n.l) V with microfacet's visibility V (finite for n.v -> 0, where G2 and n.v both vanish).
+        g = 4 * nl * visibility(nl, nv, alpha, masking)
         base = g * vh * (2 * sp * q) * ((hi - lo) * ws) * (phi_max * wp)
         fc = (1 - vh).clamp_min(0.0) ** 5
         a_sum = a_sum + (base * (1 - fc)).sum((-1, -2))
@@ -106,7 +113,7 @@ def _pieces(nv: Tensor, alpha: Tensor) -> tuple[Tensor, Tensor]:
     return a_sum / math.pi, b_sum / math.pi
 
 
-def brdf_integral(n_dot_v: Tensor | float, roughness: Tensor | float) -> tuple[Tensor, Tensor]:
+def brdf_integral(n_dot_v: Tensor | float, roughness: Tensor | float, masking: str = "smith") -> tuple[Tensor, Tensor]:
     """The split-sum terms ``(A, B)`` at any ``n.v`` in ``(0, 1]`` and roughness in ``[0, 1]`` (float64).
 
     The quadrature :func:`brdf_lut` tabulates (see the module docstring), for points off the table's texel
@@ -115,18 +122,22 @@ def brdf_integral(n_dot_v: Tensor | float, roughness: Tensor | float) -> tuple[T
     Args:
         n_dot_v: cosine between the normal and the view direction, in ``(0, 1]``; a tensor or a float.
         roughness: perceptual roughness ``r`` (``alpha = r^2``) in ``[0, 1]``; broadcasts with ``n_dot_v``.
+        masking: the masking-shadowing term, one of :data:`~torchenv.light.microfacet.MASKING` (module docstring).
 
     Returns:
         ``(A, B)``, float64 tensors of the broadcast shape.
 
     Raises:
-        ValueError: a value outside its range (or not finite).
+        ValueError: a value outside its range (or not finite), or an unknown ``masking``.
 
     Example:
         >>> a, b = brdf_integral(0.5, 0.0)  # the mirror: F(v.h) with v.h = n.v, and G = 1
         >>> round(float(a + b), 9), round(float(b), 6), round(0.5**5, 6)
         (1.0, 0.03125, 0.03125)
+        >>> [round(float(sum(brdf_integral(0.5, 0.6, m))), 3) for m in ("smith", "smith-separable", "smith-schlick")]
+        [0.782, 0.776, 0.677]
     """
+    check_masking(masking)
     nv = torch.as_tensor(n_dot_v, dtype=torch.float64).detach().cpu()
     r = torch.as_tensor(roughness, dtype=torch.float64).detach().cpu()
     if not bool(((nv > 0) & (nv <= 1)).all()):
@@ -142,7 +153,7 @@ def brdf_integral(n_dot_v: Tensor | float, roughness: Tensor | float) -> tuple[T
     a = torch.empty(nv.numel(), dtype=torch.float64)
     b = torch.empty_like(a)
     for s in range(0, nv.numel(), _CHUNK):
-        pa, pb = _pieces(nv[s : s + _CHUNK].view(-1, 1, 1), alpha[s : s + _CHUNK].view(-1, 1, 1))
+        pa, pb = _pieces(nv[s : s + _CHUNK].view(-1, 1, 1), alpha[s : s + _CHUNK].view(-1, 1, 1), masking)
         a[s : s + _CHUNK], b[s : s + _CHUNK] = pa, pb
     return a.view(shape), b.view(shape)
 
@@ -181,29 +192,33 @@ def check_lut_size(size: int, device: torch.device | str | None = None, dtype: t
 
 
 @constant_cache(maxsize=8)
-def _lut_table(size: int) -> Tensor:
+def _lut_table(size: int, masking: str = "smith") -> Tensor:
     c = (torch.arange(size, dtype=torch.float64) + 0.5) / size
     rough, nv = torch.meshgrid(c, c, indexing="ij")  # rows: roughness, columns: n.v
-    a, b = brdf_integral(nv, rough)
+    a, b = brdf_integral(nv, rough, masking)
     return torch.stack([a, b])
 
 
 def brdf_lut(
-    size: int = 64, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32
+    size: int = 64, device: torch.device | str | None = None, dtype: torch.dtype = torch.float32,
+    masking: str = "smith",
 ) -> Tensor:
     """The split-sum BRDF table ``(2, size, size)``: ``A`` (channel 0) and ``B`` (channel 1).
 
-    ``integral f_spec(l, v) (n.l) dl = F0 * A + B`` for GGX (``alpha = roughness^2``) with Smith-Schlick masking
-    ``k = alpha / 2`` (Karis 2013's IBL choice); see the module docstring for the formulas. Rows index
-    roughness, columns ``n.v``, at texel centres: texel ``(i, j)`` is roughness ``(i + 0.5) / size`` and
-    ``n.v = (j + 0.5) / size``. Computed once per size by float64 quadrature (errors below ``1e-5``; under a second
-    at 64 on one core) and cached (``torchenv.clear_caches()`` empties the cache); each call returns a new
-    tensor, which the caller may modify.
+    ``integral f_spec(l, v) (n.l) dl = F0 * A + B`` for the BRDF of :mod:`torchenv.light.microfacet`: GGX
+    (``alpha = roughness^2``), Schlick's Fresnel and the masking-shadowing term ``masking`` (default the
+    height-correlated Smith ``G2`` of Filament, glTF 2.0 and path tracers); see the module docstring for the
+    formulas. Rows index roughness, columns ``n.v``, at texel centres: texel ``(i, j)`` is roughness
+    ``(i + 0.5) / size`` and ``n.v = (j + 0.5) / size``. Computed once per size and masking by float64 quadrature
+    (errors below ``1e-5``; about a second at 64 on one core) and cached (``torchenv.clear_caches()`` empties the
+    cache); each call returns a new tensor, which the caller may modify.
 
     Args:
         size: texels per side, an int >= 1.
         device: device of the result.
         dtype: floating dtype of the result.
+        masking: ``"smith"`` (default), ``"smith-separable"`` or ``"smith-schlick"``
+            (:data:`~torchenv.light.microfacet.MASKING`).
 
     Returns:
         ``(2, size, size)`` tensor, values in ``[0, 1]`` with ``A + B <= 1``.
@@ -216,7 +231,7 @@ def brdf_lut(
         True
     """
     check_lut_size(size, device, dtype)
-    return _lut_table(size).to(device=device, dtype=dtype, copy=True)
+    return _lut_table(size, check_masking(masking)).to(device=device, dtype=dtype, copy=True)
 
 
 def _as_tensor(x: Tensor | float, name: str, like: Tensor) -> Tensor:
