@@ -73,10 +73,11 @@ def test_explicit_mirror_materials_match_mirror() -> None:
     lit = image_lighting(equi)
     pbr = shade(n, m, v, equi, albedo=torch.ones(2, 3, 8, 9), roughness=torch.zeros(2, 1, 8, 9),
                 metallic=torch.ones(2, 1, 8, 9), lighting=lit)
-    # A + B of the table's first row (roughness 1/128) is within 0.8% of 1, within 0.1% for n.v > 0.1.
-    assert torch.allclose(pbr, mirror, rtol=8e-3, atol=0)
+    # A + B of the table's first row (roughness 1/128) is 1 / (1 + 2 Lambda(n.v)) with Lambda = alpha^2 tan^2 / 4 for
+    # the height-correlated Smith term: 1 - 3.1e-5 at n.v = 1/128 (where n.v -> 0 is clamped), 1 - 2e-7 at n.v = 0.1.
+    assert torch.allclose(pbr, mirror, rtol=4e-5, atol=0)
     nv = (v * n.permute(0, 2, 3, 1)).sum(-1).abs().unsqueeze(1).expand_as(pbr)
-    assert torch.allclose(pbr[nv > 0.1], mirror[nv > 0.1], rtol=1e-3, atol=0)
+    assert torch.allclose(pbr[nv > 0.1], mirror[nv > 0.1], rtol=1e-6, atol=0)
     # Scalars and the defaults of missing buffers (albedo 1, roughness 0, metallic 1) give the same image.
     assert torch.allclose(shade(n, m, v, equi, roughness=0.0, lighting=lit), pbr, atol=1e-6)
 
@@ -96,12 +97,114 @@ def test_constant_environment_closed_form() -> None:
     a, b = brdf_lut_sample(brdf_lut(64, dtype=F64), nv, rough[:, 0])
     want = c * (alb * (1 - metal) + f0 * a.unsqueeze(1) + b.unsqueeze(1)) * m
     assert torch.allclose(got, want, atol=1e-12)
-    # Against the float64 quadrature of (A, B): the 64^2 table's bilinear interpolation error (measured: below
-    # 7e-3 for n.v >= 1/64; grazing n.v reads the first column, clamped).
+    # Against the float64 quadrature of (A, B): the 64^2 table's bilinear interpolation error (measured over 4e4
+    # random points: A and B within 1.3e-2 for n.v >= 1/64 and 8.4e-3 for n.v >= 0.03, largest at low roughness and
+    # grazing n.v, where G2 changes fast; 3.2e-4 at these points; grazing n.v reads the first column, clamped).
     a, b = brdf_integral(nv, rough[:, 0])
     want = c * (alb * (1 - metal) + f0 * a.unsqueeze(1) + b.unsqueeze(1)) * m
     sel = (nv >= 1 / 64).unsqueeze(1).expand_as(got)
-    assert float((got - want)[sel].abs().max()) <= 7e-3 * c
+    assert float((got - want)[sel].abs().max()) <= 1e-3 * c
+
+
+def _fdez_aguera(f0, a, b):
+    """Fdez-Aguera 2019, eq. (written here from the paper): E_ss = A + B, E_ms = 1 - E_ss, F_avg = F0 + (1 - F0) / 21,
+    F_ss E_ss = F0 A + B, F_ms = F_ss E_ss F_avg / (1 - E_ms F_avg); Lo = F_ss E_ss P + F_ms E_ms E."""
+    fss_ess = f0 * a + b
+    e_ms = 1 - (a + b)
+    f_avg = f0 + (1 - f0) / 21
+    return fss_ess, fss_ess * f_avg / (1 - e_ms * f_avg) * e_ms
+
+
+def test_multiscatter_constant_environment_closed_form() -> None:
+    c = 0.8
+    equi = torch.full((1, 3, 16, 32), c, dtype=F64)
+    n, m, v = _gbuffer(2, 5, 6, 23, F64)
+    alb, rough, metal = _materials(2, 5, 6, 24, F64)
+    got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, background=False, multiscatter=True)
+    nv = (v * n.permute(0, 2, 3, 1)).sum(-1).abs().clamp(1e-9, 1)
+    f0 = 0.04 + (alb - 0.04) * metal
+    a, b = brdf_lut_sample(brdf_lut(64, dtype=F64), nv, rough[:, 0])
+    single, multiple = _fdez_aguera(f0, a.unsqueeze(1), b.unsqueeze(1))
+    want = c * (alb * (1 - metal) + single + multiple) * m
+    assert torch.allclose(got, want, atol=1e-12)
+    off = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, background=False)
+    # the compensation only adds light, and never more than single scattering lost (F_ms <= 1)
+    gain = (got - off)[m.expand_as(got) > 0]
+    assert bool((gain >= 0).all()) and bool((gain <= c * (1 - (a + b)).unsqueeze(1).expand_as(got)[
+        m.expand_as(got) > 0] + 1e-12).all())
+
+
+def test_multiscatter_terms_against_their_layers() -> None:
+    """The multiple-scattering lobe reads the diffuse term's SH irradiance E(N), at the normal flipped to the eye."""
+    equi = _map(16, 25, F64)
+    n, m, v = _gbuffer(1, 4, 5, 26, F64)
+    alb, rough, metal = _materials(1, 4, 5, 27, F64)
+    lit = image_lighting(equi)
+    got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, lighting=lit, background=False,
+                multiscatter=True)
+    nn_ = n.permute(0, 2, 3, 1)
+    cos = (v * nn_).sum(-1, keepdim=True)
+    irr = diffuse_irradiance(equi, torch.where(cos > 0, -nn_, nn_))
+    spec = specular_sample(lit.specular, reflect(v, nn_), rough[:, 0])
+    a, b = brdf_lut_sample(lit.lut, cos[..., 0].abs(), rough[:, 0])
+    single, multiple = _fdez_aguera(0.04 + (alb - 0.04) * metal, a.unsqueeze(1), b.unsqueeze(1))
+    want = (alb * (1 - metal) * irr + spec * single + irr * multiple) * m
+    assert torch.allclose(got, want, atol=1e-10)
+
+
+def test_masking_option_and_environment_settings() -> None:
+    equi = _map(16, 28)
+    n, m, v = _gbuffer(1, 4, 5, 29)
+    alb, rough, metal = _materials(1, 4, 5, 30)
+    env = ShadingEnvironment(equirect=equi)
+    smith, schlick = env.lighting(), env.lighting(masking="smith-schlick")
+    assert env.lighting() is smith and env.lighting(masking="smith-schlick") is schlick  # kept per masking
+    assert torch.equal(schlick.lut, brdf_lut(64, masking="smith-schlick"))
+    assert torch.equal(smith.lut, brdf_lut(64))
+    kw = dict(albedo=alb, roughness=rough, metallic=metal)
+    # shade's masking makes the lighting's table; the module's goes to the environment's lighting
+    made = shade(n, m, v, equi, masking="smith-schlick", **kw)
+    assert torch.allclose(made, shade(n, m, v, equi, lighting=image_lighting(equi, masking="smith-schlick"), **kw),
+                          atol=1e-6)
+    assert torch.allclose(DeferredShading(env, masking="smith-schlick")(n, m, v, **kw),
+                          shade(n, m, v, equi, lighting=schlick, **kw), atol=1e-6)
+    assert float((made - shade(n, m, v, equi, **kw)).abs().max()) > 1e-3  # Smith-Schlick is darker
+    # multiscatter: the module's own setting, else the environment's (read at each forward)
+    on = shade(n, m, v, equi, lighting=smith, multiscatter=True, **kw)
+    off = shade(n, m, v, equi, lighting=smith, **kw)
+    module = DeferredShading(env)
+    assert torch.allclose(module(n, m, v, **kw), off, atol=1e-6)
+    env.multiscatter = True
+    assert torch.allclose(module(n, m, v, **kw), on, atol=1e-6)
+    assert torch.allclose(DeferredShading(env, multiscatter=False)(n, m, v, **kw), off, atol=1e-6)
+    assert env.to("cpu").multiscatter is True
+    assert float((on - off).abs().max()) > 1e-4
+    # ShadePbr
+    args = (n, m, v, alb, rough, metal, smith.irradiance, list(smith.specular.levels), smith.lut)
+    assert torch.allclose(ShadePbr(multiscatter=True)(*args), shade(n, m, v, equi, lighting=smith,
+                                                                     multiscatter=True, **kw), atol=1e-6)
+
+
+def test_multiscatter_and_masking_validation() -> None:
+    equi = _map(8)
+    n, m, v = _gbuffer(1, 3, 4, 31)
+    lit = image_lighting(equi, lut_size=8)
+    with pytest.raises(ValueError, match="masking must be one of"):
+        shade(n, m, v, equi, roughness=0.5, masking="ggx")
+    with pytest.raises(ValueError, match="masking must be one of"):
+        image_lighting(equi, masking="schlick")
+    with pytest.raises(ValueError, match="masking must be one of"):
+        DeferredShading(equi, masking="beckmann")
+    with pytest.raises(ValueError, match="a given lighting has its own"):
+        shade(n, m, v, equi, roughness=0.5, lighting=lit, masking="smith")
+    with pytest.raises(ValueError, match="material buffers"):
+        shade(n, m, v, equi, multiscatter=True)
+    with pytest.raises(ValueError, match="material buffers"):
+        shade(n, m, v, equi, masking="smith")
+    with pytest.raises(TypeError, match="multiscatter"):
+        ShadingEnvironment(equirect=equi, multiscatter="yes")  # type: ignore[arg-type]
+    with pytest.raises(TypeError, match="multiscatter"):
+        DeferredShading(equi, multiscatter=1)  # type: ignore[arg-type]
 
 
 def test_terms_against_their_layers() -> None:
@@ -190,6 +293,30 @@ def test_gradcheck_materials_and_map() -> None:
     assert torch.autograd.gradcheck(f_map, (equi.clone().requires_grad_(),))
 
 
+def test_gradcheck_multiscatter_materials_and_map() -> None:
+    n, m, v = _gbuffer(1, 2, 3, 32, F64)
+    alb, rough, metal = _materials(1, 2, 3, 33, F64)
+    rough = rough * 0.9 + 0.05
+    equi = _map(2, 34, F64)
+    lit = image_lighting(equi, lut_size=16)
+
+    def f_mat(a, r, mt):
+        return shade(n, m, v, equi, albedo=a, roughness=r, metallic=mt, lighting=lit, multiscatter=True)
+
+    assert torch.autograd.gradcheck(f_mat, tuple(t.clone().requires_grad_() for t in (alb, rough, metal)))
+
+    def f_map(e):  # the lighting made from the map inside: SH (both lobes read it), prefilter, background
+        return shade(n, m, v, e, albedo=alb, roughness=rough, metallic=metal, multiscatter=True)
+
+    assert torch.autograd.gradcheck(f_map, (equi.clone().requires_grad_(),))
+
+    def f_inputs(irr, lut):  # the map-derived inputs of ShadePbr: SH coefficients and the table
+        return ShadePbr(multiscatter=True)(n, m, v, alb, rough, metal, irr, list(lit.specular.levels), lut)
+
+    assert torch.autograd.gradcheck(f_inputs, (lit.irradiance.clone().requires_grad_(),
+                                               lit.lut.clone().requires_grad_()))
+
+
 # --------------------------------------------------------------------------------------------- bad input
 
 
@@ -265,3 +392,35 @@ def test_onnx_pbr(tmp_path) -> None:
     with torch.no_grad():
         np.testing.assert_allclose(run_onnx(path, *flat2)[0], module(*args2).numpy(), rtol=0, atol=1e-4)
     assert math.isfinite(float(np.abs(got).max()))
+
+
+def test_onnx_pbr_multiscatter_and_standard_table(tmp_path) -> None:
+    """ShadePbr with the standard (height-correlated Smith) table and the multiple-scattering lobe: onnxruntime
+    agrees with eager PyTorch, and the graph reads the table it is given (the Smith-Schlick one through the same
+    graph gives that table's image)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from torchenv.export import export_onnx, run_onnx
+
+    equi = _map(8, 35)
+    levels = (0.0, 0.5, 1.0)
+    lit = image_lighting(equi, roughness=levels, lut_size=16)
+    n, m, v = _gbuffer(1, 4, 6, 36)
+    alb, rough, metal = _materials(1, 4, 6, 37)
+    module = ShadePbr(levels, multiscatter=True)
+    args = (n, m, v, alb, rough, metal, lit.irradiance, list(lit.specular.levels), lit.lut)
+    path = export_onnx(module, args, tmp_path / "pbr_ms.onnx")
+
+    def flat(a):
+        return [t for x in a for t in (x if isinstance(x, list) else [x])]
+
+    got = run_onnx(path, *flat(args))[0]
+    with torch.no_grad():
+        want = module(*args).numpy()
+        off = ShadePbr(levels)(*args).numpy()
+    assert np.isfinite(got).all()
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
+    assert float(np.abs(want - off).max()) > 1e-3  # the lobe is in the graph
+    schlick = (*args[:-1], brdf_lut(16, masking="smith-schlick"))
+    with torch.no_grad():
+        np.testing.assert_allclose(run_onnx(path, *flat(schlick))[0], module(*schlick).numpy(), rtol=0, atol=1e-4)

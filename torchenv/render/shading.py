@@ -33,7 +33,9 @@ derivative-based level of detail for ``lod="pixel"`` (:func:`derivative_lod`).
 :class:`DeferredShading` give ``albedo (1 - metallic) E(N) + P_roughness(R) (F0 A + B)``,
 ``F0 = lerp(0.04, albedo, metallic)``, from an :class:`ImageLighting` (SH irradiance, GGX prefiltered specular
 levels, split-sum table) made once per environment (:meth:`ShadingEnvironment.lighting`); see :func:`shade`.
-Without material buffers the mirror above is computed exactly as before.
+The BRDF is :mod:`torchenv.light.microfacet`'s (GGX, height-correlated Smith by default, Schlick's Fresnel);
+``multiscatter=True`` adds Fdez-Aguera's (2019) multiple-scattering lobe, so that ``F0 = 1`` reflects all the
+light at every roughness. Without material buffers the mirror above is computed exactly as before.
 
 Bad input: normals that are not unit are normalised; zero or non-finite normals give ``N = 0``, so ``R = V``
 and ``F = 1``: the pixel shows the environment behind it (as if the surface were not there), never NaN.
@@ -56,6 +58,7 @@ from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
 from torchenv.core.sampling import PreparedTexture, _as_levels, cube_sample, prepare_texture, radial_sample
 from torchenv.light.brdf import brdf_lut
 from torchenv.light.irradiance import irradiance_sh
+from torchenv.light.microfacet import check_masking, multiple_scattering
 from torchenv.light.sh import sh_eval
 from torchenv.light.specular import (
     DEFAULT_ROUGHNESS,
@@ -385,6 +388,8 @@ def shade(
     roughness: Tensor | float | None = None,
     metallic: Tensor | float | None = None,
     lighting: ImageLighting | None = None,
+    multiscatter: bool = False,
+    masking: str | None = None,
 ) -> Tensor:
     r"""Deferred shading of a G-buffer with an environment map: a mirror, or PBR with material buffers.
 
@@ -394,9 +399,20 @@ def shade(
         out = albedo (1 - metallic) E(N) + P_roughness(R) (F0 A + B),   F0 = lerp(0.04, albedo, metallic)
 
     with ``E`` the SH diffuse irradiance, ``P`` the GGX prefiltered specular and ``(A, B)`` the split-sum
-    table at ``(|N . V|, roughness)``; a missing buffer takes the mirror's value (albedo 1, roughness 0,
+    table at ``(|N . V|, roughness)`` (:func:`~torchenv.light.brdf.brdf_lut`: the GGX BRDF of
+    :mod:`~torchenv.light.microfacet`); a missing buffer takes the mirror's value (albedo 1, roughness 0,
     metallic 1). Back-facing normals are flipped toward the eye (they shade like front-facing ones, as for the
     mirror); zero or non-finite normals show the environment behind them (``E(V)``), as for the mirror.
+
+    With ``multiscatter=True`` the specular term is Fdez-Aguera's (2019) energy-compensated one
+    (:func:`~torchenv.light.microfacet.multiple_scattering`)::
+
+        specular = (F0 A + B) P_roughness(R) + F_ms (1 - A - B) E(N)
+        F_ms = (F0 A + B) F_avg / (1 - (1 - A - B) F_avg),   F_avg = F0 + (1 - F0) / 21
+
+    The light that single scattering loses (``1 - A - B``: 0.08 at r = 0.5 and 0.69 at r = 1, seen head-on) comes
+    back as a diffuse-like lobe read from the same irradiance ``E`` as the diffuse term, so ``F0 = 1``
+    under a constant map reflects all of it (the diffuse weight stays ``albedo (1 - metallic)``).
 
     Args:
         normal: ``(B, 3, h, w)`` world-space normals (normalised here; zero/non-finite ones give ``R = V``).
@@ -428,6 +444,11 @@ def shade(
             (an equirect map; differentiable with respect to it, costly per call). With materials, ``source``
             must be ``"radial"``, ``lod`` ``"none"``, ``lookup`` ``"ours"`` and ``fresnel`` off (the roughness
             selects the prefiltered level; Fresnel is in the split sum).
+        multiscatter: add the multiple-scattering lobe (above); material buffers only.
+        masking: the masking-shadowing term of the split-sum table made here when ``lighting`` is ``None``
+            (:data:`~torchenv.light.microfacet.MASKING`; default ``"smith"``, height-correlated). A given
+            ``lighting`` carries its table: choose the term where it is made (:func:`image_lighting`,
+            :meth:`ShadingEnvironment.lighting`); giving both is an error.
 
     Returns:
         ``(B, C, h, w)`` linear radiance in the compute dtype of the normals (float32 for half types).
@@ -435,6 +456,8 @@ def shade(
     Raises:
         ValueError: material buffers of the wrong shape, or (eagerly) with values outside ``[0, 1]`` or NaN;
             in an exported graph, where values cannot be checked, NaN reads as 0 and the rest is clamped.
+            ``multiscatter`` or ``masking`` without material buffers, ``masking`` with a ``lighting``, or an
+            unknown ``masking``.
 
     Example:
         >>> from torchenv.core.mip import pole_aware_pyramid
@@ -449,11 +472,17 @@ def shade(
     if lookup == "orange-book" and source != "radial":
         raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
     bias, f0, base_color = _check_material(bias, f0, base_color)
+    if masking is not None:
+        check_masking(masking)
     if albedo is not None or roughness is not None or metallic is not None:
+        if masking is not None and lighting is not None:
+            raise ValueError("masking chooses the split-sum table of the lighting made here; a given lighting has "
+                             "its own: pass masking to image_lighting / ShadingEnvironment.lighting instead")
         return _shade_pbr(normal, mask, rays, env, source, lod, lookup, fresnel, base_color, background,
-                          albedo, roughness, metallic, lighting)
-    if lighting is not None:
-        raise ValueError("lighting is used with material buffers (albedo, roughness, metallic); none was given")
+                          albedo, roughness, metallic, lighting, bool(multiscatter), masking or "smith")
+    if lighting is not None or multiscatter or masking is not None:
+        raise ValueError("lighting, multiscatter and masking are used with material buffers (albedo, roughness, "
+                         "metallic); none was given")
     kind = "cube" if source == "cube" else "equirect"
     if isinstance(env, PreparedTexture):
         if env.kind != kind:
@@ -549,14 +578,17 @@ class ImageLighting:
 
 
 def image_lighting(equi: Tensor, order: int = 2, roughness: Sequence[float] = DEFAULT_ROUGHNESS,
-                   lut_size: int = 64, window: str | None = None) -> ImageLighting:
+                   lut_size: int = 64, window: str | None = None, masking: str = "smith") -> ImageLighting:
     """The :class:`ImageLighting` of an equirect map: SH irradiance of ``order``, the prefiltered specular
     levels of ``roughness`` (defaults of :func:`~torchenv.light.specular.specular_prefilter`) and the
-    split-sum table of ``lut_size``, in the map's compute dtype. Differentiable with respect to ``equi``."""
+    split-sum table of ``lut_size`` for the masking-shadowing term ``masking`` (``"smith"``: height-correlated,
+    the default; ``"smith-separable"``; ``"smith-schlick"`` for assets tuned to Karis' ``k = alpha / 2``), in the
+    map's compute dtype. Differentiable with respect to ``equi``."""
     equi = check_equirect(equi, "equi")
+    check_masking(masking)
     dt = compute_dtype(equi)
     return ImageLighting(irradiance_sh(equi, order, window).to(dt), specular_prefilter(equi.to(dt), roughness),
-                         brdf_lut(lut_size, device=equi.device, dtype=dt))
+                         brdf_lut(lut_size, device=equi.device, dtype=dt, masking=masking))
 
 
 def _material(x: object, name: str, channels: tuple[int, ...], b: int, h: int, w: int, like: Tensor) -> Tensor:
@@ -594,7 +626,8 @@ def _lut_lookup(lut: Tensor, nv: Tensor, rough: Tensor) -> tuple[Tensor, Tensor]
 
 
 def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fresnel: bool, base_color,
-               background: bool, albedo, roughness, metallic, lighting: ImageLighting | None) -> Tensor:
+               background: bool, albedo, roughness, metallic, lighting: ImageLighting | None,
+               multiscatter: bool = False, masking: str = "smith") -> Tensor:
     """The PBR branch of :func:`shade` (its docstring: the model)."""
     if source != "radial" or lod != "none" or lookup != "ours" or fresnel or base_color is not None:
         raise ValueError("material buffers shade with the prefiltered specular levels: they need source='radial', "
@@ -614,7 +647,7 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
     if levels[0].device != n.device:
         raise ValueError(f"environment is on {levels[0].device} but the G-buffer on {n.device}")
     if lighting is None:
-        lighting = image_lighting(levels[0].to(n.dtype))
+        lighting = image_lighting(levels[0].to(n.dtype), masking=masking)
     elif not isinstance(lighting, ImageLighting):
         raise TypeError(f"lighting must be an ImageLighting, got {type(lighting).__name__}")
     if lighting.irradiance.device != n.device:
@@ -639,7 +672,12 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
     a_term, b_term = _lut_lookup(lighting.lut.to(n.dtype), nv, rough_map)
     irr = sh_eval(lighting.irradiance.to(n.dtype), nf)
     f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
-    surface = torch.addcmul(spec * torch.addcmul(b_term, f0, a_term), alb * (1 - metal), irr)
+    if multiscatter:
+        single, multiple = multiple_scattering(f0, a_term, b_term)
+        specular = spec * single + irr * multiple
+    else:
+        specular = spec * torch.addcmul(b_term, f0, a_term)
+    surface = torch.addcmul(specular, alb * (1 - metal), irr)
     mm = m.unsqueeze(1)
     # The background reads level 0: the prepared atlas when it has the G-buffer's dtype, else the map.
     tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
@@ -673,6 +711,11 @@ class ShadingEnvironment:
     :func:`shade` with a pyramid, or a texture prepared in each step). Two threads asking for the same pyramid
     at once may both make it; either result is kept, both are equal.
 
+    ``multiscatter``: the energy compensation of PBR shading (:func:`shade`) for every :class:`DeferredShading`
+    on this environment that does not choose its own (``DeferredShading(multiscatter=None)``, the default). A
+    setting of the environment, not of its :meth:`lighting`: the compensation reads the same irradiance and
+    table, so one lighting serves both.
+
     Example:
         >>> env = ShadingEnvironment(cube=torch.rand(1, 6, 3, 8, 8))
         >>> [t.shape[-1] for t in env.pyramid("radial")]
@@ -681,9 +724,12 @@ class ShadingEnvironment:
         ((0, 0, 16, 8), (18, 0, 8, 4))
     """
 
-    def __init__(self, equirect: Tensor | None = None, cube: Tensor | None = None) -> None:
+    def __init__(self, equirect: Tensor | None = None, cube: Tensor | None = None, multiscatter: bool = False) -> None:
         if equirect is None and cube is None:
             raise ValueError("ShadingEnvironment needs an equirect map, a cube map or both")
+        if not isinstance(multiscatter, bool):
+            raise TypeError(f"multiscatter must be a bool, got {type(multiscatter).__name__}")
+        self.multiscatter = multiscatter
         self.equirect = None if equirect is None else check_equirect(equirect, "equirect")
         self.cube = None if cube is None else check_cube(cube, "cube")
         self._pyramids: dict[str, list[Tensor]] = {}
@@ -731,17 +777,19 @@ class ShadingEnvironment:
         return prepared
 
     def lighting(self, order: int = 2, roughness: Sequence[float] = DEFAULT_ROUGHNESS, lut_size: int = 64,
-                 window: str | None = None, dtype: torch.dtype | None = None) -> ImageLighting:
+                 window: str | None = None, dtype: torch.dtype | None = None, masking: str = "smith") -> ImageLighting:
         """The :class:`ImageLighting` of the radial map for PBR shading (made on first use under
         ``torch.no_grad()``, kept): SH irradiance of ``order``, the prefiltered specular levels of ``roughness``
-        and the split-sum table of ``lut_size``, in ``dtype`` (default: the map's compute dtype)."""
+        and the split-sum table of ``lut_size`` for ``masking`` (:func:`image_lighting`), in ``dtype`` (default:
+        the map's compute dtype)."""
+        check_masking(masking)
         source = self.cube if self.equirect is None else self.equirect  # the radial map has its dtype
         dtype = compute_dtype(source) if dtype is None else dtype
-        key = (order, tuple(roughness), lut_size, window, dtype)
+        key = (order, tuple(roughness), lut_size, window, dtype, masking)
         lit = self._lighting.get(key)
         if lit is None:
             def make() -> ImageLighting:
-                return image_lighting(self.radial_map().to(dtype), order, roughness, lut_size, window)
+                return image_lighting(self.radial_map().to(dtype), order, roughness, lut_size, window, masking)
 
             lit = self._keep(make, self._lighting, key)
         return lit
@@ -780,7 +828,7 @@ class ShadingEnvironment:
     def to(self, device: torch.device | str) -> ShadingEnvironment:
         """The environment on ``device``: maps and pyramids moved; prepared textures are made again on use."""
         out = ShadingEnvironment(None if self.equirect is None else self.equirect.to(device),
-                                 None if self.cube is None else self.cube.to(device))
+                                 None if self.cube is None else self.cube.to(device), self.multiscatter)
         out._pyramids = {k: [t.to(device) for t in v] for k, v in self._pyramids.items()}
         out._lighting = {k: v.to(device) for k, v in self._lighting.items()}
         return out
@@ -801,9 +849,12 @@ class DeferredShading(nn.Module):
         source, lod, bias, lookup, fresnel, f0, base_color, background: as in :func:`shade`. The pyramid is
             the pole-aware one for ``source="radial"``, the box chain for ``lookup="orange-book"`` and the
             cube mip chain for ``source="cube"``.
-        sh_order, roughness_levels, lut_size: the :meth:`ShadingEnvironment.lighting` of PBR shading, made on
-            the first forward with material buffers (``forward(..., albedo=, roughness=, metallic=)``) and
-            kept by the environment.
+        sh_order, roughness_levels, lut_size, masking: the :meth:`ShadingEnvironment.lighting` of PBR shading,
+            made on the first forward with material buffers (``forward(..., albedo=, roughness=, metallic=)``)
+            and kept by the environment; ``masking`` the masking-shadowing term of its split-sum table
+            (default ``"smith"``, height-correlated).
+        multiscatter: the energy compensation of PBR shading (:func:`shade`); ``None`` (default): the
+            environment's setting (:class:`ShadingEnvironment` ``multiscatter``), read at each forward.
 
     Example:
         >>> from torchenv.render.raster import orbit_cameras, rasterize
@@ -828,6 +879,8 @@ class DeferredShading(nn.Module):
         sh_order: int = 2,
         roughness_levels: Sequence[float] = DEFAULT_ROUGHNESS,
         lut_size: int = 64,
+        multiscatter: bool | None = None,
+        masking: str = "smith",
     ) -> None:
         super().__init__()
         from torchenv.light.sh import check_order
@@ -838,6 +891,10 @@ class DeferredShading(nn.Module):
         if isinstance(lut_size, bool) or not isinstance(lut_size, int) or lut_size < 1:
             raise ValueError(f"lut_size must be an int >= 1, got {lut_size!r}")
         self.lut_size = lut_size
+        if multiscatter is not None and not isinstance(multiscatter, bool):
+            raise TypeError(f"multiscatter must be a bool or None, got {type(multiscatter).__name__}")
+        self.multiscatter = multiscatter
+        self.masking = check_masking(masking)
         self.source = check_choice(source, SOURCES, "source")
         self.lod = check_choice(lod, LODS, "lod")
         self.lookup = check_choice(lookup, LOOKUPS, "lookup")
@@ -870,10 +927,11 @@ class DeferredShading(nn.Module):
             return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup,
                          self.fresnel, self.f0, self.base_color, self.background)
         dt = compute_dtype(normal) if isinstance(normal, Tensor) else None
-        lit = self.env.lighting(self.sh_order, self.roughness_levels, self.lut_size, dtype=dt)
+        lit = self.env.lighting(self.sh_order, self.roughness_levels, self.lut_size, dtype=dt, masking=self.masking)
+        multiscatter = self.env.multiscatter if self.multiscatter is None else self.multiscatter
         return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup, self.fresnel,
                      self.f0, self.base_color, self.background, albedo=albedo, roughness=roughness,
-                     metallic=metallic, lighting=lit)
+                     metallic=metallic, lighting=lit, multiscatter=multiscatter)
 
     def extra_repr(self) -> str:
         return (f"source={self.source!r}, lod={self.lod!r}, bias={self.bias}, lookup={self.lookup!r}, "
@@ -906,8 +964,10 @@ class ShadePbr(nn.Module):
 
     ``irradiance`` ``(B, C, K)`` SH coefficients, ``levels`` the prefiltered specular levels of
     ``roughness_levels`` (a list; the first value must be 0: that level, the map itself, is also the
-    background), ``lut`` the split-sum table. ``torchenv.export.export_onnx(ShadePbr(), args, path)`` gives a
-    graph with inputs ``normal, mask, rays, albedo, roughness, metallic, irradiance, levels_0, ..., lut``.
+    background), ``lut`` the split-sum table (its masking term is the one it was made with, e.g.
+    ``brdf_lut(masking=...)``). ``multiscatter``: the energy compensation of :func:`shade`.
+    ``torchenv.export.export_onnx(ShadePbr(), args, path)`` gives a graph with inputs
+    ``normal, mask, rays, albedo, roughness, metallic, irradiance, levels_0, ..., lut``.
 
     Example:
         >>> lit = image_lighting(torch.rand(1, 3, 16, 32), lut_size=16)
@@ -918,7 +978,8 @@ class ShadePbr(nn.Module):
         torch.Size([1, 3, 4, 4])
     """
 
-    def __init__(self, roughness_levels: Sequence[float] = DEFAULT_ROUGHNESS, background: bool = True) -> None:
+    def __init__(self, roughness_levels: Sequence[float] = DEFAULT_ROUGHNESS, background: bool = True,
+                 multiscatter: bool = False) -> None:
         super().__init__()
         from torchenv.light.specular import check_roughness_values
 
@@ -927,9 +988,10 @@ class ShadePbr(nn.Module):
             raise ValueError(f"ShadePbr reads the background from the roughness-0 level: roughness_levels must "
                              f"start at 0, got {self.roughness_levels}")
         self.background = bool(background)
+        self.multiscatter = bool(multiscatter)
 
     def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, albedo: Tensor, roughness: Tensor,
                 metallic: Tensor, irradiance: Tensor, levels: list[Tensor], lut: Tensor) -> Tensor:
         lit = ImageLighting(irradiance, PrefilteredSpecular(self.roughness_levels, tuple(levels)), lut)
         return shade(normal, mask, rays, levels[0], background=self.background, albedo=albedo,
-                     roughness=roughness, metallic=metallic, lighting=lit)
+                     roughness=roughness, metallic=metallic, lighting=lit, multiscatter=self.multiscatter)
