@@ -185,6 +185,21 @@ def test_masking_option_and_environment_settings() -> None:
                                                                      multiscatter=True, **kw), atol=1e-6)
 
 
+def test_multiscatter_finite_for_a_degenerate_table() -> None:
+    """A table of zeros (A = B = 0: nothing reflected once) at F0 = 1 is 0 / 0 in F_ms: finite values (0: the floor
+    of the denominator takes the numerator's 0) and finite gradients."""
+    white = torch.ones(1, 3, 8, 16, dtype=F64)
+    lit = image_lighting(white, roughness=(0.0, 1.0), lut_size=4)
+    zero = torch.zeros(2, 4, 4, dtype=F64, requires_grad=True)
+    n, m, v = _gbuffer(1, 3, 4, 38, F64)
+    out = ShadePbr((0.0, 1.0), background=False, multiscatter=True)(
+        n, torch.ones_like(m), v, torch.ones(1, 3, 3, 4, dtype=F64), torch.full((1, 1, 3, 4), 0.5, dtype=F64),
+        torch.ones(1, 1, 3, 4, dtype=F64), lit.irradiance, list(lit.specular.levels), zero)
+    assert torch.isfinite(out).all() and bool((out == 0).all())
+    out.sum().backward()
+    assert torch.isfinite(zero.grad).all()
+
+
 def test_multiscatter_and_masking_validation() -> None:
     equi = _map(8)
     n, m, v = _gbuffer(1, 3, 4, 31)

@@ -235,5 +235,7 @@ def multiple_scattering(f0: Tensor | float, a: Tensor, b: Tensor) -> tuple[Tenso
     e_ms = 1 - e_ss
     f_avg = f0 + (1 - f0) / 21
     single = f0 * a + b
-    f_ms = single * f_avg / (1 - e_ms * f_avg)
+    # 1 - E_ms F_avg >= E_ss > 0 for a real table; the floor keeps a degenerate one (A = B = 0 at F0 = 1, where the
+    # quotient is 0 / 0) finite, values and gradients.
+    f_ms = single * f_avg / (1 - e_ms * f_avg).clamp_min(1e-12)
     return single, f_ms * e_ms
