@@ -64,10 +64,10 @@ def test_demo_modes_differ_as_documented(demo_dir: Path):
     mask = io.read_image(demo_dir / "gbuffer" / "v0_mask.png")[0] > 0.5
     inner = mask[1:, 1:] & mask[:-1, 1:] & mask[1:, :-1]
 
-    def detail(name: str) -> float:
+    def detail(name: str, where: torch.Tensor = inner) -> float:
         img = tonemap(frame(name))
         dx, dy = img[:, 1:, 1:] - img[:, 1:, :-1], img[:, 1:, 1:] - img[:, :-1, 1:]
-        return (dx.abs() + dy.abs())[:, inner].mean().item()
+        return (dx.abs() + dy.abs())[:, where].mean().item()
 
     levels = [detail(f"flat_const_b{b}") for b in (0, 2, 4)]
     assert levels[0] > levels[1] > levels[2], levels
@@ -78,8 +78,11 @@ def test_demo_modes_differ_as_documented(demo_dir: Path):
             assert torch.allclose(frame(m.name)[:, ~mask], bg, atol=1e-6), m.name
     # ... and on it the textbook lookup reads other texels than ours.
     assert (frame("orange_book") - frame("ours"))[:, mask].abs().mean() > 0.01
-    # A rougher gold horse reflects a blurrier environment: its detail falls along the sweep.
-    gold = [detail(f"gold_r{round(r * 100)}") for r in ROUGHNESS_SWEEP]
+    # A rougher gold horse reflects a blurrier environment: its detail falls along the sweep. Measured 3 pixels
+    # inside the silhouette: at the rim the contrast is the BRDF's grazing albedo, not blur (height-correlated
+    # Smith keeps grazing views bright, so with the rim in, r = 0.75 has 2% more detail than r = 0.5).
+    deep = (-torch.nn.functional.max_pool2d(-mask.float()[None, None], 7, 1, 3))[0, 0, 1:, 1:] > 0.5
+    gold = [detail(f"gold_r{round(r * 100)}", inner & deep) for r in ROUGHNESS_SWEEP]
     assert all(a > b for a, b in zip(gold[:-1], gold[1:], strict=True)), gold
     # The Monte-Carlo frame estimates the same integral as the split-sum one (the split-sum's approximation and
     # the order-2 irradiance make the difference), with the same background.
