@@ -9,6 +9,8 @@ sampling of environment maps.
   (``PrefilteredSpecular``, caller-held) and their lookup ``specular_sample`` at any roughness;
 * ``brdf``: the split-sum GGX table ``brdf_lut`` and its lookup ``brdf_lut_sample``;
 * ``sampler``: ``EnvironmentSampler``, importance sampling of a map by luminance times solid angle;
+* ``importance``: ``importance_specular`` / ``ImportanceSpecular``, filtered importance sampling of the GGX lobe
+  over the pole-aware pyramid (the ``specular="importance"`` mode of the PBR shading);
 * ``montecarlo``: ``monte_carlo_shade``, brute-force Monte-Carlo shading with the sampler (the reference of the
   split-sum shading).
 
@@ -17,6 +19,7 @@ augmentations or the application.
 """
 
 from torchenv.light.brdf import BrdfLutSample, brdf_integral, brdf_lut, brdf_lut_sample
+from torchenv.light.importance import ImportanceSpecular, importance_specular
 from torchenv.light.irradiance import (
     DiffuseIrradiance,
     cosine_lobe_factors,
@@ -55,6 +58,8 @@ __all__ = [
     "luminance",
     "REC709_LUMINANCE",
     "monte_carlo_shade",
+    "importance_specular",
+    "ImportanceSpecular",
     "DEFAULT_ROUGHNESS",
     "PrefilteredSpecular",
     "SpecularPrefilter",

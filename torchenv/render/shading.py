@@ -50,11 +50,20 @@ import torch
 from torch import Tensor, nn
 
 from torchenv._runtime import capturing_graph, outside_trace
-from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
+from torchenv.core._checks import (
+    check_choice,
+    check_cube,
+    check_equirect,
+    check_float,
+    check_number,
+    check_size,
+    compute_dtype,
+)
 from torchenv.core.geometry import components, normalize, uv_to_dir
 from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
 from torchenv.core.sampling import PreparedTexture, _as_levels, cube_sample, prepare_texture, radial_sample
 from torchenv.light.brdf import brdf_lut
+from torchenv.light.importance import DEFAULT_SAMPLES, importance_specular
 from torchenv.light.irradiance import irradiance_sh
 from torchenv.light.sh import sh_eval
 from torchenv.light.specular import (
@@ -84,12 +93,15 @@ __all__ = [
     "ImageLighting",
     "image_lighting",
     "ShadePbr",
+    "ShadeImportance",
+    "SPECULAR",
     "DIELECTRIC_F0",
 ]
 
 SOURCES = ("radial", "cube")
 LODS = ("none", "bias", "pixel", "object")
 LOOKUPS = ("ours", "orange-book")
+SPECULAR = ("split-sum", "importance")  # how PBR shading integrates the specular lobe
 
 Pyramid = Tensor | list[Tensor] | tuple[Tensor, ...]
 DIELECTRIC_F0 = 0.04  # reflectance at normal incidence of dielectrics (metallic = 0)
@@ -385,6 +397,8 @@ def shade(
     roughness: Tensor | float | None = None,
     metallic: Tensor | float | None = None,
     lighting: ImageLighting | None = None,
+    specular: str = "split-sum",
+    samples: int = DEFAULT_SAMPLES,
 ) -> Tensor:
     r"""Deferred shading of a G-buffer with an environment map: a mirror, or PBR with material buffers.
 
@@ -428,6 +442,13 @@ def shade(
             (an equirect map; differentiable with respect to it, costly per call). With materials, ``source``
             must be ``"radial"``, ``lod`` ``"none"``, ``lookup`` ``"ours"`` and ``fresnel`` off (the roughness
             selects the prefiltered level; Fresnel is in the split sum).
+        specular: ``"split-sum"`` (the default: the prefiltered level of the roughness times ``F0 A + B``) or
+            ``"importance"``: ``samples`` GGX visible-normal samples per pixel, each read from the pyramid ``env``
+            (the pole-aware pyramid, or its prepared texture) at the level its density covers
+            (:func:`~torchenv.light.importance.importance_specular`; slower, keeps the view-dependent shape of
+            the lobe); the diffuse term is the split-sum's, and ``lighting`` is read for its irradiance only
+            (``None``: the SH irradiance of ``env``'s level 0, made here).
+        samples: ``N >= 1``, samples per pixel of ``specular="importance"`` (a fixed pattern: deterministic).
 
     Returns:
         ``(B, C, h, w)`` linear radiance in the compute dtype of the normals (float32 for half types).
@@ -449,11 +470,15 @@ def shade(
     if lookup == "orange-book" and source != "radial":
         raise ValueError("lookup='orange-book' is an equirect lookup: it needs source='radial', got 'cube'")
     bias, f0, base_color = _check_material(bias, f0, base_color)
+    check_choice(specular, SPECULAR, "specular")
+    samples = check_size(samples, "samples")
     if albedo is not None or roughness is not None or metallic is not None:
         return _shade_pbr(normal, mask, rays, env, source, lod, lookup, fresnel, base_color, background,
-                          albedo, roughness, metallic, lighting)
+                          albedo, roughness, metallic, lighting, specular, samples)
     if lighting is not None:
         raise ValueError("lighting is used with material buffers (albedo, roughness, metallic); none was given")
+    if specular != "split-sum":
+        raise ValueError(f"specular={specular!r} shades material buffers (albedo, roughness, metallic); none was given")
     kind = "cube" if source == "cube" else "equirect"
     if isinstance(env, PreparedTexture):
         if env.kind != kind:
@@ -594,7 +619,8 @@ def _lut_lookup(lut: Tensor, nv: Tensor, rough: Tensor) -> tuple[Tensor, Tensor]
 
 
 def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fresnel: bool, base_color,
-               background: bool, albedo, roughness, metallic, lighting: ImageLighting | None) -> Tensor:
+               background: bool, albedo, roughness, metallic, lighting: ImageLighting | None,
+               specular: str = "split-sum", samples: int = DEFAULT_SAMPLES) -> Tensor:
     """The PBR branch of :func:`shade` (its docstring: the model)."""
     if source != "radial" or lod != "none" or lookup != "ours" or fresnel or base_color is not None:
         raise ValueError("material buffers shade with the prefiltered specular levels: they need source='radial', "
@@ -613,6 +639,9 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
         raise ValueError(f"environment batch {levels[0].shape[0]} does not match the G-buffer batch {b} (or 1)")
     if levels[0].device != n.device:
         raise ValueError(f"environment is on {levels[0].device} but the G-buffer on {n.device}")
+    if specular == "importance" and lighting is None:
+        return _shade_importance(n, m, v, env, levels, background, albedo, roughness, metallic,
+                                 irradiance_sh(levels[0].to(n.dtype)), samples)
     if lighting is None:
         lighting = image_lighting(levels[0].to(n.dtype))
     elif not isinstance(lighting, ImageLighting):
@@ -622,6 +651,9 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
     c = lighting.specular.channels
     if lighting.specular.batch not in (1, b) or lighting.irradiance.shape[0] not in (1, b):
         raise ValueError(f"lighting batch {lighting.specular.batch} does not match the G-buffer batch {b} (or 1)")
+    if specular == "importance":
+        return _shade_importance(n, m, v, env, levels, background, albedo, roughness, metallic,
+                                 lighting.irradiance, samples)
     alb = _material(albedo, "albedo", (1, c), b, h, w, n)
     rough = _material(roughness, "roughness", (1,), b, h, w, n)
     rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
@@ -648,6 +680,43 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
         behind = _lookup(tex0, "radial", v, "bilinear", None)
         # Zero or non-finite normals: see-through (the environment behind), as for the mirror.
         surface = torch.where(valid.unsqueeze(1), surface, behind)
+    out = surface * mm
+    if background:
+        out = out + behind * (1 - mm)
+    return out
+
+
+def _shade_importance(n: Tensor, m: Tensor, v: Tensor, env, levels: list[Tensor], background: bool, albedo,
+                      roughness, metallic, irradiance: Tensor, samples: int) -> Tensor:
+    """The ``specular="importance"`` branch of :func:`_shade_pbr`: the split-sum's diffuse term and
+    background, the specular from :func:`~torchenv.light.importance.importance_specular` over the pyramid."""
+    b, h, w, _ = n.shape
+    c = levels[0].shape[1]
+    check_float(irradiance, "irradiance")
+    if irradiance.dim() != 3 or irradiance.shape[0] not in (1, b) or irradiance.shape[1] != c:
+        raise ValueError(f"irradiance must be (B or 1, C, K) = ({b}, {c}, K) like the environment, got shape "
+                         f"{tuple(irradiance.shape)}")
+    if irradiance.device != n.device:
+        raise ValueError(f"lighting is on {irradiance.device} but the G-buffer on {n.device}")
+    alb = _material(albedo, "albedo", (1, c), b, h, w, n)
+    rough = _material(roughness, "roughness", (1,), b, h, w, n)
+    rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
+    metal = _material(metallic, "metallic", (1,), b, h, w, n)
+    valid = (n != 0).any(-1)
+    cos_nv = (v * n).sum(-1)
+    nf = torch.where((cos_nv > 0).unsqueeze(-1), -n, n)  # back-facing normals flipped toward the eye
+    # The pyramid in the G-buffer's dtype: a prepared texture of another dtype is converted (and packed) here.
+    tex = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [t.to(n.dtype) for t in levels]
+    s_term, t_term = importance_specular(tex, nf, -v, rough.expand(b, 1, h, w)[:, 0], samples)
+    irr = sh_eval(irradiance.to(n.dtype), nf)
+    f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
+    surface = torch.addcmul(torch.addcmul(t_term, f0, s_term), alb * (1 - metal), irr)
+    mm = m.unsqueeze(1)
+    tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
+    behind = None
+    if background or capturing_graph() or not bool(valid.all()):
+        behind = _lookup(tex0, "radial", v, "bilinear", None)
+        surface = torch.where(valid.unsqueeze(1), surface, behind)  # zero normals: see-through
     out = surface * mm
     if background:
         out = out + behind * (1 - mm)
@@ -804,6 +873,8 @@ class DeferredShading(nn.Module):
         sh_order, roughness_levels, lut_size: the :meth:`ShadingEnvironment.lighting` of PBR shading, made on
             the first forward with material buffers (``forward(..., albedo=, roughness=, metallic=)``) and
             kept by the environment.
+        specular, samples: as in :func:`shade`, for the forwards with material buffers; ``"importance"``
+            reads the prepared pole-aware pyramid (and the lighting's irradiance).
 
     Example:
         >>> from torchenv.render.raster import orbit_cameras, rasterize
@@ -828,9 +899,14 @@ class DeferredShading(nn.Module):
         sh_order: int = 2,
         roughness_levels: Sequence[float] = DEFAULT_ROUGHNESS,
         lut_size: int = 64,
+        specular: str = "split-sum",
+        samples: int = DEFAULT_SAMPLES,
     ) -> None:
         super().__init__()
         from torchenv.light.sh import check_order
+
+        self.specular = check_choice(specular, SPECULAR, "specular")
+        self.samples = check_size(samples, "samples")
         from torchenv.light.specular import check_roughness_values
 
         self.sh_order = check_order(sh_order)
@@ -873,11 +949,12 @@ class DeferredShading(nn.Module):
         lit = self.env.lighting(self.sh_order, self.roughness_levels, self.lut_size, dtype=dt)
         return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup, self.fresnel,
                      self.f0, self.base_color, self.background, albedo=albedo, roughness=roughness,
-                     metallic=metallic, lighting=lit)
+                     metallic=metallic, lighting=lit, specular=self.specular, samples=self.samples)
 
     def extra_repr(self) -> str:
         return (f"source={self.source!r}, lod={self.lod!r}, bias={self.bias}, lookup={self.lookup!r}, "
-                f"fresnel={self.fresnel}, levels={len(self.pyramid)}")
+                f"fresnel={self.fresnel}, levels={len(self.pyramid)}, specular={self.specular!r}"
+                + (f", samples={self.samples}" if self.specular == "importance" else ""))
 
 
 class ShadePyramid(nn.Module):
@@ -933,3 +1010,40 @@ class ShadePbr(nn.Module):
         lit = ImageLighting(irradiance, PrefilteredSpecular(self.roughness_levels, tuple(levels)), lut)
         return shade(normal, mask, rays, levels[0], background=self.background, albedo=albedo,
                      roughness=roughness, metallic=metallic, lighting=lit)
+
+
+class ShadeImportance(nn.Module):
+    """PBR :func:`shade` with ``specular="importance"`` and the lighting as inputs, for export:
+    ``forward(normal, mask, rays, albedo, roughness, metallic, irradiance, levels)``.
+
+    ``irradiance`` ``(B, C, K)`` SH coefficients (the diffuse term), ``levels`` the pole-aware pyramid of the
+    map (a list, finest first; level 0, the map itself, is also the background). The ``samples`` directions are
+    a fixed pattern, constants of the graph: ``torchenv.export.export_onnx(ShadeImportance(16), args, path)``
+    gives a graph with inputs ``normal, mask, rays, albedo, roughness, metallic, irradiance, levels_0, ...``.
+
+    Example:
+        >>> from torchenv.core.mip import pole_aware_pyramid
+        >>> equi = torch.rand(1, 3, 16, 32)
+        >>> n = torch.nn.functional.normalize(torch.randn(1, 3, 4, 4), dim=1)
+        >>> g = (n, torch.ones(1, 1, 4, 4), torch.randn(1, 4, 4, 3), torch.rand(1, 3, 4, 4), torch.rand(1, 1, 4, 4),
+        ...      torch.rand(1, 1, 4, 4))
+        >>> ShadeImportance(8)(*g, irradiance_sh(equi), pole_aware_pyramid(equi)).shape
+        torch.Size([1, 3, 4, 4])
+    """
+
+    def __init__(self, samples: int = DEFAULT_SAMPLES, background: bool = True) -> None:
+        super().__init__()
+        self.samples = check_size(samples, "samples")
+        self.background = bool(background)
+
+    def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, albedo: Tensor, roughness: Tensor,
+                metallic: Tensor, irradiance: Tensor, levels: list[Tensor]) -> Tensor:
+        n, m, v = _gbuffer(normal, mask, rays)
+        lv = _as_levels(levels, check_equirect, "environment")
+        if lv[0].shape[0] not in (1, n.shape[0]):
+            raise ValueError(f"environment batch {lv[0].shape[0]} does not match the G-buffer batch {n.shape[0]}")
+        return _shade_importance(n, m, v, lv, lv, self.background, albedo, roughness, metallic, irradiance,
+                                 self.samples)
+
+    def extra_repr(self) -> str:
+        return f"samples={self.samples}, background={self.background}"
