@@ -78,7 +78,7 @@ def test_back_facing_and_zero_normals() -> None:
 
 
 def test_modules_equal_the_function() -> None:
-    equi = _map(16, 6)
+    equi = _map(8, 6)
     env = ShadingEnvironment(equirect=equi)
     n, m, v = _gbuffer(2, 4, 5, 7)
     alb, rough, metal = _materials(2, 4, 5, 8)

@@ -52,7 +52,7 @@ from torch import Tensor, nn
 
 from torchenv.core._checks import check_equirect, check_float, check_number, check_size, compute_dtype
 from torchenv.core.sampling import PreparedTexture, _as_levels, radial_sample
-from torchenv.light.microfacet import check_masking, sample_vndf, smith_g1, smith_g2, vndf_pdf
+from torchenv.light.microfacet import check_masking, ggx_ndf, sample_vndf, smith_g1, smith_g2
 
 __all__ = ["DEFAULT_SAMPLES", "DEFAULT_LOD_BIAS", "hammersley", "importance_specular", "ImportanceSpecular"]
 
@@ -60,7 +60,7 @@ DEFAULT_SAMPLES = 32
 DEFAULT_LOD_BIAS = -0.5  # levels added to the footprint of Omega_s (best on real HDRIs: scripts/bench_importance.py)
 _NV_MIN = 1e-4  # grazing views: the visible-normal frame needs n.v > 0
 _PDF_MIN = 1e-30  # a sample of zero density (v.h <= 0) reads the coarsest level; its weight is 0 anyway
-_PAIRS = 1 << 22  # pixel-sample pairs per lookup: bounds the temporaries (about 16 MB each in float32)
+_PAIRS = 1 << 21  # pixel-sample pairs per chunk: 8 MB per float32 temporary (the fastest in the benchmark)
 
 
 def hammersley(samples: int, device: torch.device | str | None = None,
@@ -182,8 +182,11 @@ def importance_specular(
     v_loc = v_loc / torch.linalg.vector_norm(v_loc, dim=-1, keepdim=True)
     nv = v_loc[..., 2]
     g1v = smith_g1(nv, alpha, "smith")
+    # The samples' density is vndf_pdf's G1(n.v) D(h) / (4 n.v) (visible normals always have v.h > 0): its
+    # per-pixel factor goes into the level once, and only D is evaluated per sample.
     tex_height = float(levels[0].shape[-2])
-    lod0 = math.log2(tex_height / math.pi) - 0.5 * math.log2(samples) + lod_bias
+    lod_pixel = (math.log2(tex_height / math.pi) - 0.5 * math.log2(samples) + lod_bias
+                 - 0.5 * torch.log2((g1v / (4 * nv)).clamp_min(_PDF_MIN)))
     u1_all, u2_all = hammersley(samples, n.device, dt)
     sum_s = sum_t = None
     chunk = max(1, _PAIRS // max(1, b * h * w))
@@ -191,34 +194,32 @@ def importance_specular(
         u1 = u1_all[k0 : k0 + chunk].view(-1, 1, 1, 1)
         u2 = u2_all[k0 : k0 + chunk].view(-1, 1, 1, 1)
         hl = sample_vndf(v_loc, alpha, u1, u2)  # (k, B, h, w, 3) in the local frame (t, b, n)
-        vh = (v_loc * hl).sum(-1)
-        ll = 2 * vh.unsqueeze(-1) * hl - v_loc  # l = reflect(-v, h), local
+        vh = torch.linalg.vecdot(v_loc, hl)
+        ll = torch.addcmul(-v_loc, hl, (2 * vh).unsqueeze(-1))  # l = reflect(-v, h), local
         lx, ly, nl = ll.unbind(-1)
-        pdf = vndf_pdf(nv, hl[..., 2], vh, alpha)
+        l_world = torch.addcmul(torch.addcmul(nl.unsqueeze(-1) * n, lx.unsqueeze(-1), t_vec), ly.unsqueeze(-1), b_vec)
+        lod = torch.add(lod_pixel, torch.log2(ggx_ndf(hl[..., 2], alpha).clamp_min(_PDF_MIN)), alpha=-0.5)
+        radiance = _lookup(tex, levels[0].shape[0], l_world, lod)  # (C, k, B, h, w)
         # Weight F G2 / G1 (the Fresnel split into F0's scale and bias): 0 below the horizon.
         ratio = smith_g2(nl, nv, alpha, masking) / g1v
-        fc = (1 - vh.clamp(0.0, 1.0)) ** 5
-        l_world = lx.unsqueeze(-1) * t_vec + ly.unsqueeze(-1) * b_vec + nl.unsqueeze(-1) * n
-        lod = lod0 - 0.5 * torch.log2(pdf.clamp_min(_PDF_MIN))
-        radiance = _lookup(tex, levels[0].shape[0], l_world, lod)  # (k, B, C, h, w)
-        wt = (ratio * fc).unsqueeze(2)
-        ws = ratio.unsqueeze(2) - wt
-        s_k, t_k = (radiance * ws).sum(0), (radiance * wt).sum(0)
+        wt = ratio * (1 - vh.clamp(0.0, 1.0)) ** 5
+        ws = ratio - wt
+        s_k, t_k = (radiance * ws).sum(1), (radiance * wt).sum(1)
         sum_s, sum_t = (s_k, t_k) if sum_s is None else (sum_s + s_k, sum_t + t_k)
-    return sum_s / samples, sum_t / samples
+    return (sum_s / samples).transpose(0, 1).contiguous(), (sum_t / samples).transpose(0, 1).contiguous()
 
 
 def _lookup(tex, env_batch: int, dirs: Tensor, lod: Tensor) -> Tensor:
-    """Trilinear lookups along ``dirs (k, B, h, w, 3)`` at ``lod (k, B, h, w)``, in one call: ``(k, B, C, h, w)``."""
+    """Trilinear lookups along ``dirs (k, B, h, w, 3)`` at ``lod (k, B, h, w)``, in one call: ``(C, k, B, h, w)``."""
     k, b, h, w, _ = dirs.shape
     if env_batch == 1:  # one map for every view: all samples of all views as the rows of one image
         out = radial_sample(tex, dirs.reshape(1, k * b * h, w, 3), "linear-mipmap-linear",
                             lod.reshape(1, k * b * h, w))
-        return out.view(out.shape[1], k, b, h, w).permute(1, 2, 0, 3, 4)
+        return out.view(out.shape[1], k, b, h, w)
     # One map per view: the samples of a view as its rows.
     d = dirs.permute(1, 0, 2, 3, 4).reshape(b, k * h, w, 3)
     out = radial_sample(tex, d, "linear-mipmap-linear", lod.permute(1, 0, 2, 3).reshape(b, k * h, w))
-    return out.view(b, out.shape[1], k, h, w).permute(2, 0, 1, 3, 4)
+    return out.view(b, out.shape[1], k, h, w).permute(1, 2, 0, 3, 4)
 
 
 class ImportanceSpecular(nn.Module):
