@@ -35,8 +35,9 @@ the lobe's view-dependent stretching at grazing angles, and it needs no prefilte
 **Fixed samples.** Every pixel uses the same ``N`` points ``(u1, u2)`` of a Hammersley set (:func:`hammersley`,
 ``u1 = (k + 1/2) / N``, ``u2`` the base-2 radical inverse of ``k``), so the result is deterministic and the
 graph exports (ONNX) with the samples as constants. Under a constant map the estimate is therefore the
-``N``-point quadrature of the directional albedo ``F0 A + B``: its error is that of the pattern (a few 1e-3 at
-``N = 32``; ``tests/light/test_importance.py`` states the bound per ``N``), not noise.
+``N``-point quadrature of the directional albedo ``F0 A + B``: its error is that of the pattern, not noise (on
+``A + B``, at most 3.5e-2, 2.2e-2 and 3.7e-3 for ``N = 8, 32, 128`` over ``r`` in ``[0.1, 1]`` and ``n.v`` in
+``[0.1, 1]``, the largest at grazing views; ``tests/light/test_importance.py``).
 
 Edge cases, all finite in values and gradients: ``n.v`` is clamped to ``[1e-4, 1]`` (grazing views);
 ``r = 0`` is a mirror (every sample is ``h = n``, ``l = R``, read at level 0); zero or non-finite normals are
@@ -128,7 +129,8 @@ def importance_specular(
             map reads level 0 only (unfiltered: noisy). A batch of 1 serves all ``B`` views.
         normal: ``(B, h, w, 3)`` unit normals facing the eye (flip back-facing ones first).
         view: ``(B, h, w, 3)`` unit directions towards the eye.
-        roughness: ``(B or 1, h, w)`` perceptual roughness ``r`` in ``[0, 1]`` (``alpha = r^2``), or a number.
+        roughness: ``(B or 1, h, w)`` perceptual roughness ``r`` in ``[0, 1]`` (``alpha = r^2``), or a number
+            (a number is checked; a tensor's values are not, as the shading checks its material buffers).
         samples: ``N >= 1`` visible-normal samples per pixel.
         lod_bias: added to every sample's level.
         masking: the BRDF's masking-shadowing term (:data:`~torchenv.light.microfacet.MASKING`); the samples are

@@ -33,6 +33,9 @@ derivative-based level of detail for ``lod="pixel"`` (:func:`derivative_lod`).
 :class:`DeferredShading` give ``albedo (1 - metallic) E(N) + P_roughness(R) (F0 A + B)``,
 ``F0 = lerp(0.04, albedo, metallic)``, from an :class:`ImageLighting` (SH irradiance, GGX prefiltered specular
 levels, split-sum table) made once per environment (:meth:`ShadingEnvironment.lighting`); see :func:`shade`.
+``specular="importance"`` replaces the prefiltered specular by ``samples`` GGX samples per pixel read from the
+pole-aware pyramid (filtered importance sampling, :mod:`torchenv.light.importance`): slower, closer to the
+integral, deterministic (a fixed pattern) and exportable (:class:`ShadeImportance`).
 Without material buffers the mirror above is computed exactly as before.
 
 Bad input: normals that are not unit are normalised; zero or non-finite normals give ``N = 0``, so ``R = V``
