@@ -35,7 +35,11 @@ derivative-based level of detail for ``lod="pixel"`` (:func:`derivative_lod`).
 levels, split-sum table) made once per environment (:meth:`ShadingEnvironment.lighting`); see :func:`shade`.
 The BRDF is :mod:`torchenv.light.microfacet`'s (GGX, height-correlated Smith by default, Schlick's Fresnel);
 ``multiscatter=True`` adds Fdez-Aguera's (2019) multiple-scattering lobe, so that ``F0 = 1`` reflects all the
-light at every roughness. Without material buffers the mirror above is computed exactly as before.
+light at every roughness.
+``specular="importance"`` replaces the prefiltered specular by ``samples`` GGX samples per pixel read from the
+pole-aware pyramid (filtered importance sampling, :mod:`torchenv.light.importance`): slower, closer to the
+integral, deterministic (a fixed pattern) and exportable (:class:`ShadeImportance`).
+Without material buffers: the mirror above.
 
 Bad input: normals that are not unit are normalised; zero or non-finite normals give ``N = 0``, so ``R = V``
 and ``F = 1``: the pixel shows the environment behind it (as if the surface were not there), never NaN.
@@ -52,11 +56,20 @@ import torch
 from torch import Tensor, nn
 
 from torchenv._runtime import capturing_graph, outside_trace
-from torchenv.core._checks import check_choice, check_cube, check_equirect, check_float, check_number, compute_dtype
+from torchenv.core._checks import (
+    check_choice,
+    check_cube,
+    check_equirect,
+    check_float,
+    check_number,
+    check_size,
+    compute_dtype,
+)
 from torchenv.core.geometry import components, normalize, uv_to_dir
 from torchenv.core.lod import MIN_LOD, ObjectMipLevel, pixel_lod
 from torchenv.core.sampling import PreparedTexture, _as_levels, cube_sample, prepare_texture, radial_sample
 from torchenv.light.brdf import brdf_lut
+from torchenv.light.importance import DEFAULT_SAMPLES, importance_specular
 from torchenv.light.irradiance import irradiance_sh
 from torchenv.light.microfacet import check_masking, multiple_scattering
 from torchenv.light.sh import sh_eval
@@ -87,12 +100,15 @@ __all__ = [
     "ImageLighting",
     "image_lighting",
     "ShadePbr",
+    "ShadeImportance",
+    "SPECULAR",
     "DIELECTRIC_F0",
 ]
 
 SOURCES = ("radial", "cube")
 LODS = ("none", "bias", "pixel", "object")
 LOOKUPS = ("ours", "orange-book")
+SPECULAR = ("split-sum", "importance")  # how PBR shading integrates the specular lobe
 
 Pyramid = Tensor | list[Tensor] | tuple[Tensor, ...]
 DIELECTRIC_F0 = 0.04  # reflectance at normal incidence of dielectrics (metallic = 0)
@@ -390,6 +406,8 @@ def shade(
     lighting: ImageLighting | None = None,
     multiscatter: bool = False,
     masking: str | None = None,
+    specular: str = "split-sum",
+    samples: int = DEFAULT_SAMPLES,
 ) -> Tensor:
     r"""Deferred shading of a G-buffer with an environment map: a mirror, or PBR with material buffers.
 
@@ -444,11 +462,19 @@ def shade(
             (an equirect map; differentiable with respect to it, costly per call). With materials, ``source``
             must be ``"radial"``, ``lod`` ``"none"``, ``lookup`` ``"ours"`` and ``fresnel`` off (the roughness
             selects the prefiltered level; Fresnel is in the split sum).
-        multiscatter: add the multiple-scattering lobe (above); material buffers only.
+        multiscatter: add the multiple-scattering lobe (above), in either ``specular`` mode; material buffers
+            only.
         masking: the masking-shadowing term of the split-sum table made here when ``lighting`` is ``None``
             (:data:`~torchenv.light.microfacet.MASKING`; default ``"smith"``, height-correlated). A given
             ``lighting`` carries its table: choose the term where it is made (:func:`image_lighting`,
             :meth:`ShadingEnvironment.lighting`); giving both is an error.
+        specular: ``"split-sum"`` (the default: the prefiltered level of the roughness times ``F0 A + B``) or
+            ``"importance"``: ``samples`` GGX visible-normal samples per pixel, each read from the pyramid ``env``
+            (the pole-aware pyramid, or its prepared texture) at the level its density covers
+            (:func:`~torchenv.light.importance.importance_specular`; slower, keeps the view-dependent shape of
+            the lobe); the diffuse term is the split-sum's, and ``lighting`` is read for its irradiance only
+            (``None``: the SH irradiance of ``env``'s level 0, made here).
+        samples: ``N >= 1``, samples per pixel of ``specular="importance"`` (a fixed pattern: deterministic).
 
     Returns:
         ``(B, C, h, w)`` linear radiance in the compute dtype of the normals (float32 for half types).
@@ -474,15 +500,20 @@ def shade(
     bias, f0, base_color = _check_material(bias, f0, base_color)
     if masking is not None:
         check_masking(masking)
+    check_choice(specular, SPECULAR, "specular")
+    samples = check_size(samples, "samples")
     if albedo is not None or roughness is not None or metallic is not None:
         if masking is not None and lighting is not None:
             raise ValueError("masking chooses the split-sum table of the lighting made here; a given lighting has "
                              "its own: pass masking to image_lighting / ShadingEnvironment.lighting instead")
         return _shade_pbr(normal, mask, rays, env, source, lod, lookup, fresnel, base_color, background,
-                          albedo, roughness, metallic, lighting, bool(multiscatter), masking or "smith")
+                          albedo, roughness, metallic, lighting, bool(multiscatter), masking or "smith", specular,
+                          samples)
     if lighting is not None or multiscatter or masking is not None:
         raise ValueError("lighting, multiscatter and masking are used with material buffers (albedo, roughness, "
                          "metallic); none was given")
+    if specular != "split-sum":
+        raise ValueError(f"specular={specular!r} shades material buffers (albedo, roughness, metallic); none was given")
     kind = "cube" if source == "cube" else "equirect"
     if isinstance(env, PreparedTexture):
         if env.kind != kind:
@@ -533,7 +564,9 @@ class ImageLighting:
     * ``irradiance``: ``(B, C, K)`` SH coefficients of the diffuse irradiance ``E``
       (:func:`~torchenv.light.irradiance.irradiance_sh`), evaluated with :func:`~torchenv.light.sh.sh_eval`;
     * ``specular``: the GGX prefiltered levels (:class:`~torchenv.light.specular.PrefilteredSpecular`);
-    * ``lut``: the split-sum table ``(2, S, S)`` (:func:`~torchenv.light.brdf.brdf_lut`).
+    * ``lut``: the split-sum table ``(2, S, S)`` (:func:`~torchenv.light.brdf.brdf_lut`);
+    * ``masking``: the masking-shadowing term the table was made with (``"smith"`` unless said), which
+      ``specular="importance"`` also weighs its samples with, so both modes shade one BRDF.
 
     Make it with :func:`image_lighting` (or :meth:`ShadingEnvironment.lighting`, which keeps it), or from parts
     read back from a bake.
@@ -544,13 +577,15 @@ class ImageLighting:
         (torch.Size([1, 3, 9]), (0.0, 0.2), torch.Size([2, 16, 16]))
     """
 
-    __slots__ = ("irradiance", "specular", "lut")
+    __slots__ = ("irradiance", "specular", "lut", "masking")
 
     irradiance: Tensor
     specular: PrefilteredSpecular
     lut: Tensor
+    masking: str
 
-    def __init__(self, irradiance: Tensor, specular: PrefilteredSpecular, lut: Tensor) -> None:
+    def __init__(self, irradiance: Tensor, specular: PrefilteredSpecular, lut: Tensor,
+                 masking: str = "smith") -> None:
         check_float(irradiance, "irradiance")
         if irradiance.dim() != 3:
             raise ValueError(f"irradiance must be (B, C, K) SH coefficients, got shape {tuple(irradiance.shape)}")
@@ -562,7 +597,8 @@ class ImageLighting:
         if irradiance.shape[1] != specular.channels:
             raise ValueError(f"irradiance has {irradiance.shape[1]} channels, the specular levels "
                              f"{specular.channels}")
-        for name, value in (("irradiance", irradiance), ("specular", specular), ("lut", lut)):
+        check_masking(masking)
+        for name, value in (("irradiance", irradiance), ("specular", specular), ("lut", lut), ("masking", masking)):
             object.__setattr__(self, name, value)
 
     def __setattr__(self, name: str, value: object) -> None:
@@ -570,11 +606,11 @@ class ImageLighting:
 
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> ImageLighting:
         return ImageLighting(self.irradiance.to(device=device, dtype=dtype), self.specular.to(device, dtype),
-                             self.lut.to(device=device, dtype=dtype))
+                             self.lut.to(device=device, dtype=dtype), self.masking)
 
     def __repr__(self) -> str:
         return (f"ImageLighting(irradiance={tuple(self.irradiance.shape)}, specular={self.specular!r}, "
-                f"lut={tuple(self.lut.shape)})")
+                f"lut={tuple(self.lut.shape)}, masking={self.masking!r})")
 
 
 def image_lighting(equi: Tensor, order: int = 2, roughness: Sequence[float] = DEFAULT_ROUGHNESS,
@@ -588,7 +624,7 @@ def image_lighting(equi: Tensor, order: int = 2, roughness: Sequence[float] = DE
     check_masking(masking)
     dt = compute_dtype(equi)
     return ImageLighting(irradiance_sh(equi, order, window).to(dt), specular_prefilter(equi.to(dt), roughness),
-                         brdf_lut(lut_size, device=equi.device, dtype=dt, masking=masking))
+                         brdf_lut(lut_size, device=equi.device, dtype=dt, masking=masking), masking)
 
 
 def _material(x: object, name: str, channels: tuple[int, ...], b: int, h: int, w: int, like: Tensor) -> Tensor:
@@ -627,7 +663,8 @@ def _lut_lookup(lut: Tensor, nv: Tensor, rough: Tensor) -> tuple[Tensor, Tensor]
 
 def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fresnel: bool, base_color,
                background: bool, albedo, roughness, metallic, lighting: ImageLighting | None,
-               multiscatter: bool = False, masking: str = "smith") -> Tensor:
+               multiscatter: bool = False, masking: str = "smith", specular: str = "split-sum",
+               samples: int = DEFAULT_SAMPLES) -> Tensor:
     """The PBR branch of :func:`shade` (its docstring: the model)."""
     if source != "radial" or lod != "none" or lookup != "ours" or fresnel or base_color is not None:
         raise ValueError("material buffers shade with the prefiltered specular levels: they need source='radial', "
@@ -646,6 +683,9 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
         raise ValueError(f"environment batch {levels[0].shape[0]} does not match the G-buffer batch {b} (or 1)")
     if levels[0].device != n.device:
         raise ValueError(f"environment is on {levels[0].device} but the G-buffer on {n.device}")
+    if specular == "importance" and lighting is None:
+        return _shade_importance(n, m, v, env, levels, background, albedo, roughness, metallic,
+                                 irradiance_sh(levels[0].to(n.dtype)), samples, multiscatter, masking)
     if lighting is None:
         lighting = image_lighting(levels[0].to(n.dtype), masking=masking)
     elif not isinstance(lighting, ImageLighting):
@@ -655,6 +695,9 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
     c = lighting.specular.channels
     if lighting.specular.batch not in (1, b) or lighting.irradiance.shape[0] not in (1, b):
         raise ValueError(f"lighting batch {lighting.specular.batch} does not match the G-buffer batch {b} (or 1)")
+    if specular == "importance":
+        return _shade_importance(n, m, v, env, levels, background, albedo, roughness, metallic,
+                                 lighting.irradiance, samples, multiscatter, lighting.masking, lighting.lut)
     alb = _material(albedo, "albedo", (1, c), b, h, w, n)
     rough = _material(roughness, "roughness", (1,), b, h, w, n)
     rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
@@ -674,10 +717,10 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
     f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
     if multiscatter:
         single, multiple = multiple_scattering(f0, a_term, b_term)
-        specular = spec * single + irr * multiple
+        spec_term = spec * single + irr * multiple
     else:
-        specular = spec * torch.addcmul(b_term, f0, a_term)
-    surface = torch.addcmul(specular, alb * (1 - metal), irr)
+        spec_term = spec * torch.addcmul(b_term, f0, a_term)
+    surface = torch.addcmul(spec_term, alb * (1 - metal), irr)
     mm = m.unsqueeze(1)
     # The background reads level 0: the prepared atlas when it has the G-buffer's dtype, else the map.
     tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
@@ -686,6 +729,52 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
         behind = _lookup(tex0, "radial", v, "bilinear", None)
         # Zero or non-finite normals: see-through (the environment behind), as for the mirror.
         surface = torch.where(valid.unsqueeze(1), surface, behind)
+    out = surface * mm
+    if background:
+        out = out + behind * (1 - mm)
+    return out
+
+
+def _shade_importance(n: Tensor, m: Tensor, v: Tensor, env, levels: list[Tensor], background: bool, albedo,
+                      roughness, metallic, irradiance: Tensor, samples: int, multiscatter: bool = False,
+                      masking: str = "smith", lut: Tensor | None = None) -> Tensor:
+    """The ``specular="importance"`` branch of :func:`_shade_pbr`: the split-sum's diffuse term and
+    background, the specular from :func:`~torchenv.light.importance.importance_specular` over the pyramid, and
+    with ``multiscatter`` the split-sum's multiple-scattering lobe (``A``, ``B`` from ``lut``, or the table of
+    ``masking``)."""
+    b, h, w, _ = n.shape
+    c = levels[0].shape[1]
+    check_float(irradiance, "irradiance")
+    if irradiance.dim() != 3 or irradiance.shape[0] not in (1, b) or irradiance.shape[1] != c:
+        raise ValueError(f"irradiance must be (B or 1, C, K) = ({b}, {c}, K) like the environment, got shape "
+                         f"{tuple(irradiance.shape)}")
+    if irradiance.device != n.device:
+        raise ValueError(f"lighting is on {irradiance.device} but the G-buffer on {n.device}")
+    alb = _material(albedo, "albedo", (1, c), b, h, w, n)
+    rough = _material(roughness, "roughness", (1,), b, h, w, n)
+    rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
+    metal = _material(metallic, "metallic", (1,), b, h, w, n)
+    valid = (n != 0).any(-1)
+    cos_nv = (v * n).sum(-1)
+    nf = torch.where((cos_nv > 0).unsqueeze(-1), -n, n)  # back-facing normals flipped toward the eye
+    # The pyramid in the G-buffer's dtype: a prepared texture of another dtype is converted (and packed) here.
+    tex = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [t.to(n.dtype) for t in levels]
+    rough_map = rough.expand(b, 1, h, w)[:, 0]
+    s_term, t_term = importance_specular(tex, nf, -v, rough_map, samples, masking=masking)
+    irr = sh_eval(irradiance.to(n.dtype), nf)
+    f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
+    spec_term = torch.addcmul(t_term, f0, s_term)
+    if multiscatter:
+        table = brdf_lut(masking=masking, dtype=n.dtype, device=n.device) if lut is None else lut.to(n.dtype)
+        a_term, b_term = _lut_lookup(table, cos_nv.abs(), rough_map)
+        spec_term = spec_term + irr * multiple_scattering(f0, a_term, b_term)[1]
+    surface = torch.addcmul(spec_term, alb * (1 - metal), irr)
+    mm = m.unsqueeze(1)
+    tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
+    behind = None
+    if background or capturing_graph() or not bool(valid.all()):
+        behind = _lookup(tex0, "radial", v, "bilinear", None)
+        surface = torch.where(valid.unsqueeze(1), surface, behind)  # zero normals: see-through
     out = surface * mm
     if background:
         out = out + behind * (1 - mm)
@@ -855,6 +944,8 @@ class DeferredShading(nn.Module):
             (default ``"smith"``, height-correlated).
         multiscatter: the energy compensation of PBR shading (:func:`shade`); ``None`` (default): the
             environment's setting (:class:`ShadingEnvironment` ``multiscatter``), read at each forward.
+        specular, samples: as in :func:`shade`, for the forwards with material buffers; ``"importance"``
+            reads the prepared pole-aware pyramid (and the lighting's irradiance).
 
     Example:
         >>> from torchenv.render.raster import orbit_cameras, rasterize
@@ -881,9 +972,14 @@ class DeferredShading(nn.Module):
         lut_size: int = 64,
         multiscatter: bool | None = None,
         masking: str = "smith",
+        specular: str = "split-sum",
+        samples: int = DEFAULT_SAMPLES,
     ) -> None:
         super().__init__()
         from torchenv.light.sh import check_order
+
+        self.specular = check_choice(specular, SPECULAR, "specular")
+        self.samples = check_size(samples, "samples")
         from torchenv.light.specular import check_roughness_values
 
         self.sh_order = check_order(sh_order)
@@ -931,11 +1027,13 @@ class DeferredShading(nn.Module):
         multiscatter = self.env.multiscatter if self.multiscatter is None else self.multiscatter
         return shade(normal, mask, rays, env, self.source, self.lod, self.bias, self.lookup, self.fresnel,
                      self.f0, self.base_color, self.background, albedo=albedo, roughness=roughness,
-                     metallic=metallic, lighting=lit, multiscatter=multiscatter)
+                     metallic=metallic, lighting=lit, multiscatter=multiscatter, specular=self.specular,
+                     samples=self.samples)
 
     def extra_repr(self) -> str:
         return (f"source={self.source!r}, lod={self.lod!r}, bias={self.bias}, lookup={self.lookup!r}, "
-                f"fresnel={self.fresnel}, levels={len(self.pyramid)}")
+                f"fresnel={self.fresnel}, levels={len(self.pyramid)}, specular={self.specular!r}"
+                + (f", samples={self.samples}" if self.specular == "importance" else ""))
 
 
 class ShadePyramid(nn.Module):
@@ -995,3 +1093,45 @@ class ShadePbr(nn.Module):
         lit = ImageLighting(irradiance, PrefilteredSpecular(self.roughness_levels, tuple(levels)), lut)
         return shade(normal, mask, rays, levels[0], background=self.background, albedo=albedo,
                      roughness=roughness, metallic=metallic, lighting=lit, multiscatter=self.multiscatter)
+
+
+class ShadeImportance(nn.Module):
+    """PBR :func:`shade` with ``specular="importance"`` and the lighting as inputs, for export:
+    ``forward(normal, mask, rays, albedo, roughness, metallic, irradiance, levels)``.
+
+    ``irradiance`` ``(B, C, K)`` SH coefficients (the diffuse term), ``levels`` the pole-aware pyramid of the
+    map (a list, finest first; level 0, the map itself, is also the background). The ``samples`` directions are
+    a fixed pattern, constants of the graph; ``multiscatter`` and ``masking`` as in :func:`shade` (the table of
+    the multiple-scattering lobe is a constant too): ``torchenv.export.export_onnx(ShadeImportance(16), args, path)``
+    gives a graph with inputs ``normal, mask, rays, albedo, roughness, metallic, irradiance, levels_0, ...``.
+
+    Example:
+        >>> from torchenv.core.mip import pole_aware_pyramid
+        >>> equi = torch.rand(1, 3, 16, 32)
+        >>> n = torch.nn.functional.normalize(torch.randn(1, 3, 4, 4), dim=1)
+        >>> g = (n, torch.ones(1, 1, 4, 4), torch.randn(1, 4, 4, 3), torch.rand(1, 3, 4, 4), torch.rand(1, 1, 4, 4),
+        ...      torch.rand(1, 1, 4, 4))
+        >>> ShadeImportance(8)(*g, irradiance_sh(equi), pole_aware_pyramid(equi)).shape
+        torch.Size([1, 3, 4, 4])
+    """
+
+    def __init__(self, samples: int = DEFAULT_SAMPLES, background: bool = True, multiscatter: bool = False,
+                 masking: str = "smith") -> None:
+        super().__init__()
+        self.samples = check_size(samples, "samples")
+        self.background = bool(background)
+        self.multiscatter = bool(multiscatter)
+        self.masking = check_masking(masking)
+
+    def forward(self, normal: Tensor, mask: Tensor, rays: Tensor, albedo: Tensor, roughness: Tensor,
+                metallic: Tensor, irradiance: Tensor, levels: list[Tensor]) -> Tensor:
+        n, m, v = _gbuffer(normal, mask, rays)
+        lv = _as_levels(levels, check_equirect, "environment")
+        if lv[0].shape[0] not in (1, n.shape[0]):
+            raise ValueError(f"environment batch {lv[0].shape[0]} does not match the G-buffer batch {n.shape[0]}")
+        return _shade_importance(n, m, v, lv, lv, self.background, albedo, roughness, metallic, irradiance,
+                                 self.samples, self.multiscatter, self.masking)
+
+    def extra_repr(self) -> str:
+        return (f"samples={self.samples}, background={self.background}, multiscatter={self.multiscatter}, "
+                f"masking={self.masking!r}")
