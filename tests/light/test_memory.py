@@ -122,7 +122,9 @@ def test_sampler_and_shading_refused_under_limit() -> None:
         refused(lambda: s.sample(10**8), "100000000 samples")
         n = torch.tensor([0.0, 1.0, 0.0]).view(1, 3, 1, 1).expand(1, 3, 4, 4)
         rays = torch.tensor([0.0, -1.0, 0.0]).expand(1, 4, 4, 3)
-        refused(lambda: monte_carlo_shade(s, env, n, torch.ones(1, 1, 4, 4), rays, samples=10**8), "100000000 samples")
+        # shared draws are held for all pixels at once (independent ones are drawn per chunk: bounded memory)
+        refused(lambda: monte_carlo_shade(s, env, n, torch.ones(1, 1, 4, 4), rays, samples=10**8, independent=False),
+                "100000000 samples")
         out = monte_carlo_shade(s, env, n, torch.ones(1, 1, 4, 4), rays, samples=256,
                                 generator=torch.Generator().manual_seed(0))
         assert torch.isfinite(out).all()

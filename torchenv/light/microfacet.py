@@ -184,8 +184,10 @@ def sample_vndf(v_local: Tensor, alpha: Tensor | float, u1: Tensor, u2: Tensor) 
     vh = vh / torch.linalg.vector_norm(vh, dim=-1, keepdim=True).clamp_min(1e-30)
     hx, hy, hz = vh.unbind(-1)
     lensq = hx * hx + hy * hy
-    inv = torch.rsqrt(lensq.clamp_min(1e-30))
-    has = lensq > 0
+    # The tangent is built from (hx, hy) only where their length is well above rounding; a view within 1e-15 of the
+    # normal takes +x (any unit tangent is then orthogonal to within rounding), never an unnormalised tiny one.
+    has = lensq > 1e-30
+    inv = torch.rsqrt(torch.where(has, lensq, torch.ones_like(lensq)))
     t1 = torch.stack([torch.where(has, -hy * inv, torch.ones_like(hx)),
                       torch.where(has, hx * inv, torch.zeros_like(hx)), torch.zeros_like(hx)], -1)
     t2 = torch.linalg.cross(vh, t1)

@@ -205,6 +205,31 @@ class EnvironmentSampler:
         dirs[..., 2] = s * torch.sin(lon)
         return dirs, self._density.gather(1, texel).to(self._dtype)
 
+    @property
+    def density(self) -> Tensor:
+        """``(B, H * W)`` float64 density per unit solid angle of each texel (row-major, ``i * W + j``), the value
+        :meth:`pdf` returns inside it. Read-only: the sampler's own table, not a copy."""
+        return self._density
+
+    def texel(self, dirs: Tensor) -> Tensor:
+        """Row-major index ``i * W + j`` (int64, ``dirs``'s shape without the last axis) of the texel holding
+        each direction, by the rule :meth:`pdf` uses (so that a lookup of the map at these indices and the
+        density agree texel for texel). Zero-length and non-finite directions give some valid index: their
+        density is 0 in :meth:`pdf` only.
+
+        Example:
+            >>> EnvironmentSampler(torch.rand(1, 3, 2, 4)).texel(torch.tensor([[[0.0, 1.0, 0.0], [1.0, -1.0, 0.0]]]))
+            tensor([[0, 4]])
+        """
+        check_float(dirs, "dirs")
+        if dirs.shape[-1:] != (3,):
+            raise ValueError(f"dirs must be (..., 3), got shape {tuple(dirs.shape)}")
+        h, w = self._height, self._width
+        uv = dir_to_uv(dirs.detach())
+        j = (uv[..., 0] * w).floor().clamp(0, w - 1).to(torch.int64)
+        i = (uv[..., 1] * h).floor().clamp(0, h - 1).to(torch.int64)
+        return i * w + j
+
     def pdf(self, dirs: Tensor) -> Tensor:
         """Density per unit solid angle with which :meth:`sample` draws ``dirs`` (any directions, for MIS).
 
@@ -224,13 +249,11 @@ class EnvironmentSampler:
             raise ValueError(f"dirs batch {dirs.shape[0]} does not match the sampler's {self._batch} maps (nor is 1)")
         if dirs.device != self._device:
             raise ValueError(f"dirs is on {dirs.device} but the sampler is on {self._device}")
-        b, h, w = self._batch, self._height, self._width
+        b = self._batch
         dirs = dirs.detach().expand(b, *dirs.shape[1:])
-        uv = dir_to_uv(dirs)
-        j = (uv[..., 0] * w).floor().clamp(0, w - 1).to(torch.int64)
-        i = (uv[..., 1] * h).floor().clamp(0, h - 1).to(torch.int64)
+        texel = self.texel(dirs)
         d = dirs.to(compute_dtype(dirs))
         m = d.abs().amax(-1)
         valid = (m > 0) & (m < math.inf)  # NaN fails both
-        pdf = self._density.gather(1, (i * w + j).reshape(b, math.prod(i.shape[1:]))).reshape(i.shape)
+        pdf = self._density.gather(1, texel.reshape(b, math.prod(texel.shape[1:]))).reshape(texel.shape)
         return torch.where(valid, pdf, torch.zeros_like(pdf)).to(self._dtype)
