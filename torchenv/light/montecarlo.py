@@ -34,16 +34,20 @@ so the estimate is unbiased for the piecewise-constant map (no interpolation bet
 error is independent noise from pixel to pixel and averages out over an object (the mean over ``P`` pixels has
 ``1 / sqrt(P)`` of a pixel's error: mean energies converge with it). With ``independent=False`` all pixels of a
 map share the environment draws and the uniforms of the two lobes' draws: the error is then smooth across the
-image (neighbouring pixels err alike, as a low-frequency bias would look), and the environment is looked up once
-per draw instead of once per pixel and draw (about 1.4x faster).
+image (neighbouring pixels err alike, as a low-frequency bias would look), and the environment's draws and
+their lookups are made once per map instead of once per pixel. With a batch of maps, independent draws are made
+for every map of the sampler at each chunk and each pixel uses its own map's (a batch of one map wastes none).
 
 **Error.** The ``X_k`` of a pixel are independent and identically distributed, so the standard error of its
 estimate is ``sigma / sqrt(N)`` with ``sigma^2`` their variance: ``return_error=True`` also returns that
 estimate, ``sqrt(sum (X_k - mean)^2 / (N (N - 1)))`` per pixel and channel. The error falls as ``N^(-1/2)``:
 each 4x more samples gains 6.02 dB of PSNR, 10x gains 10 dB. Measured (``scripts/bench_mitsuba.py``,
-``docs/benchmarks.md``) on a sphere under the HDRI at 64 x 64 pixels, log-PSNR of one seed against an
-independent 2^16-sample image, r = 0.3 conductor: 2^8 samples 34 dB, 2^10 40 dB, 2^12 46 dB; so ``P`` dB needs
-about ``2^8 * 10^((P - 34) / 10)`` samples there (sharper lobes under brighter suns need more).
+``docs/benchmarks.md``) on a sphere of 64 x 64 pixels under a real sunset HDRI, r = 0.3 conductor, log-PSNR of
+one seed against an independent 2^14-sample image: 2^8 samples 46.3 dB, 2^10 52.5 dB, 2^12 57.3 dB (the last
+held back by the 2^14 image's own noise), the returned standard errors (rms 0.036, 0.018, 0.0087) matching the
+measured rms errors (0.037, 0.018, and 0.012 with that image's noise in it). So ``P`` dB needs about
+``2^8 * 4^((P - 46) / 6)`` samples there; sharper lobes under brighter suns need more, and the returned error
+says how far a given image is.
 
 **Gradients** (float64 ``gradcheck``): the samples and their densities and MIS weights are held fixed (detached)
 and the integrand ``L f (n.l)`` is differentiated, which is an unbiased estimate of the gradient of the integral
