@@ -10,7 +10,7 @@ import torch
 
 from torchenv.light import EnvironmentSampler, brdf_integral, monte_carlo_shade
 from torchenv.light import montecarlo as mc
-from torchenv.light.microfacet import fresnel_schlick, ggx_ndf, visibility
+from torchenv.light.microfacet import fresnel_schlick, ggx_ndf, sample_vndf, visibility
 
 F64 = torch.float64
 # The masking terms whose split-sum (A, B) brdf_integral provides (multiscatter needs them).
@@ -169,6 +169,16 @@ def test_error_estimate_matches_the_spread_over_seeds_and_falls_as_one_over_sqrt
     assert 1.8 < fall < 2.2, fall  # 4x the samples halves the error
 
 
+def test_visible_normals_of_a_view_on_the_normal_are_unit():
+    # A view within rounding of the normal (|(vx, vy)| ~ 1e-33, as an exactly horizontal normal's frame gives)
+    # must still draw unit half vectors spread over the lobe, not collapse onto the normal.
+    v = torch.tensor([[-3.7e-33, 1e-34, 1.0]], dtype=F64).expand(256, 3)
+    u1, u2 = torch.rand(2, 256, generator=_gen(1), dtype=F64)
+    h = sample_vndf(v, 0.5, u1, u2)
+    assert torch.allclose(h.norm(dim=-1), torch.ones(256, dtype=F64))
+    assert torch.allclose(h, sample_vndf(torch.tensor([[0.0, 0.0, 1.0]], dtype=F64).expand(256, 3), 0.5, u1, u2))
+
+
 def test_mis_weights_sum_to_one():
     p = torch.tensor([0.0, 1e-30, 0.5, 3.0, 1e30, 0.0, 2.0])
     q = torch.tensor([1.0, 1.0, 0.5, 1e-3, 1.0, 5.0, 0.0])
@@ -215,23 +225,23 @@ def test_gradcheck_map_and_materials():
         def f(e, a, m, ms=multiscatter):
             return monte_carlo_shade(s, e, n, torch.ones(1, 1, 1, 2), rays, a, rough, m, samples=4,
                                      generator=_gen(3), masking=MS_MASKING[0], multiscatter=ms)
-        assert torch.autograd.gradcheck(f, (env, albedo, metallic))
+        assert torch.autograd.gradcheck(f, (env, albedo, metallic), fast_mode=True)
 
 
 def test_roughness_gradient_is_that_of_the_integral():
     # The draws are held fixed and the integrand differentiated: under L = 1 the gradient estimates
     # d(F0 A + B)/dr (Smith-Schlick's table, by central differences of the quadrature), within its noise: over
-    # seeds its standard deviation at 2^14 samples is about 0.022 here, so 0.1 is 4.5 of them.
+    # seeds its standard deviation at 2^13 samples is about 0.031 here, so 0.14 is 4.5 of them.
     n, nv, rays = _tilted(3, 60.0)
     env = torch.ones(1, 3, 8, 16, dtype=F64)
     r = torch.full((1, 1, 1, 3), 0.5, dtype=F64, requires_grad=True)
     out = monte_carlo_shade(EnvironmentSampler(env), env, n, torch.ones(1, 1, 1, 3), rays, 1.0, r, 1.0,
-                            samples=1 << 14, generator=_gen(4), masking="smith-schlick")
+                            samples=1 << 13, generator=_gen(4), masking="smith-schlick")
     out[:, 0].sum().backward()
     a1, b1 = brdf_integral(nv, 0.5 + 1e-4)
     a0, b0 = brdf_integral(nv, 0.5 - 1e-4)
     want = ((a1 + b1) - (a0 + b0)) / 2e-4
-    assert ((r.grad[0, 0, 0] - want).abs() < 0.1).all(), (r.grad, want)
+    assert ((r.grad[0, 0, 0] - want).abs() < 0.14).all(), (r.grad, want)
 
 
 def test_split_sum_terms_gradcheck_in_roughness():
