@@ -49,13 +49,18 @@ measured rms errors (0.037, 0.018, and 0.012 with that image's noise in it). So 
 ``2^8 * 4^((P - 46) / 6)`` samples there; sharper lobes under brighter suns need more, and the returned error
 says how far a given image is.
 
-**Gradients** (float64 ``gradcheck``): the samples and their densities and MIS weights are held fixed (detached)
-and the integrand ``L f (n.l)`` is differentiated, which is an unbiased estimate of the gradient of the integral
-with respect to the map's texels and the materials (the weights sum to one at every fixed direction). The
-compensation's ``(A, B)`` are differentiated in roughness by central differences of the quadrature (``n.v`` is
-held fixed). The sampler is built from the map's values and keeps no graph.
+**Gradients**: the samples and their densities and MIS weights are held fixed (detached) and the integrand
+``L f (n.l)`` is differentiated, which is an unbiased estimate of the gradient of the integral with respect to
+the map's texels and the materials (the weights sum to one at every fixed direction). With respect to the map,
+albedo and metallic the draws do not move, so this is the exact derivative of the estimate (float64
+``gradcheck``, with and without ``multiscatter``). The visible-normal draws move with the roughness, and through
+the stored map's texel edges the estimate jumps with them; the roughness gradient is therefore the unbiased
+fixed-draw estimate, not the derivative of the noisy image (tested against the quadrature's). The compensation's
+``(A, B)`` are differentiated in roughness by central differences of the quadrature (``n.v`` is held fixed). The
+sampler is built from the map's values and keeps no graph.
 
-It is a reference, not a fast path: the cost is ``3N`` lookups per pixel.
+It is a reference, not a fast path: ``3N`` lookups per pixel (``2N`` where the diffuse-like weight is zero and
+no gradient is asked for).
 """
 
 from __future__ import annotations
