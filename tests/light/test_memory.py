@@ -83,7 +83,8 @@ def test_specular_refused_under_limit() -> None:
         refused(lambda: SpecularPrefilter()(x), "(10000000, 3, 4, 8)")
         refused(lambda: check_prefilter_size((1, 3, 4096, 8192)), "(1, 3, 4096, 8192)")
         check_prefilter_size((1, 3, 64, 128))
-        assert len(SpecularPrefilter()(torch.rand(2, 3, 32, 64)).levels) == 6
+        from torchenv.light.specular import DEFAULT_ROUGHNESS
+        assert len(SpecularPrefilter()(torch.rand(2, 3, 32, 64)).levels) == len(DEFAULT_ROUGHNESS)
     """)
 
 

@@ -23,7 +23,7 @@ from torchenv.light.specular import (
     specular_sample,
 )
 from torchenv.testing import assert_same_lookup
-from torchenv.testing.ggx import EDGES, SUN, reference_specular, sample_directions, sun_sky_map
+from torchenv.testing.ggx import EDGES, SUN, reference_specular, sample_directions, sun_sky, sun_sky_map
 from torchenv.testing.reference import psnr
 
 F64 = torch.float64
@@ -32,11 +32,20 @@ F64 = torch.float64
 
 
 def test_reference_converged() -> None:
-    d = sample_directions()[::37]
-    for r in (0.2, 1.0):
+    d = torch.cat([sample_directions()[::37], sample_directions()[-16:]])  # the sun and around it, too
+    for r in (0.025, 0.2, 1.0):
         a = reference_specular(d, r)
-        b = reference_specular(d, r, n_psi=192, n_phi=256, n_sun=48)
+        b = reference_specular(d, r, n_psi=192, n_phi=256, n_sun=48, degree=700)
         assert float(((a - b).abs() / b.abs().clamp_min(1)).max()) < 1e-6, r
+
+
+def test_reference_mirror_limit() -> None:
+    """A lobe of 1e-6 rad reads the radiance itself (to (width / sun width)^2 ~ 1e-8), sun included: the lobe far
+    narrower than the sun, where a quadrature about the sun's centre misses it beside the centre."""
+    d = sample_directions()
+    want = sun_sky(d)
+    assert float((reference_specular(d, 1e-3) - want).abs().max()) <= 1e-6 * float(want.max())
+    assert float((reference_specular(d, 0.0) - want).abs().max()) <= 1e-12 * float(want.max())
 
 
 def test_reference_constant() -> None:
@@ -141,15 +150,19 @@ def _assert_in_range(x: torch.Tensor, levels: tuple[torch.Tensor, ...], tol: flo
         assert (lvl.amax((1, 2, 3)) <= hi + slack).all(), (k, lvl.amax((1, 2, 3)), hi)
 
 
+# Every other default level, 0 and 1 included: the span of the defaults at half the cost of 45 sizes.
+_RANGE_ROUGHNESS = DEFAULT_ROUGHNESS[::2]
+
+
 @pytest.mark.parametrize("h", [*range(4, 41), 48, 64, 96, 128])
 def test_levels_within_map_range(h: int) -> None:
     """A normalised positive weighted mean stays within the map's range, at every size and stored roughness:
     next to a one-texel sun a band-limited kernel rang to -613 at H = 8 (true value >= 1)."""
     x = _sharp_batch(h, F64)
-    p = specular_prefilter(x)  # every default roughness; min_height is capped at H
+    p = specular_prefilter(x, _RANGE_ROUGHNESS)  # min_height is capped at H
     _assert_in_range(x, p.levels, 1e-12)
     # Each batch entry is the map filtered alone.
-    alone = specular_prefilter(x[:1]).levels
+    alone = specular_prefilter(x[:1], _RANGE_ROUGHNESS).levels
     for a, b in zip(p.levels, alone, strict=True):
         assert torch.allclose(a[:1], b, rtol=0, atol=1e-9)
 
@@ -192,7 +205,12 @@ def test_interpolation_between_levels() -> None:
     p = specular_prefilter(x, (0.0, 0.4, 1.0))
     d = torch.randn(1, 6, 5, 3, generator=torch.Generator().manual_seed(7))
     lo, hi = specular_sample(p, d, 0.4), specular_sample(p, d, 1.0)
-    assert torch.allclose(specular_sample(p, d, 0.7), 0.5 * (lo + hi), atol=1e-6)
+    # The weight is linear in s(r) = log(r^2 + 0.01): at r = 0.7, t = log(0.5 / 0.17) / log(1.01 / 0.17).
+    t = math.log(0.5 / 0.17) / math.log(1.01 / 0.17)
+    assert abs(t - 0.6054) < 1e-4
+    assert torch.allclose(specular_sample(p, d, 0.7), (1 - t) * lo + t * hi, atol=1e-6)
+    mid = math.sqrt(math.sqrt(0.17 * 1.01) - 0.01)  # halfway in s
+    assert torch.allclose(specular_sample(p, d, mid), 0.5 * (lo + hi), atol=1e-6)
     r = torch.tensor([0.0, 0.2, 0.4, 0.55, 0.7, 1.0]).view(1, 6, 1).expand(1, 6, 5)
     got = specular_sample(p, d, r)
     for i, v in enumerate(r[0, :, 0].tolist()):

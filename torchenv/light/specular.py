@@ -72,19 +72,28 @@ from torchenv.light.sh import scale_pow2
 
 __all__ = [
     "DEFAULT_ROUGHNESS",
+    "LEVEL_ALPHA0",
     "PrefilteredSpecular",
     "SpecularPrefilter",
     "specular_prefilter",
     "specular_sample",
     "SpecularSample",
     "ggx_lobe_half_width",
+    "level_variable",
     "specular_level_sizes",
     "check_roughness_values",
     "check_unit_range",
     "check_prefilter_size",
 ]
 
-DEFAULT_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+# The interpolation variable of the levels: s(r) = log(alpha + LEVEL_ALPHA0), alpha = r^2. Above r = 0.1 it is the
+# log of the lobe's width (a lobe of a given relative width change alters the result alike at every width); below,
+# the floor: lobes narrower than about 0.7 degrees (a texel of a 256-row map) differ little from the map itself.
+LEVEL_ALPHA0 = 0.01
+# Uniform in s (s_k = s(0) + k (s(1) - s(0)) / 14), rounded to 3 decimals: every r in [0, 1] is then as accurate
+# as a stored level (module docstring).
+DEFAULT_ROUGHNESS = (0.0, 0.062, 0.097, 0.13, 0.165, 0.205, 0.25, 0.301, 0.36, 0.429, 0.51, 0.605, 0.716, 0.846,
+                     1.0)
 _TABLE_BUDGET = 1 << 25  # kernel samples of one level (output rows / 2 x source rows x source columns / 2)
 _CHUNK = 1 << 22  # kernel samples evaluated per pass (float64 temporaries of about 32 MB each)
 
@@ -497,7 +506,7 @@ def check_prefilter_size(shape: Sequence[int], roughness: Sequence[float] = DEFA
         ...     check_prefilter_size((10**7, 3, 512, 1024))
         ... except ValueError as e:
         ...     print(str(e).split(" of memory")[0])
-        the specular prefilter of a (10000000, 3, 512, 1024) map needs about 545023.4 GiB
+        the specular prefilter of a (10000000, 3, 512, 1024) map needs about 804304.5 GiB
     """
     if len(shape) != 4 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in shape) \
             or shape[2] < 1 or shape[3] != 2 * shape[2]:
@@ -579,11 +588,12 @@ def specular_sample(prefiltered: PrefilteredSpecular, dirs: Tensor, roughness: T
     r"""``P_r`` along directions: bilinear lookups of the two stored levels nearest to ``r``, lerped.
 
     With stored values ``r_0 < ... < r_n``, ``r`` is clamped to ``[r_0, r_n]``; for ``r_k <= r <= r_{k+1}``,
-    ``P = (1 - t) P_k + t P_{k+1}``, ``t = (r - r_k) / (r_{k+1} - r_k)``; each ``P_k`` is
-    :func:`~torchenv.core.sampling.radial_sample` (bilinear, seamless, across the poles). Differentiable with
-    respect to the levels and to a roughness tensor (piecewise linear). It is one trilinear
-    :func:`~torchenv.core.sampling.radial_sample` into the atlas of the levels with the fractional level
-    ``k + t`` (so the fused CPU kernel serves it); exports to ONNX.
+    ``P = (1 - t) P_k + t P_{k+1}``, ``t = (s(r) - s(r_k)) / (s(r_{k+1}) - s(r_k))`` with
+    ``s(r) = log(r^2 + 0.01)`` (:func:`level_variable`: the log of the lobe's width, floored at about a texel of
+    a 256-row map); each ``P_k`` is :func:`~torchenv.core.sampling.radial_sample` (bilinear, seamless, across
+    the poles). Differentiable with respect to the levels and to a roughness tensor (piecewise smooth). It is one
+    trilinear :func:`~torchenv.core.sampling.radial_sample` into the atlas of the levels with the fractional
+    level ``k + t`` (so the fused CPU kernel serves it); exports to ONNX.
 
     Args:
         prefiltered: the levels (:func:`specular_prefilter`), batch 1 or ``B``.
@@ -610,32 +620,43 @@ def specular_sample(prefiltered: PrefilteredSpecular, dirs: Tensor, roughness: T
     tex = prefiltered.texture()
     if len(values) == 1:
         return radial_sample(tex, dirs)
-    if not isinstance(rough, Tensor):
-        return radial_sample(tex, dirs, "linear-mipmap-linear", lod=_level_index(rough, values))
     return radial_sample(tex, dirs, "linear-mipmap-linear", lod=_level_index(rough, values))
 
 
-def _level_index(r, values: tuple[float, ...]):
-    """The fractional level ``k + t`` of roughness ``r`` (``r_k <= r <= r_{k+1}``, ``t`` the lerp weight).
+def level_variable(roughness):
+    """``s(r) = log(r^2 + LEVEL_ALPHA0)``: the variable in which :func:`specular_sample` interpolates linearly
+    between stored levels (a number for a number, a tensor for a tensor; increasing, smooth, finite on ``[0, 1]``).
 
-    Equally spaced values: one multiply-add (the lookup clamps the level to the stored range). Otherwise, eagerly,
-    the interval from ``bucketize``; in graphs (no ``bucketize`` in ONNX) the sum of each interval's clamped ramp.
-    All are differentiable in ``r`` (piecewise linear).
+    Example:
+        >>> round(level_variable(1.0) - level_variable(0.0), 4)   # log(101): the range of the default levels
+        4.6151
     """
-    steps = [hi - lo for lo, hi in zip(values, values[1:], strict=False)]
+    if isinstance(roughness, Tensor):
+        return torch.log(roughness * roughness + LEVEL_ALPHA0)
+    return math.log(float(roughness) ** 2 + LEVEL_ALPHA0)
+
+
+def _level_index(r, values: tuple[float, ...]):
+    """The fractional level ``k + t`` of roughness ``r``: ``r_k <= r <= r_{k+1}``, ``t`` linear in
+    :func:`level_variable` (``t = (s(r) - s(r_k)) / (s(r_{k+1}) - s(r_k))``).
+
+    Eagerly, the interval from ``bucketize``; in graphs (no ``bucketize`` in ONNX) the sum of each interval's
+    clamped ramp. Both are differentiable in ``r`` (piecewise smooth) and clamp to the stored range.
+    """
+    sv = [level_variable(v) for v in values]
+    steps = [hi - lo for lo, hi in zip(sv, sv[1:], strict=False)]
+    x = level_variable(r)
     if not isinstance(r, Tensor):
-        return float(sum(min(max((r - lo) / st, 0.0), 1.0) for lo, st in zip(values, steps, strict=False)))
-    if max(steps) - min(steps) <= 1e-9 * max(steps):
-        return (r - values[0]) * (1.0 / steps[0])
+        return float(sum(min(max((x - lo) / st, 0.0), 1.0) for lo, st in zip(sv, steps, strict=False)))
     if not capturing_graph():
         inner = torch.tensor(values[1:-1], dtype=r.dtype, device=r.device)
         k = torch.bucketize(r.detach().contiguous(), inner, right=True)
-        base = torch.tensor(values[:-1], dtype=r.dtype, device=r.device)
+        base = torch.tensor(sv[:-1], dtype=r.dtype, device=r.device)
         inv = torch.tensor([1.0 / st for st in steps], dtype=r.dtype, device=r.device)
-        return k.to(r.dtype) + ((r - base[k]) * inv[k]).clamp(0.0, 1.0)
+        return k.to(r.dtype) + ((x - base[k]) * inv[k]).clamp(0.0, 1.0)
     out = None
-    for lo, st in zip(values, steps, strict=False):
-        ramp = ((r - lo) * (1.0 / st)).clamp(0.0, 1.0)
+    for lo, st in zip(sv, steps, strict=False):
+        ramp = ((x - lo) * (1.0 / st)).clamp(0.0, 1.0)
         out = ramp if out is None else out + ramp
     return out
 

@@ -11,6 +11,7 @@ check it by doubling them).
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -55,11 +56,69 @@ def ggx_weight(c: torch.Tensor, alpha: float) -> torch.Tensor:
     return a2 / (math.pi * q * q) * c.clamp_min(0)
 
 
+def _legendre(degree: int, t: torch.Tensor) -> torch.Tensor:
+    """``(degree + 1, *t.shape)``: ``P_0(t) ... P_degree(t)`` by the three-term recurrence (stable for |t| <= 1)."""
+    out = [torch.ones_like(t), t]
+    for n in range(1, degree):
+        out.append(((2 * n + 1) * t * out[n] - n * out[n - 1]) / (n + 1))
+    return torch.stack(out[: degree + 1])
+
+
+def _pieces(edges: np.ndarray, nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gauss-Legendre nodes and weights of ``nodes`` points on each piece between consecutive ``edges``."""
+    x, w = np.polynomial.legendre.leggauss(nodes)
+    lo, hi = edges[:-1, None], edges[1:, None]
+    return (torch.tensor(((x + 1) / 2 * (hi - lo) + lo).ravel(), dtype=F64),
+            torch.tensor((w / 2 * (hi - lo)).ravel(), dtype=F64))
+
+
+@functools.lru_cache(maxsize=4)
+def _sun_coefficients(nodes: int, degree: int) -> torch.Tensor:
+    """``2 pi int exp(kappa (t - 1)) P_n(t) dt``, ``n <= degree``: in ``u = 1 - t`` on 48 pieces ``1 / kappa``
+    long (``exp(-48)``: nothing is left beyond)."""
+    u, wu = _pieces(np.arange(49) / SUN_KAPPA, nodes)
+    return 2 * math.pi * _legendre(degree, 1 - u) @ (torch.exp(-SUN_KAPPA * u) * wu)
+
+
+def _sun_term(r: torch.Tensor, alpha: float, nodes: int = 24, degree: int = 512) -> torch.Tensor:
+    """``int sun(l) w(R . l) dl / int w(R . l) dl`` ``(P,)`` for unit ``r (P, 3)``, by Funk-Hecke.
+
+    Both the vMF sun and the GGX weight are zonal (functions of one angle), so their spherical convolution is
+    ``sum_n (2n + 1) / (4 pi) S_n W_n P_n(SUN . R)`` with each kernel's Legendre coefficients ``2 pi int f P_n``:
+    a 1-D quadrature of each kernel in its own variable, exact however narrow the lobe is against the sun (a
+    tensor grid about the sun cannot resolve a lobe of a few 1e-4 rad beside its centre). The sun's coefficients
+    fall as ``exp(-n^2 / (2 kappa))``: 1e-19 at ``degree = 512``. The lobe in its angle ``t`` on pieces that
+    start at an eighth of its half width, double, and are at most 0.01 rad long (a twelfth of ``P_512``'s period).
+    """
+    cuts = set(np.arange(0.0, math.pi / 2, 0.01).tolist()) | {math.pi / 2}
+    b = 1.287 * alpha / 8  # an eighth of the lobe's half width (small alpha)
+    while b < math.pi / 2:
+        cuts.add(b)
+        b *= 2
+    t, wt = _pieces(np.array(sorted(cuts)), nodes)
+    s2 = torch.sin(t / 2) ** 2
+    q = s2 + (1 - s2) * (alpha * alpha)  # (R.h)^2 (alpha^2 - 1) + 1 without cancellation at small alpha
+    w = (alpha * alpha) / (math.pi * q * q) * torch.cos(t) * torch.sin(t) * wt
+    # One recurrence for the lobe's nodes and the directions.
+    p = _legendre(degree, torch.cat([torch.cos(t), (r @ SUN).clamp(-1.0, 1.0)]))
+    lobe_c = 2 * math.pi * p[:, : len(t)] @ w
+    n = torch.arange(degree + 1, dtype=F64)
+    coef = (2 * n + 1) / (4 * math.pi) * _sun_coefficients(nodes, degree) * lobe_c / lobe_c[0]
+    return SUN_PEAK * (coef @ p[:, len(t):])
+
+
 def reference_specular(dirs: torch.Tensor, roughness: float, n_psi: int = 96, n_phi: int = 128,
-                       n_sun: int = 24) -> torch.Tensor:
-    """Float64 ``P_r`` ``(P, 3)`` of :func:`sun_sky` along unit directions ``(P, 3)`` (module docstring)."""
-    alpha = roughness * roughness
+                       n_sun: int = 24, degree: int = 512) -> torch.Tensor:
+    """Float64 ``P_r`` ``(P, 3)`` of :func:`sun_sky` along unit directions ``(P, 3)`` (module docstring).
+
+    ``n_psi`` x ``n_phi`` nodes for the sky, ``n_sun`` Gauss-Legendre nodes per piece and Legendre ``degree`` for
+    the sun. Roughness 0 is :func:`sun_sky` itself.
+    """
     r = dirs.to(F64)
+    r = r / r.norm(dim=-1, keepdim=True)
+    if roughness == 0:
+        return sun_sky(r)
+    alpha = roughness * roughness
     t, b = _frame(r)
     # Sky (and the normaliser): psi in [0, atan(1 / alpha)] is the upper hemisphere of R.
     psi, wpsi = _gl(n_psi, 0.0, math.atan(1.0 / alpha))
@@ -72,21 +131,8 @@ def reference_specular(dirs: torch.Tensor, roughness: float, n_psi: int = 96, n_
                                                   + torch.sin(phi)[None, :, None, None] * b)
     norm = wt.sum() * n_phi
     sky = (smooth_env(l_dirs) * wt[:, None, None, None]).sum((0, 1))  # (P, 3)
-    # Sun: polar coordinates about SUN, u = 1 - cos in pieces.
-    cuts = [0.0, 1 / SUN_KAPPA, 4 / SUN_KAPPA, 16 / SUN_KAPPA, 64 / SUN_KAPPA]
-    su, sb = _frame(SUN[None])
-    total = torch.zeros(r.shape[0], dtype=F64)
-    for lo, hi in zip(cuts[:-1], cuts[1:], strict=True):
-        u, wu = _gl(n_sun, lo, min(hi, 2.0))
-        cs = 1 - u
-        ss = torch.sqrt((u * (2 - u)).clamp_min(0))
-        ld = cs[:, None, None] * SUN + ss[:, None, None] * (torch.cos(phi)[None, :, None] * su
-                                                           + torch.sin(phi)[None, :, None] * sb)  # (n, phi, 3)
-        c = ld.reshape(-1, 3) @ r.T  # (n * phi, P)
-        w = ggx_weight(c, alpha).reshape(n_sun, n_phi, -1)
-        total = total + (w * (torch.exp(-SUN_KAPPA * u) * wu)[:, None, None]).sum((0, 1)) * (2 * math.pi / n_phi)
-    sun = SUN_PEAK * total[:, None] * torch.tensor([1.0, 0.9, 0.8], dtype=F64)
-    return (sky + sun) / norm
+    sun = _sun_term(r, alpha, n_sun, degree)[:, None] * torch.tensor([1.0, 0.9, 0.8], dtype=F64)
+    return sky / norm + sun
 
 
 def sun_sky_map(height: int) -> torch.Tensor:
