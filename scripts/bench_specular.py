@@ -1,6 +1,6 @@
 """Benchmark: GGX prefiltered specular, time and error against float64 quadrature for the method's settings.
 
-    python scripts/bench_specular.py            # about a minute on 2 cores
+    python scripts/bench_specular.py            # a few minutes on 2 cores
     python scripts/bench_specular.py --quick    # fewer settings and repetitions (a smoke test)
 
 Writes ``docs/specular_bench.json`` and the speed-versus-accuracy chart ``docs/specular_chart.png``.
@@ -10,9 +10,14 @@ Writes ``docs/specular_bench.json`` and the speed-versus-accuracy chart ``docs/s
   ``P_r``, at a 12 x 24 grid of the sphere, both poles, the seam and directions around the sun.
 * Error: PSNR (peak: the largest reference value) of :func:`specular_sample` at r = 0.2, 0.5 and 1.0 stored as
   levels (the worst of the three is charted), for settings ``texels`` (output texels per lobe half width) x
-  ``source_texels``; and, at the defaults, at r = 0.33, 0.53, 0.73 *between* stored levels for 6, 11 and 21 levels
-  (the linear interpolation's own error).
-* Time: the full :class:`SpecularPrefilter` (six default levels) of the map, first call (kernel tables built;
+  ``source_texels``.
+* Any roughness: PSNR of the default ``SpecularPrefilter()`` at r = 0 to 1 in steps of 0.025 and at the midpoints
+  (in the interpolation variable) between its levels, for the default levels and for the former six
+  (0, 0.2, ..., 1, linear in r), with the bar of ``tests/light/test_specular_roughness.py``: the worse of the two
+  stored levels around r, less 2 dB. Their costs side by side: levels, stored texels, kernel-table entries, the
+  memory estimate, the prefilter's time (first call and warm) and the lookup's time (512 x 512 directions, a
+  roughness per pixel).
+* Time: the full :class:`SpecularPrefilter` (the default levels) of the map, first call (kernel tables built;
   FFT/BLAS warmed on a tiny map) and then warm (median of interleaved rounds), on 2 threads.
 * Brute force: ``P_r`` at the same directions by direct summation over all 512 x 1024 texels (solid-angle weights,
   no pyramid, no FFT); its time is measured per direction and scaled to the texels of the default levels
@@ -38,9 +43,15 @@ from bench_mip import interleaved_times, median  # noqa: E402
 
 from torchenv._runtime import clear_caches  # noqa: E402
 from torchenv.core.geometry import equirect_dirs, equirect_texel_solid_angle  # noqa: E402
+from torchenv.core.sampling import radial_sample  # noqa: E402
 from torchenv.light.specular import (  # noqa: E402
     DEFAULT_ROUGHNESS,
+    LEVEL_ALPHA0,
+    PrefilteredSpecular,
     SpecularPrefilter,
+    _prefilter_bytes,
+    _table_samples,
+    level_variable,
     specular_level_sizes,
     specular_sample,
 )
@@ -48,6 +59,7 @@ from torchenv.testing import ggx as REF  # noqa: E402
 from torchenv.testing.reference import psnr  # noqa: E402
 
 ROUGH = (0.2, 0.5, 1.0)
+OLD_DEFAULT = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)  # the former default: six levels, linear in r
 
 
 def errors(p, dirs: torch.Tensor, refs: dict) -> dict:
@@ -59,6 +71,15 @@ def errors(p, dirs: torch.Tensor, refs: dict) -> dict:
                        "psnr_poles_seam_db": psnr(got[REF.EDGES], ref[REF.EDGES], peak=peak),
                        "max_abs_err_over_peak": float((got - ref).abs().max()) / peak}
     return out
+
+
+def old_rule(p: PrefilteredSpecular, k: int, r: float) -> torch.Tensor:
+    """The former lookup: levels ``k`` and ``k + 1`` read bilinearly and lerped linearly in ``r``."""
+    lo, hi = p.roughness[k], p.roughness[k + 1]
+    t = min(max((r - lo) / (hi - lo), 0.0), 1.0)
+    d = REF.sample_directions().float().view(1, 1, -1, 3)
+    a, b = (radial_sample(p.levels[i], d)[0, :, 0].T.double() for i in (k, k + 1))
+    return (1 - t) * a + t * b
 
 
 def brute_force(equi: torch.Tensor, dirs: torch.Tensor, roughness: float) -> torch.Tensor:
@@ -77,8 +98,9 @@ def brute_force(equi: torch.Tensor, dirs: torch.Tensor, roughness: float) -> tor
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     height = 256 if args.quick else 512
     repeat = 2 if args.quick else 5
     equi = REF.sun_sky_map(height).float()
@@ -122,17 +144,65 @@ def main() -> None:
     print(f"brute force: {per_dir_s * 1e3:.2f} ms/direction, ~{per_dir_s * texels:.1f} s for the default levels, "
           f"worst PSNR {brute['worst_psnr_db']:.1f} dB", flush=True)
 
-    # Interpolation between stored levels (defaults texels=2, source_texels=6): error at r between levels.
-    interp = {}
-    mids = (0.33, 0.53, 0.73)  # between the stored values of all three sets
-    mid_refs = {r: (refs[r] if r in refs else REF.reference_specular(dirs, r)) for r in mids}
-    level_sets = {"6 levels (default)": DEFAULT_ROUGHNESS, "11 levels (step 0.1)": tuple(i / 10 for i in range(11)),
-                  "21 levels (step 0.05)": tuple(i / 20 for i in range(21))}
+    # Any roughness: the default levels against the former six, at every r.
+    ref_cache = {r: refs[r] for r in ROUGH}
+
+    def ref(r: float) -> torch.Tensor:
+        key = round(r, 9)
+        if key not in ref_cache:
+            ref_cache[key] = REF.reference_specular(dirs, r)
+        return ref_cache[key]
+
+    sweep_r = [round(0.025 * i, 9) for i in range(41)]
+    level_sets = {"default": DEFAULT_ROUGHNESS, "old_default": OLD_DEFAULT}
+    sweep, costs = {}, {}
+    grid = torch.randn(1, 512, 512, 3, generator=torch.Generator().manual_seed(0))
+    rough_map = torch.rand(1, 512, 512, generator=torch.Generator().manual_seed(1))
     for name, values in level_sets.items():
-        p = SpecularPrefilter(values)(equi)
-        interp[name] = {str(r): errors(p, dirs, {r: mid_refs[r]})[str(r)]["psnr_db"] for r in mids}
-        print(f"interpolated, {name}: " + ", ".join(f"r={r}: {v:.1f} dB" for r, v in interp[name].items()),
-              flush=True)
+        module = SpecularPrefilter(values)
+        clear_caches()
+        t = time.perf_counter()
+        p = module(equi)
+        first = time.perf_counter() - t
+        warm = interleaved_times({"p": lambda m=module: m(equi)}, repeat)["p"]
+        look = interleaved_times({"l": lambda p=p: specular_sample(p, grid, rough_map)}, repeat)["l"]
+        sizes = [specular_level_sizes(height, r) for r in values]
+        costs[name] = {"roughness": list(values), "levels": len(values),
+                       "sizes": [[ho, 2 * ho] for ho, _ in sizes], "source_heights": [hs for _, hs in sizes],
+                       "stored_texels_besides_the_map": sum(2 * ho * ho for (ho, _), r in
+                                                            zip(sizes, values, strict=True) if r > 0),
+                       "kernel_table_entries": sum(_table_samples(ho, hs) for (ho, hs), r in
+                                                   zip(sizes, values, strict=True) if r > 0),
+                       "memory_estimate_mib": _prefilter_bytes(3, height, values, sizes, 4, 4) / 2**20,
+                       "prefilter_first_call_s": first, "prefilter_warm_s": median(warm),
+                       "lookup_512x512_s": median(look)}
+        if name == "old_default":  # its former lookup: the level index a multiply-add of r
+            old_look = interleaved_times({"l": lambda p=p: radial_sample(p.texture(), grid, "linear-mipmap-linear",
+                                                                         lod=rough_map * 5.0)}, repeat)["l"]
+            costs[name]["lookup_512x512_linear_in_r_s"] = median(old_look)
+        s_vals = [level_variable(v) for v in values]
+        mids = [math.sqrt(math.exp((a + b) / 2) - LEVEL_ALPHA0) for a, b in zip(s_vals, s_vals[1:], strict=False)]
+        if name == "old_default":  # its own rule: linear in r
+            mids = [(a + b) / 2 for a, b in zip(values, values[1:], strict=False)]
+        stored = [errors(p, dirs, {v: ref(v)})[str(v)]["psnr_db"] for v in values]
+        rows_r = []
+        for r in sorted(set(sweep_r) | set(mids)):
+            k = min(max(i for i, v in enumerate(values) if v <= r + 1e-12), len(values) - 2)
+            if name == "old_default":
+                db = psnr(old_rule(p, k, r), ref(r), peak=float(ref(r).max()))
+            else:
+                db = errors(p, dirs, {r: ref(r)})[str(r)]["psnr_db"]
+            rows_r.append({"r": r, "psnr_db": db, "bar_db": min(stored[k], stored[k + 1]) - 2.0,
+                           "midpoint": r in mids})
+        sweep[name] = {"stored_psnr_db": dict(zip(map(str, values), stored, strict=True)), "rows": rows_r,
+                       "worst_psnr_db": min(x["psnr_db"] for x in rows_r),
+                       "worst_stored_psnr_db": min(stored[1:]),
+                       "worst_margin_db": min(x["psnr_db"] - x["bar_db"] for x in rows_r)}
+        c = costs[name]
+        print(f"{name}: {len(values)} levels, {c['stored_texels_besides_the_map']} texels, first {first:.2f} s, "
+              f"warm {c['prefilter_warm_s']:.2f} s, lookup {c['lookup_512x512_s'] * 1e3:.1f} ms; sweep worst "
+              f"{sweep[name]['worst_psnr_db']:.1f} dB, worst stored {sweep[name]['worst_stored_psnr_db']:.1f} dB, "
+              f"worst margin to the bar {sweep[name]['worst_margin_db']:.2f} dB", flush=True)
 
     default = next(r for r in rows if (r["texels"], r["source_texels"]) == (2, 6))
     result = {
@@ -142,32 +212,38 @@ def main() -> None:
         "roughness_checked": list(ROUGH),
         "settings": rows,
         "brute_force": brute,
-        "interpolation_psnr_db": interp,
-        "interpolation_note": "specular_sample lerps linearly between the two nearest stored levels; a blend of "
-                              "two lobe widths is not the lobe in between, so accuracy between levels depends "
-                              "on their spacing (PSNR at r = 0.33, 0.53, 0.73 for three level sets)",
+        "any_roughness": sweep,
+        "any_roughness_costs": costs,
+        "any_roughness_note": "specular_sample lerps the two stored levels around r with a weight linear in "
+                              "s(r) = log(r^2 + 0.01); bar: the worse of those two levels' PSNR less 2 dB; "
+                              "old_default: the former six levels 0, 0.2, ..., 1 with the former rule (linear in r)",
         "targets": [
-            {"target": "full SpecularPrefilter (6 levels) of 512x1024 RGB <= 2 s on 2 cores",
+            {"target": f"full SpecularPrefilter ({len(DEFAULT_ROUGHNESS)} levels) of 512x1024 RGB <= 2 s on 2 cores",
              "value": f"first call {default['first_call_s']:.2f} s, warm {default['warm_s']:.2f} s",
              "met": default["first_call_s"] <= 2.0 and height == 512},
             {"target": "P_r vs exact >= 40 dB at r = 0.2, 0.5, 1.0 (poles and seam included), stored levels",
              "value": f"worst {default['worst_psnr_db']:.1f} dB (defaults texels=2, source_texels=6)",
              "met": default["worst_psnr_db"] >= 40.0},
+            {"target": "every r in [0, 1] within 2 dB of the stored levels around it (default levels)",
+             "value": f"worst margin {sweep['default']['worst_margin_db']:.2f} dB, worst "
+                      f"{sweep['default']['worst_psnr_db']:.1f} dB (old six levels: "
+                      f"{sweep['old_default']['worst_psnr_db']:.1f} dB)",
+             "met": sweep["default"]["worst_margin_db"] >= 0.0},
         ],
     }
     out = ROOT / "docs" / "specular_bench.json"
     out.write_text(json.dumps(result, indent=2, default=lambda v: None if v is None or math.isinf(v) else v))
     print(f"wrote {out}")
-    chart(rows, brute, ROOT / "docs" / "specular_chart.png")
+    chart(rows, brute, sweep, ROOT / "docs" / "specular_chart.png")
 
 
-def chart(rows: list[dict], brute: dict, path: Path) -> None:
+def chart(rows: list[dict], brute: dict, sweep: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 4.5))
     for key, marker, label in (("first_call_s", "o", "first call (tables built)"),
                                ("warm_best_s", "s", "warm (best of rounds)")):
         ax.plot([r[key] for r in rows], [r["worst_psnr_db"] for r in rows], marker, ls="none", label=label)
@@ -179,10 +255,20 @@ def chart(rows: list[dict], brute: dict, path: Path) -> None:
     ax.axhline(40, color="grey", ls=":", lw=1)
     ax.axvline(2, color="grey", ls=":", lw=1)
     ax.set_xscale("log")
-    ax.set_xlabel("seconds, 6 levels of a 512x1024 RGB map (2 threads)")
+    ax.set_xlabel(f"seconds, {len(DEFAULT_ROUGHNESS)} levels of a 512x1024 RGB map")
     ax.set_ylabel("worst PSNR over r = 0.2, 0.5, 1 (dB)")
     ax.set_title("GGX prefiltered specular: accuracy vs time (labels: texels / source_texels)")
     ax.legend(fontsize=8)
+    for name, style, label in (("default", "o-", "default levels (log(alpha + 0.01))"),
+                               ("old_default", "s-", "old: six levels (0, 0.2, ..., 1), linear in r")):
+        rr = sweep[name]["rows"]
+        bx.plot([x["r"] for x in rr], [x["psnr_db"] for x in rr], style, ms=3, label=label)
+    rr = sweep["default"]["rows"]
+    bx.plot([x["r"] for x in rr], [x["bar_db"] for x in rr], "k:", lw=1, label="bar: stored levels around r, -2 dB")
+    bx.set_xlabel("roughness r")
+    bx.set_ylabel("PSNR vs exact GGX integral (dB)")
+    bx.set_title("specular_sample at any roughness")
+    bx.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     print(f"wrote {path}")

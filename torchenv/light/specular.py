@@ -36,16 +36,21 @@ the source. For each roughness
 
 Accuracy and cost (``scripts/bench_specular.py``, ``docs/specular_bench.json``): against the float64 integral of
 a closed-form sky with a small bright sun, 47-50 dB (peak: the brightest reference value) over the whole
-sphere, poles and seam included, at stored levels ``r = 0.2, 0.5, 1``; the six default levels of a 512 x 1024 RGB
-map in 0.1-0.2 s once the kernel tables are built, 1-1.6 s on the first call (2 shared cores; target 2 s).
-``texels`` and ``source_texels`` trade speed for accuracy. Between stored levels the linear interpolation is
-the limit (a blend of two lobe widths is not the lobe in between): with the default spacing of 0.2, 16 dB at
-``r = 0.33``, 28 dB at 0.53, 39 dB at 0.73; levels every 0.05 give 48-55 dB there. A lobe narrower than
-the map's own texels is stored at the map's resolution and convolved at it (no finer: the map has no more).
+sphere, poles and seam included, at stored levels ``r = 0.2, 0.5, 1``. ``texels`` and ``source_texels`` trade
+speed for accuracy. Between stored levels the blend of two lobe widths is not the lobe in between, and its error
+grows with the step in ``s(r) = log(r^2 + 0.01)`` (:func:`level_variable`, the log of the lobe's width above
+``r = 0.1``): the default levels are uniform in ``s`` (15, :data:`DEFAULT_ROUGHNESS`), and every ``r`` in
+``[0, 1]`` (steps of 0.025 and the midpoints in ``s``) is then within 2 dB of the stored levels around it: on a
+512 x 1024 map at worst 41.2 dB (r = 0.08), the stored levels 40.7-59 dB; six levels 0, 0.2, ..., 1 lerped
+linearly in r give 16 dB at r = 0.33 and 28 dB at 0.15. The cost, 512 x 1024 RGB, one thread of a loaded 2-core
+machine (in brackets: those six levels): 0.34 s warm (0.16 s), 3.1 s on the first call (0.9 s), 0.61 M stored
+texels besides the map (0.036 M), kernel tables of 91 M entries cached (17 M); a lookup of 512 x 512 directions
+58 ms (35 ms). A lobe narrower than the map's own texels is stored at the map's resolution and convolved at it
+(no finer: the map has no more).
 
 :func:`specular_sample` reads ``P_r`` along directions: each stored level is looked up bilinearly
-(:func:`~torchenv.core.sampling.radial_sample`: seamless, across the poles), linearly interpolated between the
-two stored roughness values nearest to ``r`` (clamped to the stored range).
+(:func:`~torchenv.core.sampling.radial_sample`: seamless, across the poles), interpolated between the two stored
+roughness values nearest to ``r`` with a weight linear in ``s(r)`` (clamped to the stored range).
 
 Bad input: roughness values outside ``[0, 1]`` or NaN raise :class:`ValueError` (in an exported graph,
 where values cannot be checked, NaN reads as 0 and others are clamped to ``[0, 1]``); NaN/inf texels raise
