@@ -82,8 +82,16 @@ def test_reference_nodes_converged() -> None:
 def test_default_levels_uniform_in_the_level_variable() -> None:
     s0, s1 = level_variable(0.0), level_variable(1.0)
     n = len(DEFAULT_ROUGHNESS) - 1
-    want = [round(math.sqrt(math.exp(s0 + (s1 - s0) * k / n) - LEVEL_ALPHA0), 3) for k in range(n + 1)]
-    assert list(DEFAULT_ROUGHNESS) == want
+    want = [math.sqrt(math.exp(s0 + (s1 - s0) * k / n) - LEVEL_ALPHA0) for k in range(n + 1)]
+    assert DEFAULT_ROUGHNESS[0] == 0.0 and DEFAULT_ROUGHNESS[-1] == 1.0
+    # The same up to the cancellation in sqrt(exp(s) - alpha0) near r = 0; the steps in s equal (the fast index).
+    assert max(abs(a - b) for a, b in zip(DEFAULT_ROUGHNESS, want, strict=True)) < 1e-8
+    steps = [level_variable(b) - level_variable(a) for a, b in zip(DEFAULT_ROUGHNESS, DEFAULT_ROUGHNESS[1:],
+                                                                    strict=False)]
+    assert max(steps) - min(steps) <= 1e-12 * max(steps)
+    # As the conventions list them.
+    assert [round(v, 3) for v in DEFAULT_ROUGHNESS] == [0.0, 0.062, 0.097, 0.13, 0.165, 0.205, 0.25, 0.301, 0.36,
+                                                         0.429, 0.51, 0.605, 0.716, 0.846, 1.0]
 
 
 def test_any_roughness_as_accurate_as_a_stored_one(sky: torch.Tensor) -> None:
@@ -111,21 +119,21 @@ def test_level_index_graph_form_matches_eager(monkeypatch) -> None:
     same as a tensor."""
     import torchenv.light.specular as spec
 
-    r = torch.cat([torch.linspace(0, 1, 97, dtype=F64), torch.tensor(DEFAULT_ROUGHNESS, dtype=F64)])
-    eager = spec._level_index(r, DEFAULT_ROUGHNESS)
-    assert float(eager.min()) == 0.0 and float(eager.max()) == len(DEFAULT_ROUGHNESS) - 1
-    # At a stored level the index is that level's.
-    k = spec._level_index(torch.tensor(DEFAULT_ROUGHNESS, dtype=F64), DEFAULT_ROUGHNESS)
-    assert torch.allclose(k, torch.arange(len(DEFAULT_ROUGHNESS), dtype=F64), atol=1e-12)
-    assert all(abs(spec._level_index(float(v), DEFAULT_ROUGHNESS) - float(e)) < 1e-12
-               for v, e in zip(r.tolist(), eager.tolist(), strict=True))
-    # Midway in s between two levels: half a level.
-    mid = _midpoints(DEFAULT_ROUGHNESS)
-    assert torch.allclose(spec._level_index(torch.tensor(mid, dtype=F64), DEFAULT_ROUGHNESS),
-                          torch.arange(len(mid), dtype=F64) + 0.5, atol=1e-12)
-    monkeypatch.setattr(spec, "capturing_graph", lambda: True)
-    assert torch.allclose(spec._level_index(r, DEFAULT_ROUGHNESS), eager, atol=1e-12)
+    rounded = tuple(round(v, 3) for v in DEFAULT_ROUGHNESS)  # not uniform in s: bucketize, and ramps in graphs
+    r = torch.cat([torch.linspace(0, 1, 97, dtype=F64), torch.tensor(DEFAULT_ROUGHNESS + rounded, dtype=F64)])
     x = torch.tensor([0.01, 0.08, 0.3, 0.55, 0.97], dtype=F64, requires_grad=True)  # not at a level (kinks)
-    assert torch.autograd.gradcheck(lambda t: spec._level_index(t, DEFAULT_ROUGHNESS), (x,))
-    monkeypatch.undo()
-    assert torch.autograd.gradcheck(lambda t: spec._level_index(t, DEFAULT_ROUGHNESS), (x,))
+    for values in (DEFAULT_ROUGHNESS, rounded):
+        monkeypatch.undo()
+        eager = spec._level_index(r, values).clamp(0, len(values) - 1)  # the lookup clamps
+        # At a stored level the index is that level's; midway in s between two levels, half a level.
+        at = spec._level_index(torch.tensor(values, dtype=F64), values)
+        assert torch.allclose(at, torch.arange(len(values), dtype=F64), atol=1e-12)
+        mid = _midpoints(values)
+        assert torch.allclose(spec._level_index(torch.tensor(mid, dtype=F64), values),
+                              torch.arange(len(mid), dtype=F64) + 0.5, atol=1e-12)
+        assert all(abs(min(spec._level_index(float(v), values), len(values) - 1) - float(e)) < 1e-12
+                   for v, e in zip(r.tolist(), eager.tolist(), strict=True))
+        assert torch.autograd.gradcheck(lambda t, v=values: spec._level_index(t, v), (x,))
+        monkeypatch.setattr(spec, "capturing_graph", lambda: True)
+        assert torch.allclose(spec._level_index(r, values).clamp(0, len(values) - 1), eager, atol=1e-12)
+        assert torch.autograd.gradcheck(lambda t, v=values: spec._level_index(t, v), (x,))

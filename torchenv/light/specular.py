@@ -41,11 +41,12 @@ speed for accuracy. Between stored levels the blend of two lobe widths is not th
 grows with the step in ``s(r) = log(r^2 + 0.01)`` (:func:`level_variable`, the log of the lobe's width above
 ``r = 0.1``): the default levels are uniform in ``s`` (15, :data:`DEFAULT_ROUGHNESS`), and every ``r`` in
 ``[0, 1]`` (steps of 0.025 and the midpoints in ``s``) is then within 2 dB of the stored levels around it: on a
-512 x 1024 map at worst 41.2 dB (r = 0.08), the stored levels 40.7-59 dB; six levels 0, 0.2, ..., 1 lerped
-linearly in r give 16 dB at r = 0.33 and 28 dB at 0.15. The cost, 512 x 1024 RGB, one thread of a loaded 2-core
-machine (in brackets: those six levels): 0.34 s warm (0.16 s), 3.1 s on the first call (0.9 s), 0.61 M stored
-texels besides the map (0.036 M), kernel tables of 91 M entries cached (17 M); a lookup of 512 x 512 directions
-58 ms (35 ms). A lobe narrower than the map's own texels is stored at the map's resolution and convolved at it
+512 x 1024 map at worst 41.1 dB (r = 0.08), the stored levels 40.7-59 dB; six levels 0, 0.2, ..., 1 lerped
+linearly in r give 16 dB at r = 0.33 and 28 dB at 0.15. The cost, 512 x 1024 RGB, one thread of a shared 2-core
+machine (in brackets: those six levels): 0.24-0.33 s warm (0.08 s), 2.0-3.1 s on the first call (0.7 s), 0.61 M
+stored texels besides the map (0.036 M), kernel tables of 91 M entries cached (17 M); a lookup of 512 x 512
+random directions and roughness 30 ms (12 ms): the index is one log and one multiply-add, the rest is reading a
+larger atlas. A lobe narrower than the map's own texels is stored at the map's resolution and convolved at it
 (no finer: the map has no more).
 
 :func:`specular_sample` reads ``P_r`` along directions: each stored level is looked up bilinearly
@@ -92,13 +93,15 @@ __all__ = [
 ]
 
 # The interpolation variable of the levels: s(r) = log(alpha + LEVEL_ALPHA0), alpha = r^2. Above r = 0.1 it is the
-# log of the lobe's width (a lobe of a given relative width change alters the result alike at every width); below,
+# log of the lobe's width (a given ratio of lobe widths changes the result about as much at every width); below,
 # the floor: lobes narrower than about 0.7 degrees (a texel of a 256-row map) differ little from the map itself.
 LEVEL_ALPHA0 = 0.01
-# Uniform in s (s_k = s(0) + k (s(1) - s(0)) / 14), rounded to 3 decimals: every r in [0, 1] is then as accurate
-# as a stored level (module docstring).
-DEFAULT_ROUGHNESS = (0.0, 0.062, 0.097, 0.13, 0.165, 0.205, 0.25, 0.301, 0.36, 0.429, 0.51, 0.605, 0.716, 0.846,
-                     1.0)
+_LEVEL_STEPS = 14
+# Uniform in s, exactly (s_k = s(0) + k (s(1) - s(0)) / 14: 0, 0.0625, 0.0966, 0.130, ..., 0.846, 1), so that the
+# level index is one log and one multiply-add; every r in [0, 1] is then as accurate as a stored level (module
+# docstring).
+DEFAULT_ROUGHNESS = (0.0, *(math.sqrt(LEVEL_ALPHA0 * ((1 + LEVEL_ALPHA0) / LEVEL_ALPHA0) ** (k / _LEVEL_STEPS)
+                                      - LEVEL_ALPHA0) for k in range(1, _LEVEL_STEPS)), 1.0)
 _TABLE_BUDGET = 1 << 25  # kernel samples of one level (output rows / 2 x source rows x source columns / 2)
 _CHUNK = 1 << 22  # kernel samples evaluated per pass (float64 temporaries of about 32 MB each)
 
@@ -645,14 +648,17 @@ def _level_index(r, values: tuple[float, ...]):
     """The fractional level ``k + t`` of roughness ``r``: ``r_k <= r <= r_{k+1}``, ``t`` linear in
     :func:`level_variable` (``t = (s(r) - s(r_k)) / (s(r_{k+1}) - s(r_k))``).
 
-    Eagerly, the interval from ``bucketize``; in graphs (no ``bucketize`` in ONNX) the sum of each interval's
-    clamped ramp. Both are differentiable in ``r`` (piecewise smooth) and clamp to the stored range.
+    Values uniform in ``s`` (the defaults): one multiply-add (the lookup clamps the level to the stored range).
+    Otherwise, eagerly, the interval from ``bucketize``; in graphs (no ``bucketize`` in ONNX) the sum of each
+    interval's clamped ramp. All are differentiable in ``r`` (piecewise smooth).
     """
     sv = [level_variable(v) for v in values]
     steps = [hi - lo for lo, hi in zip(sv, sv[1:], strict=False)]
     x = level_variable(r)
     if not isinstance(r, Tensor):
         return float(sum(min(max((x - lo) / st, 0.0), 1.0) for lo, st in zip(sv, steps, strict=False)))
+    if max(steps) - min(steps) <= 1e-9 * max(steps):  # uniform in s (the defaults): one multiply-add
+        return (x - sv[0]) * (1.0 / steps[0])
     if not capturing_graph():
         inner = torch.tensor(values[1:-1], dtype=r.dtype, device=r.device)
         k = torch.bucketize(r.detach().contiguous(), inner, right=True)

@@ -4,9 +4,11 @@ What the prefiltered specular (``torchenv.light.specular``) is checked against i
 The reference integrates ``P_r(R) = int L D max(R.l, 0) dl / int D max(R.l, 0) dl`` of the continuous radiance
 (not of a map): the smooth sky by Gauss-Legendre in the GGX angle ``psi`` (``tan(theta_h) = alpha tan(psi)``,
 which makes ``D (n.h) dh`` uniform, up to the horizon) times the trapezoid rule around ``R``; the sun (a von
-Mises-Fisher lobe, ``kappa = 3000``: about one degree) in polar coordinates about its own centre, split in
-``1 - cos`` at ``1, 4, 16, 64 / kappa``. Both converge to ~1e-9 relative at the default node counts (the tests
-check it by doubling them).
+Mises-Fisher lobe, ``kappa = 3000``: about one degree) by Funk-Hecke (:func:`_sun_term`: both the sun and the lobe
+are zonal, so their convolution is a Legendre series of 1-D quadratures), exact however narrow the lobe is
+against the sun. Both converge to ~1e-9 relative at the default node counts, at every roughness down to the
+mirror (the tests check it by doubling them, and against the radiance itself at r = 1e-3); roughness 0 is the
+radiance itself.
 """
 
 from __future__ import annotations
