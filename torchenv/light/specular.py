@@ -36,16 +36,22 @@ the source. For each roughness
 
 Accuracy and cost (``scripts/bench_specular.py``, ``docs/specular_bench.json``): against the float64 integral of
 a closed-form sky with a small bright sun, 47-50 dB (peak: the brightest reference value) over the whole
-sphere, poles and seam included, at stored levels ``r = 0.2, 0.5, 1``; the six default levels of a 512 x 1024 RGB
-map in 0.1-0.2 s once the kernel tables are built, 1-1.6 s on the first call (2 shared cores; target 2 s).
-``texels`` and ``source_texels`` trade speed for accuracy. Between stored levels the linear interpolation is
-the limit (a blend of two lobe widths is not the lobe in between): with the default spacing of 0.2, 16 dB at
-``r = 0.33``, 28 dB at 0.53, 39 dB at 0.73; levels every 0.05 give 48-55 dB there. A lobe narrower than
-the map's own texels is stored at the map's resolution and convolved at it (no finer: the map has no more).
+sphere, poles and seam included, at stored levels ``r = 0.2, 0.5, 1``. ``texels`` and ``source_texels`` trade
+speed for accuracy. Between stored levels the blend of two lobe widths is not the lobe in between, and its error
+grows with the step in ``s(r) = log(r^2 + 0.01)`` (:func:`level_variable`, the log of the lobe's width above
+``r = 0.1``): the default levels are uniform in ``s`` (15, :data:`DEFAULT_ROUGHNESS`), and every ``r`` in
+``[0, 1]`` (steps of 0.025 and the midpoints in ``s``) is then within 2 dB of the stored levels around it: on a
+512 x 1024 map at worst 41.1 dB (r = 0.08), the stored levels 40.7-59 dB; six levels 0, 0.2, ..., 1 lerped
+linearly in r give 16 dB at r = 0.33 and 28 dB at 0.15. The cost, 512 x 1024 RGB, one thread of a shared 2-core
+machine (in brackets: those six levels): 0.24-0.33 s warm (0.08 s), 2.0-3.1 s on the first call (0.7 s), 0.61 M
+stored texels besides the map (0.036 M), kernel tables of 91 M entries cached (17 M); a lookup of 512 x 512
+random directions and roughness 30 ms (12 ms): the index is one log and one multiply-add, the rest is reading a
+larger atlas. A lobe narrower than the map's own texels is stored at the map's resolution and convolved at it
+(no finer: the map has no more).
 
 :func:`specular_sample` reads ``P_r`` along directions: each stored level is looked up bilinearly
-(:func:`~torchenv.core.sampling.radial_sample`: seamless, across the poles), linearly interpolated between the
-two stored roughness values nearest to ``r`` (clamped to the stored range).
+(:func:`~torchenv.core.sampling.radial_sample`: seamless, across the poles), interpolated between the two stored
+roughness values nearest to ``r`` with a weight linear in ``s(r)`` (clamped to the stored range).
 
 Bad input: roughness values outside ``[0, 1]`` or NaN raise :class:`ValueError` (in an exported graph,
 where values cannot be checked, NaN reads as 0 and others are clamped to ``[0, 1]``); NaN/inf texels raise
@@ -72,19 +78,30 @@ from torchenv.light.sh import scale_pow2
 
 __all__ = [
     "DEFAULT_ROUGHNESS",
+    "LEVEL_ALPHA0",
     "PrefilteredSpecular",
     "SpecularPrefilter",
     "specular_prefilter",
     "specular_sample",
     "SpecularSample",
     "ggx_lobe_half_width",
+    "level_variable",
     "specular_level_sizes",
     "check_roughness_values",
     "check_unit_range",
     "check_prefilter_size",
 ]
 
-DEFAULT_ROUGHNESS = (0.0, 0.2, 0.4, 0.6, 0.8, 1.0)
+# The interpolation variable of the levels: s(r) = log(alpha + LEVEL_ALPHA0), alpha = r^2. Above r = 0.1 it is the
+# log of the lobe's width (a given ratio of lobe widths changes the result about as much at every width); below,
+# the floor: lobes narrower than about 0.7 degrees (a texel of a 256-row map) differ little from the map itself.
+LEVEL_ALPHA0 = 0.01
+_LEVEL_STEPS = 14
+# Uniform in s, exactly (s_k = s(0) + k (s(1) - s(0)) / 14: 0, 0.0625, 0.0966, 0.130, ..., 0.846, 1), so that the
+# level index is one log and one multiply-add; every r in [0, 1] is then as accurate as a stored level (module
+# docstring).
+DEFAULT_ROUGHNESS = (0.0, *(math.sqrt(LEVEL_ALPHA0 * ((1 + LEVEL_ALPHA0) / LEVEL_ALPHA0) ** (k / _LEVEL_STEPS)
+                                      - LEVEL_ALPHA0) for k in range(1, _LEVEL_STEPS)), 1.0)
 _TABLE_BUDGET = 1 << 25  # kernel samples of one level (output rows / 2 x source rows x source columns / 2)
 _CHUNK = 1 << 22  # kernel samples evaluated per pass (float64 temporaries of about 32 MB each)
 
@@ -497,7 +514,7 @@ def check_prefilter_size(shape: Sequence[int], roughness: Sequence[float] = DEFA
         ...     check_prefilter_size((10**7, 3, 512, 1024))
         ... except ValueError as e:
         ...     print(str(e).split(" of memory")[0])
-        the specular prefilter of a (10000000, 3, 512, 1024) map needs about 545023.4 GiB
+        the specular prefilter of a (10000000, 3, 512, 1024) map needs about 804304.5 GiB
     """
     if len(shape) != 4 or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in shape) \
             or shape[2] < 1 or shape[3] != 2 * shape[2]:
@@ -579,11 +596,12 @@ def specular_sample(prefiltered: PrefilteredSpecular, dirs: Tensor, roughness: T
     r"""``P_r`` along directions: bilinear lookups of the two stored levels nearest to ``r``, lerped.
 
     With stored values ``r_0 < ... < r_n``, ``r`` is clamped to ``[r_0, r_n]``; for ``r_k <= r <= r_{k+1}``,
-    ``P = (1 - t) P_k + t P_{k+1}``, ``t = (r - r_k) / (r_{k+1} - r_k)``; each ``P_k`` is
-    :func:`~torchenv.core.sampling.radial_sample` (bilinear, seamless, across the poles). Differentiable with
-    respect to the levels and to a roughness tensor (piecewise linear). It is one trilinear
-    :func:`~torchenv.core.sampling.radial_sample` into the atlas of the levels with the fractional level
-    ``k + t`` (so the fused CPU kernel serves it); exports to ONNX.
+    ``P = (1 - t) P_k + t P_{k+1}``, ``t = (s(r) - s(r_k)) / (s(r_{k+1}) - s(r_k))`` with
+    ``s(r) = log(r^2 + 0.01)`` (:func:`level_variable`: the log of the lobe's width, floored at about a texel of
+    a 256-row map); each ``P_k`` is :func:`~torchenv.core.sampling.radial_sample` (bilinear, seamless, across
+    the poles). Differentiable with respect to the levels and to a roughness tensor (piecewise smooth). It is one
+    trilinear :func:`~torchenv.core.sampling.radial_sample` into the atlas of the levels with the fractional
+    level ``k + t`` (so the fused CPU kernel serves it); exports to ONNX.
 
     Args:
         prefiltered: the levels (:func:`specular_prefilter`), batch 1 or ``B``.
@@ -610,32 +628,46 @@ def specular_sample(prefiltered: PrefilteredSpecular, dirs: Tensor, roughness: T
     tex = prefiltered.texture()
     if len(values) == 1:
         return radial_sample(tex, dirs)
-    if not isinstance(rough, Tensor):
-        return radial_sample(tex, dirs, "linear-mipmap-linear", lod=_level_index(rough, values))
     return radial_sample(tex, dirs, "linear-mipmap-linear", lod=_level_index(rough, values))
 
 
-def _level_index(r, values: tuple[float, ...]):
-    """The fractional level ``k + t`` of roughness ``r`` (``r_k <= r <= r_{k+1}``, ``t`` the lerp weight).
+def level_variable(roughness):
+    """``s(r) = log(r^2 + LEVEL_ALPHA0)``: the variable in which :func:`specular_sample` interpolates linearly
+    between stored levels (a number for a number, a tensor for a tensor; increasing, smooth, finite on ``[0, 1]``).
 
-    Equally spaced values: one multiply-add (the lookup clamps the level to the stored range). Otherwise, eagerly,
-    the interval from ``bucketize``; in graphs (no ``bucketize`` in ONNX) the sum of each interval's clamped ramp.
-    All are differentiable in ``r`` (piecewise linear).
+    Example:
+        >>> round(level_variable(1.0) - level_variable(0.0), 4)   # log(101): the range of the default levels
+        4.6151
     """
-    steps = [hi - lo for lo, hi in zip(values, values[1:], strict=False)]
+    if isinstance(roughness, Tensor):
+        return torch.log(roughness * roughness + LEVEL_ALPHA0)
+    return math.log(float(roughness) ** 2 + LEVEL_ALPHA0)
+
+
+def _level_index(r, values: tuple[float, ...]):
+    """The fractional level ``k + t`` of roughness ``r``: ``r_k <= r <= r_{k+1}``, ``t`` linear in
+    :func:`level_variable` (``t = (s(r) - s(r_k)) / (s(r_{k+1}) - s(r_k))``).
+
+    Values uniform in ``s`` (the defaults): one multiply-add (the lookup clamps the level to the stored range).
+    Otherwise, eagerly, the interval from ``bucketize``; in graphs (no ``bucketize`` in ONNX) the sum of each
+    interval's clamped ramp. All are differentiable in ``r`` (piecewise smooth).
+    """
+    sv = [level_variable(v) for v in values]
+    steps = [hi - lo for lo, hi in zip(sv, sv[1:], strict=False)]
+    x = level_variable(r)
     if not isinstance(r, Tensor):
-        return float(sum(min(max((r - lo) / st, 0.0), 1.0) for lo, st in zip(values, steps, strict=False)))
-    if max(steps) - min(steps) <= 1e-9 * max(steps):
-        return (r - values[0]) * (1.0 / steps[0])
+        return float(sum(min(max((x - lo) / st, 0.0), 1.0) for lo, st in zip(sv, steps, strict=False)))
+    if max(steps) - min(steps) <= 1e-9 * max(steps):  # uniform in s (the defaults): one multiply-add
+        return (x - sv[0]) * (1.0 / steps[0])
     if not capturing_graph():
         inner = torch.tensor(values[1:-1], dtype=r.dtype, device=r.device)
         k = torch.bucketize(r.detach().contiguous(), inner, right=True)
-        base = torch.tensor(values[:-1], dtype=r.dtype, device=r.device)
+        base = torch.tensor(sv[:-1], dtype=r.dtype, device=r.device)
         inv = torch.tensor([1.0 / st for st in steps], dtype=r.dtype, device=r.device)
-        return k.to(r.dtype) + ((r - base[k]) * inv[k]).clamp(0.0, 1.0)
+        return k.to(r.dtype) + ((x - base[k]) * inv[k]).clamp(0.0, 1.0)
     out = None
-    for lo, st in zip(values, steps, strict=False):
-        ramp = ((r - lo) * (1.0 / st)).clamp(0.0, 1.0)
+    for lo, st in zip(sv, steps, strict=False):
+        ramp = ((x - lo) * (1.0 / st)).clamp(0.0, 1.0)
         out = ramp if out is None else out + ramp
     return out
 
