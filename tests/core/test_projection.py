@@ -555,3 +555,31 @@ def test_onnx_lookup_parity(tmp_path):
     for name, g, w in zip(FORMATS, got, want, strict=True):
         assert np.isfinite(g).all(), name
         np.testing.assert_allclose(g, w.numpy(), rtol=0, atol=1e-4, err_msg=name)
+
+
+def test_onnx_conversion_parity(tmp_path):
+    """Conversions export through the torch path (the fused rows are an eager CPU kernel): one graph holding a
+    bilinear and an area conversion between two new formats, against eager float32 (the fused path)."""
+    pytest.importorskip("onnxruntime")
+    pytest.importorskip("onnxscript")
+    from torchenv.export import export_onnx, run_onnx
+
+    class Conversions(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.bilinear = ProjectionConvert("equal-area", "dual-paraboloid", 6)
+            self.area = ProjectionConvert("dual-paraboloid", "mirrorball", 7, mode="area", supersampling=2)
+
+        def forward(self, tex):
+            halves = self.bilinear(tex)
+            return halves, self.area(halves)
+
+    module = Conversions()
+    path = export_onnx(module, (torch.rand(2, 3, 8, 8),), tmp_path / "c.onnx")
+    tex = torch.rand(2, 3, 8, 8)
+    got = run_onnx(path, tex)
+    with torch.no_grad():
+        want = module(tex)
+    for g, w in zip(got, want, strict=True):
+        assert np.isfinite(g).all()
+        np.testing.assert_allclose(g, w.numpy(), rtol=0, atol=1e-5)

@@ -12,6 +12,7 @@ rotation of equirect maps     ``augment.rotation`` (``rotate_equirect``)        
 conversion, bilinear          ``core.conversion``                               ``torchenv::cube_to_equirect``,
                                                                                 ``torchenv::equirect_to_cube``
 conversion, area rows         ``core.conversion``                               ``torchenv::convert_rows``
+conversion between formats    ``core.projection`` (``convert``, both modes)     ``torchenv::convert_rows``
 ============================  ================================================  ==========================
 
 May import: torch and the ``torchenv._kernels`` modules below it.

@@ -31,6 +31,7 @@ to texel centres).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -39,6 +40,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from torchenv._kernels import dispatch, tables
 from torchenv._runtime import constant_cache
 from torchenv.core._checks import (
     check_choice,
@@ -48,6 +50,7 @@ from torchenv.core._checks import (
     check_size,
     compute_dtype,
 )
+from torchenv.core.geometry import dir_to_lonlat as _equirect_dir_to_lonlat
 from torchenv.core.geometry import dir_to_uv as _equirect_dir_to_uv
 from torchenv.core.geometry import (
     equirect_dirs,
@@ -55,7 +58,7 @@ from torchenv.core.geometry import (
     sanitize_dirs,
 )
 from torchenv.core.geometry import uv_to_dir as _equirect_uv_to_dir
-from torchenv.core.sampling import radial_sample
+from torchenv.core.sampling import pad_equirect, radial_sample
 
 __all__ = [
     "Projection",
@@ -662,6 +665,116 @@ def get_projection(projection: str | Projection) -> Projection:
     return PROJECTIONS[projection]
 
 
+# ------------------------------------------------------------------------------------------- conversion plans
+#
+# A conversion reads, for every output texel, fixed source texels with fixed weights: they depend on the two
+# formats and sizes only. The native path builds them once, in float64 (directions, coordinates and bilinear
+# weights from the same definitions as the torch path), as sparse rows applied by the fused gather-multiply-add
+# kernel ``torchenv::convert_rows`` (the decision is :func:`torchenv._kernels.dispatch.use_kernel`'s).
+
+#: The formats a plan can name (a plan's key holds their positions, as the kernel operators take integers).
+_PLANNED = tuple(PROJECTIONS)
+
+
+def _grid_taps(px: Tensor, py: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
+    """``F.grid_sample``'s bilinear taps (``align_corners=False``, border padding) at continuous coordinates
+    ``px, py`` of a padded map whose texel ``m`` spans ``[m, m + 1]``: the source texels ``ids[y, x]`` and their
+    weights, ``(N, 4)`` each. Clamping the tap indices is the border padding (a clamped pair reads one texel)."""
+    x, y = px - 0.5, py - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    hx, hy = ids.shape[-1] - 1, ids.shape[-2] - 1
+    xl, yl = x0.long().clamp(0, hx), y0.long().clamp(0, hy)
+    xh, yh = (x0.long() + 1).clamp(0, hx), (y0.long() + 1).clamp(0, hy)
+    taps = torch.stack([ids[yl, xl], ids[yl, xh], ids[yh, xl], ids[yh, xh]], -1)
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    return taps, w
+
+
+def _source_taps(proj: Projection, size: int, d: Tensor) -> tuple[Tensor, Tensor]:
+    """The bilinear lookup of a map of ``proj`` and ``size`` along unit directions ``d (N, 3)`` as taps: flat
+    source texel indices and weights ``(N, K)``, in the dtype of ``d``: :meth:`Projection.sample`'s (and
+    ``radial_sample``'s) arithmetic, evaluated in that dtype."""
+    h, w = proj.shape(size)
+    if isinstance(proj, _Equirect):
+        lon, colat = _equirect_dir_to_lonlat(d)
+        ids = pad_equirect(torch.arange(h * w, dtype=torch.float64).view(1, 1, h, w))[0, 0].long()
+        return _grid_taps(lon * (w / (2 * math.pi)) + 1, colat * (h / math.pi) + 1, ids)
+    ids = _edge_source(proj, size)
+    out_ids, out_w = [], []
+    for k, uv, weight in proj.taps(d, size):
+        t, wt = _grid_taps(k * (size + 2) + 1 + uv[..., 0] * size, 1 + uv[..., 1] * size, ids)
+        out_ids.append(t)
+        out_w.append(wt if weight is None else wt * weight.unsqueeze(-1))
+    return torch.cat(out_ids, -1), torch.cat(out_w, -1)
+
+
+@constant_cache(8)
+def _plan(src_index: int, dst_index: int, src_size: int, size: int, n: int) -> tables.RowTable:
+    """The conversion from ``_PLANNED[src_index]`` at ``src_size`` to ``_PLANNED[dst_index]`` at ``size`` as
+    sparse rows over one channel: bilinear (``n = 0``) or area with ``n x n`` sub-texel directions.
+
+    Each output texel in the format's region is ``sum w src[col]``: its centre's bilinear taps, or for area
+    the taps of its sub-texel directions weighted by their solid angles over the texel's; texels outside the
+    region have no taps (0). Zero weights are dropped (an infinite texel read with weight 0 stays out).
+    """
+    src, dst = PROJECTIONS[_PLANNED[src_index]], PROJECTIONS[_PLANNED[dst_index]]
+    h, w = dst.shape(size)
+    fine = size if n == 0 else n * size
+    d = dst.texel_dirs(fine, torch.float64).reshape(-1, 3)
+    ids, wt = _source_taps(src, src_size, d)
+    if n == 0:
+        rows = torch.arange(h * w)
+        if dst.disc:  # the torch path's region, from the same cached solid angles
+            wt = torch.where((_solid_angle(dst, size) > 0).reshape(-1, 1), wt, torch.zeros_like(wt))
+    else:
+        omega = _solid_angle(dst, fine)
+        fh, fw = dst.shape(fine)
+        ii = torch.arange(fh).view(-1, 1) // n
+        jj = torch.arange(fw).view(1, -1) // n
+        rows = (ii * w + jj).reshape(-1)
+        den = omega.reshape(h, n, w, n).sum((1, 3)).reshape(-1)
+        share = omega.reshape(-1) / torch.where(den > 0, den, torch.ones_like(den))[rows]
+        wt = wt * share.unsqueeze(-1)
+    sh, sw = src.shape(src_size)
+    if n == 0:  # four taps per row (fewer where zero): a clamped border pair may name one texel twice, harmless
+        keep = wt != 0
+        rowptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(keep.sum(1), 0)])
+        col, val = ids[keep], wt[keep]
+    else:  # the sub-texel taps of a row overlap: merged, the row reads each source texel once
+        keep = wt.reshape(-1) != 0
+        r = rows.unsqueeze(-1).expand_as(ids).reshape(-1)[keep]
+        mat = torch.sparse_coo_tensor(torch.stack([r, ids.reshape(-1)[keep]]), wt.reshape(-1)[keep],
+                                      (h * w, sh * sw), check_invariants=False).coalesce()
+        counts = torch.bincount(mat.indices()[0], minlength=h * w)
+        rowptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+        col, val = mat.indices()[1], mat.values()
+    return tables.row_table(rowptr, col, val, torch.arange(h * w), channels=1, src_shape=(1, sh, sw),
+                            src_channel_stride=sh * sw, out_shape=(1, h, w), out_channel_stride=h * w)
+
+
+@tables.register("projection_convert")
+@constant_cache(16)
+def _plan_rows(src_index: int, dst_index: int, src_size: int, size: int, n: int, channels: int) -> tables.RowTable:
+    """:func:`_plan` for maps of ``channels`` (the same rows; the channel strides address each plane)."""
+    t = _plan(src_index, dst_index, src_size, size, n)
+    return dataclasses.replace(t, channels=channels, src_shape=(channels, *t.src_shape[1:]),
+                               out_shape=(channels, *t.out_shape[1:]))
+
+
+def _convert_planned(x: Tensor, src: Projection, src_size: int, dst: Projection, size: int,
+                     n: int) -> Tensor | None:
+    """The fused conversion of checked maps ``x`` where the dispatch takes it (a built-in format pair, float32
+    on the CPU, no gradient, no trace; the plan within the table budget), else ``None``."""
+    if PROJECTIONS.get(src.name) is not src or PROJECTIONS.get(dst.name) is not dst:
+        return None  # a user's own Projection: no stable key for a cached plan
+    h, w = dst.shape(size)
+    taps = 4 * (2 if src.name == "dual-paraboloid" else 1) * max(n, 1) ** 2
+    table_bytes = h * w * (taps * 8 + 12)  # int32 offset + float32 weight per tap; rowptr, pos per row
+    key = (_PLANNED.index(src.name), _PLANNED.index(dst.name), src_size, size, n, x.shape[1])
+    return dispatch.convert(x, "projection_convert", key, (x.shape[1], h, w), table_bytes=table_bytes)
+
+
 # ------------------------------------------------------------------------------------------- checks
 
 
@@ -768,6 +881,13 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
 
     Output texels outside the format's region (a disc's corners) are 0.
 
+    On the CPU in float32 without gradients (:func:`torchenv._kernels.dispatch.use_kernel` decides), a
+    conversion between two built-in formats without a ``mask`` runs fused: its source texels and weights per
+    output texel are computed once per (formats, sizes, mode) in float64 from the same definitions, cached,
+    and applied by one gather-multiply-add kernel (``torchenv::convert_rows``). That result is the float64
+    torch path's to float32 rounding (closer to it than the float32 torch path, whose coordinates round to
+    float32); gradients, other dtypes and devices, masks and exported graphs take the torch path.
+
     Args:
         src: a map of ``from_projection`` (see :func:`projection_sample` for the shapes).
         from_projection, to_projection: names in :data:`PROJECTIONS` or :class:`Projection` objects.
@@ -802,8 +922,12 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     fh, fw = dst_p.shape(fine)
     check_memory(fh * fw * (4 * 8 + 3 * b * c * torch.finfo(dt).bits // 8),
                  f"converting to a {h} x {w} {dst_p.name!r} map (mode {mode!r})", src.device)
-    dirs = _texel_dirs(dst_p, fine).to(device=src.device, dtype=dt)
     x = src.to(dt)
+    if m is None:
+        out = _convert_planned(x, src_p, src_size, dst_p, size, 0 if mode == "bilinear" else n)
+        if out is not None:
+            return out.to(src.dtype)
+    dirs = _texel_dirs(dst_p, fine).to(device=src.device, dtype=dt)
     if src_p.name == "equirect":
         vals = radial_sample(x, dirs.unsqueeze(0).expand(b, -1, -1, -1), "bilinear")
     else:
