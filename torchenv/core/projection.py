@@ -47,6 +47,7 @@ from torchenv.core._checks import (
     check_dirs,
     check_float,
     check_memory,
+    check_number,
     check_size,
     compute_dtype,
 )
@@ -66,13 +67,15 @@ __all__ = [
     "get_projection",
     "projection_sample",
     "convert",
+    "projection_pyramid",
     "ProjectionSample",
     "ProjectionConvert",
     "AREA_SUPERSAMPLING",
     "wrap_equal_area_square",
 ]
 
-SAMPLE_MODES = ("bilinear", "nearest")
+SAMPLE_MODES = ("bilinear", "nearest", "trilinear", "linear-mipmap-linear", "linear-mipmap-nearest")
+_MIP_MODES = ("linear-mipmap-linear", "linear-mipmap-nearest")
 CONVERT_MODES = ("bilinear", "area")
 #: Sub-texel directions per output texel side of ``mode="area"`` (an ``n x n`` grid, each weighted by its
 #: exact solid angle).
@@ -343,6 +346,8 @@ def _disc_solid_angle(size: int, g_over_r2, g_rim: float) -> Tensor:
     angle the inside parts subtend (the origin is outside such a texel), in closed form. Each edge is
     integrated once, for the two texels it bounds.
     """
+    if size <= 2:  # the centre is a texel corner or inside one (the arcs' angles are not defined): equal parts
+        return torch.full((size, size), 2 * math.pi * g_rim / (size * size), dtype=torch.float64)
     s = size
     xs = -1 + 2 * torch.arange(s + 1, dtype=torch.float64) / s  # column lines, left to right
     ys = -xs  # row lines, top to bottom (t up)
@@ -820,52 +825,82 @@ def _lookup(tex: Tensor, d: Tensor, proj: Projection, mode: str, mask: Tensor | 
 # ------------------------------------------------------------------------------------------- public API
 
 
-def projection_sample(tex: Tensor, dirs: Tensor, projection: str | Projection, mode: str = "bilinear",
-                      mask: Tensor | None = None) -> Tensor:
-    r"""Look up a map of any format along directions.
+def projection_sample(tex: Tensor | list[Tensor], dirs: Tensor, projection: str | Projection,
+                      mode: str = "bilinear", mask: Tensor | None = None, lod: float | Tensor | None = None) -> Tensor:
+    r"""Look up a map of any format (or a mip pyramid of one) along directions.
 
     Bilinear (or nearest) through ``F.grid_sample`` on the map padded by the format's edge rule: octahedral and
     equal-area maps wrap across their folds (a tap beyond an edge reads the texel mirrored across the edge's
     midpoint), the disc formats clamp the coordinate to the disc and read only valid texels, the dual
-    paraboloid blends its halves over one texel's angle around the seam. Differentiable w.r.t. ``tex`` and
-    ``dirs``.
+    paraboloid blends its halves over one texel's angle around the seam. Differentiable w.r.t. ``tex``,
+    ``dirs`` and a tensor ``lod``.
+
+    The mip modes read a pyramid (:func:`projection_pyramid`: level ``l`` is the solid-angle box filter of the
+    map over texels about ``2^l`` level-0 texels wide) at ``lod = log2`` of the filter width in level-0
+    texels: ``"trilinear"`` (alias ``"linear-mipmap-linear"``, as ``textureLod``) blends the bilinear lookups
+    of levels ``floor(lod)`` and ``floor(lod) + 1`` by the fraction, ``"linear-mipmap-nearest"`` reads the
+    nearest level. ``lod`` is clamped to ``[0, L - 1]``; a NaN in a tensor ``lod`` reads level 0. Every level is
+    looked up with the same edge rules, so the lookups stay continuous across folds, seams and rims on each.
 
     Args:
-        tex: ``(B, C, S, S)`` (``(B, C, S, 2S)`` for ``dual-paraboloid``, ``(B, C, H, 2H)`` for ``equirect``).
+        tex: ``(B, C, S, S)`` (``(B, C, S, 2S)`` for ``dual-paraboloid``, ``(B, C, H, 2H)`` for ``equirect``),
+            or for the mip modes a pyramid of such maps, finest first, each level's size half the one before
+            (rounded down) as :func:`projection_pyramid` makes it (a single map is made into one on each call).
         dirs: ``(B, h, w, 3)`` directions, need not be unit; a batch of 1 on either side broadcasts. Zero or
             non-finite directions read +Y.
         projection: a name in :data:`PROJECTIONS` or a :class:`Projection`.
-        mode: ``"bilinear"`` or ``"nearest"``.
+        mode: ``"bilinear"``, ``"nearest"``, ``"trilinear"`` / ``"linear-mipmap-linear"`` or
+            ``"linear-mipmap-nearest"``.
         mask: optional bool ``(h, w)`` or ``(B, 1, h, w)``, True on valid pixels (e.g. a photographed ball's
-            pixels): the lookup then averages only valid taps (0 where none is). Not for ``equirect``.
+            pixels): the lookup then averages only valid taps (0 where none is). Not for ``equirect`` nor the
+            mip modes.
+        lod: the mip modes' level of detail: a number, or a tensor ``(B,)`` or ``(B, h, w)``; default 0.
 
     Returns:
         ``(B, C, h, w)`` in the dtype of ``tex`` (half types filtered in float32).
 
     Raises:
-        ValueError: an unknown format, a map of the wrong aspect for it, or a mask without a valid pixel.
+        ValueError: an unknown format, a map of the wrong aspect for it, a mask without a valid pixel, a
+            pyramid whose levels do not halve, a ``lod`` of the wrong shape or not finite, or a ``lod`` or a
+            ``mask`` where the mode takes none.
 
     Example:
         >>> tex = torch.rand(1, 3, 16, 16)
         >>> projection_sample(tex, torch.randn(1, 4, 5, 3), "octahedral").shape
         torch.Size([1, 3, 4, 5])
+        >>> pyr = projection_pyramid(tex, "octahedral")
+        >>> projection_sample(pyr, torch.randn(1, 4, 5, 3), "octahedral", "trilinear", lod=1.5).shape
+        torch.Size([1, 3, 4, 5])
     """
     proj = get_projection(projection)
     check_choice(mode, SAMPLE_MODES, "mode")
-    size = _check_map(tex, proj)
+    mode = "linear-mipmap-linear" if mode == "trilinear" else mode
+    mip = mode in _MIP_MODES
+    levels = _check_levels(tex, proj, mip)
+    tex = levels[0]
+    size = proj.size_of(*tex.shape[-2:])
     if mask is not None and proj.name == "equirect":
         raise ValueError("mask is for the formats with an invalid region, not for 'equirect'")
+    if mask is not None and mip:
+        raise ValueError(f"mask is not taken by the mip mode {mode!r}: a pyramid of a masked map is not one of "
+                         f"its region (look up level 0 with 'bilinear', or fill the masked pixels first)")
+    if lod is not None and not mip:
+        raise ValueError(f"lod is for the mip modes {_MIP_MODES + ('trilinear',)}, not {mode!r}")
     m = _check_mask(mask, tex, proj, size)
     dirs = check_dirs(dirs, tex.shape[0], tex.device)
     b, h, w = dirs.shape[:3]
+    raw, lod = lod, _check_lod(lod, b, h, w, tex.device)
     if b * h * w == 0:
         return tex.new_zeros(b, tex.shape[1], h, w)
     if proj.name == "equirect":
-        return radial_sample(tex, dirs, mode)
-    d, _ = sanitize_dirs(dirs.to(compute_dtype(tex)))
+        return radial_sample(levels if mip else tex, dirs, mode, raw)
+    dt = compute_dtype(tex)
+    d, _ = sanitize_dirs(dirs.to(dt))
     if tex.shape[0] != b:
-        tex = tex.expand(b, -1, -1, -1)
-    return _lookup(tex, d, proj, mode, m).to(tex.dtype)
+        levels = [t.expand(b, -1, -1, -1) for t in levels]
+    if mip:
+        return _mip_lookup([t.to(dt) for t in levels], d, proj, mode, lod).to(tex.dtype)
+    return _lookup(levels[0], d, proj, mode, m).to(tex.dtype)
 
 
 def convert(src: Tensor, from_projection: str | Projection, to_projection: str | Projection, size: int,
@@ -945,8 +980,144 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     return out.to(src.dtype)
 
 
+# ------------------------------------------------------------------------------------------- mip pyramids
+
+
+def _halve(tex: Tensor, proj: Projection, size: int) -> Tensor:
+    """The next level of a level ``(B, C, h, w)`` of even ``size``: each coarse texel the solid-angle-weighted
+    mean of its 2 x 2 children (0 where none is valid)."""
+    omega = _solid_angle(proj, size).to(device=tex.device, dtype=tex.dtype)
+    h, w = proj.shape(size // 2)
+    num = torch.where(omega > 0, tex * omega, torch.zeros_like(tex)).reshape(*tex.shape[:2], h, 2, w, 2).sum((3, 5))
+    den = omega.reshape(h, 2, w, 2).sum((1, 3))
+    ok = den > 0
+    return torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(num))
+
+
+def _pyramid_levels(size: int) -> int:
+    """Levels of a map of ``size``: halving while the size is even (``S, S / 2, ...``, the last one odd)."""
+    n = 1
+    while size % 2 == 0:
+        size //= 2
+        n += 1
+    return n
+
+
+def projection_pyramid(tex: Tensor, projection: str | Projection, levels: int | None = None) -> list[Tensor]:
+    r"""A mip pyramid of a map of any format, finest first, for the mip modes of :func:`projection_sample`.
+
+    Level ``l`` has size ``S / 2^l`` (the side of a square format, of each half of the dual paraboloid, the
+    height of an equirect map), for as long as the size is even: a map of ``S = 2^k m`` (``m`` odd) has up to
+    ``k + 1`` levels, so sizes with a large power of two (e.g. powers of two) give full pyramids. Each coarse
+    texel covers exactly ``2 x 2`` texels of the level before and is their solid-angle-weighted mean
+
+    .. math:: T_{l+1}(k) = rac{\sum_{j \in k} \Omega_l(j) T_l(j)}{\sum_{j \in k} \Omega_l(j)}
+
+    with :meth:`Projection.texel_solid_angle` as ``Omega``: the exact mean of level ``l`` over the coarse
+    texel's footprint (its solid angle is its children's), so ``sum Omega T`` (the map's integral) is the same
+    on every level, to rounding. For the equal-area map every weight is equal (the plain box filter); for the
+    others it is the right one (a plain box would over-weight the compressed texels: a disc's rim, the
+    octahedral corners, the equirect poles). Texels outside a disc format's region stay 0 on every level, and
+    each level's region is the format's at its size (a coarse texel is valid where one of its children is).
+
+    Level ``l``'s texels are ``2^l`` level-0 texels wide: a lookup with ``lod = log2(w)`` reads the map
+    box-filtered over a footprint ``w`` level-0 texels wide.
+
+    Args:
+        tex: a map ``(B, C, h, w)`` of ``projection`` (the shapes of :func:`projection_sample`).
+        projection: a name in :data:`PROJECTIONS` or a :class:`Projection`.
+        levels: how many levels (``>= 1``); default all (down to the first odd size).
+
+    Returns:
+        The levels, ``[tex, ...]``, each ``(B, C, h_l, w_l)`` in the dtype of ``tex``. Differentiable.
+
+    Raises:
+        ValueError: an unknown format, a map of the wrong aspect for it, more levels than halvings allow.
+
+    Example:
+        >>> [t.shape[-1] for t in projection_pyramid(torch.rand(1, 3, 16, 32), "dual-paraboloid")]
+        [32, 16, 8, 4, 2]
+        >>> [t.shape[-1] for t in projection_pyramid(torch.rand(1, 3, 24, 24), "octahedral")]
+        [24, 12, 6, 3]
+    """
+    proj = get_projection(projection)
+    size = _check_map(tex, proj)
+    most = _pyramid_levels(size)
+    n = most if levels is None else check_size(levels, "levels")
+    if n > most:
+        raise ValueError(f"levels must be <= {most} for a map of size {size} (halving while the size is even), "
+                         f"got {levels}")
+    dt = compute_dtype(tex)
+    out, x = [tex], tex.to(dt)
+    for _ in range(n - 1):
+        x = _halve(x, proj, size)
+        size //= 2
+        out.append(x.to(tex.dtype))
+    return out
+
+
+def _check_levels(tex: object, proj: Projection, mip: bool) -> list[Tensor]:
+    """The levels of ``tex`` (one map, or a pyramid as a list or tuple, finest first), checked."""
+    if not isinstance(tex, list | tuple):
+        _check_map(tex, proj)
+        return projection_pyramid(tex, proj) if mip else [tex]
+    if not tex:
+        raise ValueError("tex pyramid is an empty list")
+    sizes = [_check_map(t, proj, f"tex level {k}") for k, t in enumerate(tex)]
+    for k in range(1, len(tex)):
+        if (sizes[k - 1] % 2 or sizes[k] != sizes[k - 1] // 2 or tex[k].shape[:2] != tex[0].shape[:2]
+                or tex[k].device != tex[0].device):
+            raise ValueError(f"tex level {k} must be (B, C) = {tuple(tex[0].shape[:2])} of size {sizes[k - 1] / 2:g} "
+                             f"(half of level {k - 1}, as projection_pyramid makes), got {tuple(tex[k].shape)}")
+    return list(tex) if mip else list(tex[:1])
+
+
+def _check_lod(lod: object, b: int, h: int, w: int, device) -> float | Tensor:
+    """``lod`` as a Python float, or a tensor broadcastable to ``(B, 1, h, w)``."""
+    if lod is None:
+        return 0.0
+    if not isinstance(lod, Tensor):
+        return check_number(lod, "lod")
+    lod = check_float(lod, "lod").to(device)
+    if lod.dim() == 0:
+        return lod.view(1, 1, 1, 1)
+    if lod.dim() == 1 and lod.shape[0] in (1, b):
+        return lod.view(-1, 1, 1, 1)
+    if lod.dim() == 3 and lod.shape[0] in (1, b) and tuple(lod.shape[1:]) == (h, w):
+        return lod.unsqueeze(1)
+    raise ValueError(f"lod must be a number, (B,) or (B, h, w) = ({b}, {h}, {w}), got shape {tuple(lod.shape)}")
+
+
+def _mip_lookup(levels: list[Tensor], d: Tensor, proj: Projection, mode: str, lod: float | Tensor) -> Tensor:
+    """The mip lookup of checked levels (in the compute dtype) along unit ``d``."""
+    top = len(levels) - 1
+
+    def at(k: int) -> Tensor:
+        return proj.sample(levels[k], d, "bilinear")
+
+    if not isinstance(lod, Tensor):
+        lvl = min(max(lod, 0.0), float(top))
+        if mode == "linear-mipmap-nearest":
+            return at(int(math.floor(lvl + 0.5)))
+        k = int(math.floor(lvl))
+        frac = lvl - k
+        s0 = at(k)
+        return s0 if frac == 0 else s0 + frac * (at(min(k + 1, top)) - s0)
+    # per-pixel levels (NaN reads level 0): each level weighted by the hat function of its distance
+    lvl = torch.nan_to_num(lod.to(levels[0].dtype), nan=0.0, posinf=float(top), neginf=0.0).clamp(0, top)
+    if mode == "linear-mipmap-nearest":
+        lvl = torch.floor(lvl + 0.5)
+    out = None
+    for k in range(top + 1):
+        wk = (1 - (lvl - k).abs()).clamp_min(0)
+        if bool((wk > 0).any()):
+            v = at(k) * wk
+            out = v if out is None else out + v
+    return out
+
+
 class ProjectionSample(nn.Module):
-    """Module form of :func:`projection_sample`: ``forward(tex, dirs) -> (B, C, h, w)``.
+    """Module form of :func:`projection_sample`: ``forward(tex, dirs, mask=None, lod=None) -> (B, C, h, w)``.
 
     Example:
         >>> ProjectionSample("angular")(torch.rand(1, 3, 16, 16), torch.randn(1, 2, 2, 3)).shape
@@ -958,8 +1129,9 @@ class ProjectionSample(nn.Module):
         self.projection = get_projection(projection)
         self.mode = check_choice(mode, SAMPLE_MODES, "mode")
 
-    def forward(self, tex: Tensor, dirs: Tensor, mask: Tensor | None = None) -> Tensor:
-        return projection_sample(tex, dirs, self.projection, self.mode, mask)
+    def forward(self, tex: Tensor | list[Tensor], dirs: Tensor, mask: Tensor | None = None,
+                lod: float | Tensor | None = None) -> Tensor:
+        return projection_sample(tex, dirs, self.projection, self.mode, mask, lod)
 
     def extra_repr(self) -> str:
         return f"projection={self.projection.name!r}, mode={self.mode!r}"
