@@ -106,7 +106,6 @@ def test_layouts_and_batches():
     assert torch.equal(got, want)
     assert torch.equal(convert(x[1:2], "equal-area", "dual-paraboloid", 7)[0], want[1])
     assert torch.equal(convert(x[:1].expand(3, -1, -1, -1), "equal-area", "dual-paraboloid", 7)[2], want[0])
-    # one plan serves every channel count: the rows address each plane by its stride (the kernel sums three
-    # channels at a time in two partial sums, one channel in one: the same sum up to float32 rounding)
+    # one plan serves every channel count: the rows address each plane by its stride, summed alike
     one = convert(x[:, 1:2], "equal-area", "dual-paraboloid", 7)
-    assert float((one[:, 0] - want[:, 1]).abs().max()) <= TOL
+    assert torch.equal(one[:, 0], want[:, 1])

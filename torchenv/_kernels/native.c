@@ -464,12 +464,14 @@ NO_GATHER static void csr_range(const float *tex, int64_t tbs, int channels, int
             o[(c + 1) * ocs] = a1 + b1;
             o[(c + 2) * ocs] = a2 + b2;
         }
-        for (; c < channels; c++) {
+        for (; c < channels; c++) {  /* the same two sums: every channel count rounds alike */
             const float *tc = t + c * cs;
-            float acc = 0.0f;
+            float a = 0.0f, b = 0.0f;
+            int64_t k = k0;
             SCALAR_LOOP
-            for (int64_t k = k0; k < k1; k++) acc += w[k] * tc[col[k]];
-            o[c * ocs] = acc;
+            for (; k + 2 <= k1; k += 2) a += w[k] * tc[col[k]], b += w[k + 1] * tc[col[k + 1]];
+            if (k < k1) a += w[k] * tc[col[k]];
+            o[c * ocs] = a + b;
         }
     }
 }

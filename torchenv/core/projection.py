@@ -691,8 +691,10 @@ def _grid_taps(px: Tensor, py: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
     hx, hy = ids.shape[-1] - 1, ids.shape[-2] - 1
     xl, yl = x0.long().clamp(0, hx), y0.long().clamp(0, hy)
     xh, yh = (x0.long() + 1).clamp(0, hx), (y0.long() + 1).clamp(0, hy)
-    taps = torch.stack([ids[yl, xl], ids[yl, xh], ids[yh, xl], ids[yh, xh]], -1)
-    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], -1)
+    # Order (00, 01, 11, 10): the kernel's two partial sums take the diagonals (00 + 11, 01 + 10), a grouping
+    # that every flip and transposition of the square maps onto itself (mirrored lookups sum alike).
+    taps = torch.stack([ids[yl, xl], ids[yl, xh], ids[yh, xh], ids[yh, xl]], -1)
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), fx * fy, (1 - fx) * fy], -1)
     return taps, w
 
 
