@@ -1,9 +1,10 @@
 """The precomputed tables the kernels read: the layout of sparse rows (area conversions), and a registry.
 
 The geometry of the area conversions (which source texels an output texel reads, and with what weights) is
-made in :mod:`torchenv.core.conversion`; this module lays it out for the kernels as memory offsets in one map,
-in int32 with float32 weights, and checks that every offset lies inside the maps it addresses. (The bilinear
-conversions need no table: their kernels compute each texel's taps on the fly.)
+made in :mod:`torchenv.core.conversion`, that of the conversions between the other formats (both modes) in
+:mod:`torchenv.core.projection`; this module lays it out for the kernels as memory offsets in one map, in int32
+with float32 weights, and checks that every offset lies inside the maps it addresses. (The bilinear equirect <->
+cube conversions need no table: their kernels compute each texel's taps on the fly.)
 
 Tables are fetched by name and sizes (:func:`register`, :func:`get`): the area conversions' rows, the
 rotations' output directions. A kernel operator takes the name and the sizes, not the tables, so a compiled

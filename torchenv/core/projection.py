@@ -1,10 +1,13 @@
 """Environment-map formats beyond equirect and cube maps, through one projection abstraction.
 
 Each format is one small :class:`Projection`: direction -> texture coordinate ``(u, v)`` and back, the texel
-solid angle, the valid region and how its edges connect. Lookups (:func:`projection_sample`) and conversions
-between any two formats (:func:`convert`, ``"bilinear"`` and ``"area"``) are written once against that
-definition; no code is specific to a pair of formats. The frames are stated in ``docs/conventions.md``
-("Other environment-map formats").
+solid angle, the valid region and how its edges connect. Lookups (:func:`projection_sample`: bilinear, nearest,
+and trilinear over the solid-angle-correct pyramid of :func:`projection_pyramid`) and conversions between any
+two formats (:func:`convert`, ``"bilinear"`` and ``"area"``) are written once against that definition; no code
+is specific to a pair of formats. On the CPU in float32 without gradients a conversion runs fused: its taps and
+weights, computed once per (formats, sizes, mode) from the same definition in float64, applied by one native
+kernel (:mod:`torchenv._kernels.dispatch` decides, as for the equirect and cube conversions). The frames are
+stated in ``docs/conventions.md`` ("Other environment-map formats").
 
 Formats (:data:`PROJECTIONS`):
 
