@@ -747,6 +747,9 @@ def _plan(src_index: int, dst_index: int, src_size: int, size: int, n: int) -> t
         share = omega.reshape(-1) / torch.where(den > 0, den, torch.ones_like(den))[rows]
         wt = wt * share.unsqueeze(-1)
     sh, sw = src.shape(src_size)
+    # Row order (tables.row_table): by source tiles for the square targets, whose texels sweep the source along
+    # diagonals (measured: ~15% faster from a 1024x2048 map); by source offset for the disc targets, whose
+    # rings that order keeps compact in the output already (tiles were 5-20% slower there).
     if n == 0:  # four taps per row (fewer where zero): a clamped border pair may name one texel twice, harmless
         keep = wt != 0
         rowptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(keep.sum(1), 0)])
@@ -760,7 +763,8 @@ def _plan(src_index: int, dst_index: int, src_size: int, size: int, n: int) -> t
         rowptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
         col, val = mat.indices()[1], mat.values()
     return tables.row_table(rowptr, col, val, torch.arange(h * w), channels=1, src_shape=(1, sh, sw),
-                            src_channel_stride=sh * sw, out_shape=(1, h, w), out_channel_stride=h * w)
+                            src_channel_stride=sh * sw, out_shape=(1, h, w), out_channel_stride=h * w,
+                            tile_width=None if dst.disc else sw)
 
 
 @tables.register("projection_convert")
