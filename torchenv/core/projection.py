@@ -1,10 +1,13 @@
 """Environment-map formats beyond equirect and cube maps, through one projection abstraction.
 
 Each format is one small :class:`Projection`: direction -> texture coordinate ``(u, v)`` and back, the texel
-solid angle, the valid region and how its edges connect. Lookups (:func:`projection_sample`) and conversions
-between any two formats (:func:`convert`, ``"bilinear"`` and ``"area"``) are written once against that
-definition; no code is specific to a pair of formats. The frames are stated in ``docs/conventions.md``
-("Other environment-map formats").
+solid angle, the valid region and how its edges connect. Lookups (:func:`projection_sample`: bilinear, nearest,
+and trilinear over the solid-angle-correct pyramid of :func:`projection_pyramid`) and conversions between any
+two formats (:func:`convert`, ``"bilinear"`` and ``"area"``) are written once against that definition; no code
+is specific to a pair of formats. On the CPU in float32 without gradients a conversion runs fused: its taps and
+weights, computed once per (formats, sizes, mode) from the same definition in float64, applied by one native
+kernel (:mod:`torchenv._kernels.dispatch` decides, as for the equirect and cube conversions). The frames are
+stated in ``docs/conventions.md`` ("Other environment-map formats").
 
 Formats (:data:`PROJECTIONS`):
 
@@ -31,6 +34,7 @@ to texel centres).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -39,15 +43,18 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from torchenv._kernels import dispatch, tables
 from torchenv._runtime import constant_cache
 from torchenv.core._checks import (
     check_choice,
     check_dirs,
     check_float,
     check_memory,
+    check_number,
     check_size,
     compute_dtype,
 )
+from torchenv.core.geometry import dir_to_lonlat as _equirect_dir_to_lonlat
 from torchenv.core.geometry import dir_to_uv as _equirect_dir_to_uv
 from torchenv.core.geometry import (
     equirect_dirs,
@@ -55,7 +62,7 @@ from torchenv.core.geometry import (
     sanitize_dirs,
 )
 from torchenv.core.geometry import uv_to_dir as _equirect_uv_to_dir
-from torchenv.core.sampling import radial_sample
+from torchenv.core.sampling import pad_equirect, radial_sample
 
 __all__ = [
     "Projection",
@@ -63,13 +70,15 @@ __all__ = [
     "get_projection",
     "projection_sample",
     "convert",
+    "projection_pyramid",
     "ProjectionSample",
     "ProjectionConvert",
     "AREA_SUPERSAMPLING",
     "wrap_equal_area_square",
 ]
 
-SAMPLE_MODES = ("bilinear", "nearest")
+SAMPLE_MODES = ("bilinear", "nearest", "trilinear", "linear-mipmap-linear", "linear-mipmap-nearest")
+_MIP_MODES = ("linear-mipmap-linear", "linear-mipmap-nearest")
 CONVERT_MODES = ("bilinear", "area")
 #: Sub-texel directions per output texel side of ``mode="area"`` (an ``n x n`` grid, each weighted by its
 #: exact solid angle).
@@ -341,6 +350,8 @@ def _disc_solid_angle(size: int, g_over_r2, g_rim: float, nodes: tuple[Tensor, T
     integrated once, for the two texels it bounds. ``nodes``: other quadrature nodes and weights on ``[0, 1]``
     (for a ``G`` that is not analytic at the rim).
     """
+    if size <= 2:  # the centre is a texel corner or inside one (the arcs' angles are not defined): equal parts
+        return torch.full((size, size), 2 * math.pi * g_rim / (size * size), dtype=torch.float64)
     s = size
     xs = -1 + 2 * torch.arange(s + 1, dtype=torch.float64) / s  # column lines, left to right
     ys = -xs  # row lines, top to bottom (t up)
@@ -663,6 +674,122 @@ def get_projection(projection: str | Projection) -> Projection:
     return PROJECTIONS[projection]
 
 
+# ------------------------------------------------------------------------------------------- conversion plans
+#
+# A conversion reads, for every output texel, fixed source texels with fixed weights: they depend on the two
+# formats and sizes only. The native path builds them once, in float64 (directions, coordinates and bilinear
+# weights from the same definitions as the torch path), as sparse rows applied by the fused gather-multiply-add
+# kernel ``torchenv::convert_rows`` (the decision is :func:`torchenv._kernels.dispatch.use_kernel`'s).
+
+#: The formats a plan can name (a plan's key holds their positions, as the kernel operators take integers).
+_PLANNED = tuple(PROJECTIONS)
+
+
+def _grid_taps(px: Tensor, py: Tensor, ids: Tensor) -> tuple[Tensor, Tensor]:
+    """``F.grid_sample``'s bilinear taps (``align_corners=False``, border padding) at continuous coordinates
+    ``px, py`` of a padded map whose texel ``m`` spans ``[m, m + 1]``: the source texels ``ids[y, x]`` and their
+    weights, ``(N, 4)`` each. Clamping the tap indices is the border padding (a clamped pair reads one texel)."""
+    x, y = px - 0.5, py - 0.5
+    x0, y0 = x.floor(), y.floor()
+    fx, fy = x - x0, y - y0
+    hx, hy = ids.shape[-1] - 1, ids.shape[-2] - 1
+    xl, yl = x0.long().clamp(0, hx), y0.long().clamp(0, hy)
+    xh, yh = (x0.long() + 1).clamp(0, hx), (y0.long() + 1).clamp(0, hy)
+    # Order (00, 01, 11, 10): the kernel's two partial sums take the diagonals (00 + 11, 01 + 10), a grouping
+    # that every flip and transposition of the square maps onto itself (mirrored lookups sum alike).
+    taps = torch.stack([ids[yl, xl], ids[yl, xh], ids[yh, xh], ids[yh, xl]], -1)
+    w = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), fx * fy, (1 - fx) * fy], -1)
+    return taps, w
+
+
+def _source_taps(proj: Projection, size: int, d: Tensor) -> tuple[Tensor, Tensor]:
+    """The bilinear lookup of a map of ``proj`` and ``size`` along unit directions ``d (N, 3)`` as taps: flat
+    source texel indices and weights ``(N, K)``, in the dtype of ``d``: :meth:`Projection.sample`'s (and
+    ``radial_sample``'s) arithmetic, evaluated in that dtype."""
+    h, w = proj.shape(size)
+    if isinstance(proj, _Equirect):
+        lon, colat = _equirect_dir_to_lonlat(d)
+        ids = pad_equirect(torch.arange(h * w, dtype=torch.float64).view(1, 1, h, w))[0, 0].long()
+        return _grid_taps(lon * (w / (2 * math.pi)) + 1, colat * (h / math.pi) + 1, ids)
+    ids = _edge_source(proj, size)
+    out_ids, out_w = [], []
+    for k, uv, weight in proj.taps(d, size):
+        t, wt = _grid_taps(k * (size + 2) + 1 + uv[..., 0] * size, 1 + uv[..., 1] * size, ids)
+        out_ids.append(t)
+        out_w.append(wt if weight is None else wt * weight.unsqueeze(-1))
+    return torch.cat(out_ids, -1), torch.cat(out_w, -1)
+
+
+@constant_cache(8)
+def _plan(src_index: int, dst_index: int, src_size: int, size: int, n: int) -> tables.RowTable:
+    """The conversion from ``_PLANNED[src_index]`` at ``src_size`` to ``_PLANNED[dst_index]`` at ``size`` as
+    sparse rows over one channel: bilinear (``n = 0``) or area with ``n x n`` sub-texel directions.
+
+    Each output texel in the format's region is ``sum w src[col]``: its centre's bilinear taps, or for area
+    the taps of its sub-texel directions weighted by their solid angles over the texel's; texels outside the
+    region have no taps (0). Zero weights are dropped (an infinite texel read with weight 0 stays out).
+    """
+    src, dst = PROJECTIONS[_PLANNED[src_index]], PROJECTIONS[_PLANNED[dst_index]]
+    h, w = dst.shape(size)
+    fine = size if n == 0 else n * size
+    d = dst.texel_dirs(fine, torch.float64).reshape(-1, 3)
+    ids, wt = _source_taps(src, src_size, d)
+    if n == 0:
+        rows = torch.arange(h * w)
+        if dst.disc:  # the torch path's region, from the same cached solid angles
+            wt = torch.where((_solid_angle(dst, size) > 0).reshape(-1, 1), wt, torch.zeros_like(wt))
+    else:
+        omega = _solid_angle(dst, fine)
+        fh, fw = dst.shape(fine)
+        ii = torch.arange(fh).view(-1, 1) // n
+        jj = torch.arange(fw).view(1, -1) // n
+        rows = (ii * w + jj).reshape(-1)
+        den = omega.reshape(h, n, w, n).sum((1, 3)).reshape(-1)
+        share = omega.reshape(-1) / torch.where(den > 0, den, torch.ones_like(den))[rows]
+        wt = wt * share.unsqueeze(-1)
+    sh, sw = src.shape(src_size)
+    # Row order (tables.row_table): by source tiles for the square targets, whose texels sweep the source along
+    # diagonals (measured: ~15% faster from a 1024x2048 map); by source offset for the disc targets, whose
+    # rings that order keeps compact in the output already (tiles were 5-20% slower there).
+    if n == 0:  # four taps per row (fewer where zero): a clamped border pair may name one texel twice, harmless
+        keep = wt != 0
+        rowptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(keep.sum(1), 0)])
+        col, val = ids[keep], wt[keep]
+    else:  # the sub-texel taps of a row overlap: merged, the row reads each source texel once
+        keep = wt.reshape(-1) != 0
+        r = rows.unsqueeze(-1).expand_as(ids).reshape(-1)[keep]
+        mat = torch.sparse_coo_tensor(torch.stack([r, ids.reshape(-1)[keep]]), wt.reshape(-1)[keep],
+                                      (h * w, sh * sw), check_invariants=False).coalesce()
+        counts = torch.bincount(mat.indices()[0], minlength=h * w)
+        rowptr = torch.cat([torch.zeros(1, dtype=torch.long), torch.cumsum(counts, 0)])
+        col, val = mat.indices()[1], mat.values()
+    return tables.row_table(rowptr, col, val, torch.arange(h * w), channels=1, src_shape=(1, sh, sw),
+                            src_channel_stride=sh * sw, out_shape=(1, h, w), out_channel_stride=h * w,
+                            tile_width=None if dst.disc else sw)
+
+
+@tables.register("projection_convert")
+@constant_cache(16)
+def _plan_rows(src_index: int, dst_index: int, src_size: int, size: int, n: int, channels: int) -> tables.RowTable:
+    """:func:`_plan` for maps of ``channels`` (the same rows; the channel strides address each plane)."""
+    t = _plan(src_index, dst_index, src_size, size, n)
+    return dataclasses.replace(t, channels=channels, src_shape=(channels, *t.src_shape[1:]),
+                               out_shape=(channels, *t.out_shape[1:]))
+
+
+def _convert_planned(x: Tensor, src: Projection, src_size: int, dst: Projection, size: int,
+                     n: int) -> Tensor | None:
+    """The fused conversion of checked maps ``x`` where the dispatch takes it (a built-in format pair, float32
+    on the CPU, no gradient, no trace; the plan within the table budget), else ``None``."""
+    if PROJECTIONS.get(src.name) is not src or PROJECTIONS.get(dst.name) is not dst:
+        return None  # a user's own Projection: no stable key for a cached plan
+    h, w = dst.shape(size)
+    taps = 4 * (2 if src.name == "dual-paraboloid" else 1) * max(n, 1) ** 2
+    table_bytes = h * w * (taps * 8 + 12)  # int32 offset + float32 weight per tap; rowptr, pos per row
+    key = (_PLANNED.index(src.name), _PLANNED.index(dst.name), src_size, size, n, x.shape[1])
+    return dispatch.convert(x, "projection_convert", key, (x.shape[1], h, w), table_bytes=table_bytes)
+
+
 # ------------------------------------------------------------------------------------------- checks
 
 
@@ -708,52 +835,82 @@ def _lookup(tex: Tensor, d: Tensor, proj: Projection, mode: str, mask: Tensor | 
 # ------------------------------------------------------------------------------------------- public API
 
 
-def projection_sample(tex: Tensor, dirs: Tensor, projection: str | Projection, mode: str = "bilinear",
-                      mask: Tensor | None = None) -> Tensor:
-    r"""Look up a map of any format along directions.
+def projection_sample(tex: Tensor | list[Tensor], dirs: Tensor, projection: str | Projection,
+                      mode: str = "bilinear", mask: Tensor | None = None, lod: float | Tensor | None = None) -> Tensor:
+    r"""Look up a map of any format (or a mip pyramid of one) along directions.
 
     Bilinear (or nearest) through ``F.grid_sample`` on the map padded by the format's edge rule: octahedral and
     equal-area maps wrap across their folds (a tap beyond an edge reads the texel mirrored across the edge's
     midpoint), the disc formats clamp the coordinate to the disc and read only valid texels, the dual
-    paraboloid blends its halves over one texel's angle around the seam. Differentiable w.r.t. ``tex`` and
-    ``dirs``.
+    paraboloid blends its halves over one texel's angle around the seam. Differentiable w.r.t. ``tex``,
+    ``dirs`` and a tensor ``lod``.
+
+    The mip modes read a pyramid (:func:`projection_pyramid`: level ``l`` is the solid-angle box filter of the
+    map over texels about ``2^l`` level-0 texels wide) at ``lod = log2`` of the filter width in level-0
+    texels: ``"trilinear"`` (alias ``"linear-mipmap-linear"``, as ``textureLod``) blends the bilinear lookups
+    of levels ``floor(lod)`` and ``floor(lod) + 1`` by the fraction, ``"linear-mipmap-nearest"`` reads the
+    nearest level. ``lod`` is clamped to ``[0, L - 1]``; a NaN in a tensor ``lod`` reads level 0. Every level is
+    looked up with the same edge rules, so the lookups stay continuous across folds, seams and rims on each.
 
     Args:
-        tex: ``(B, C, S, S)`` (``(B, C, S, 2S)`` for ``dual-paraboloid``, ``(B, C, H, 2H)`` for ``equirect``).
+        tex: ``(B, C, S, S)`` (``(B, C, S, 2S)`` for ``dual-paraboloid``, ``(B, C, H, 2H)`` for ``equirect``),
+            or for the mip modes a pyramid of such maps, finest first, each level's size half the one before
+            (rounded down) as :func:`projection_pyramid` makes it (a single map is made into one on each call).
         dirs: ``(B, h, w, 3)`` directions, need not be unit; a batch of 1 on either side broadcasts. Zero or
             non-finite directions read +Y.
         projection: a name in :data:`PROJECTIONS` or a :class:`Projection`.
-        mode: ``"bilinear"`` or ``"nearest"``.
+        mode: ``"bilinear"``, ``"nearest"``, ``"trilinear"`` / ``"linear-mipmap-linear"`` or
+            ``"linear-mipmap-nearest"``.
         mask: optional bool ``(h, w)`` or ``(B, 1, h, w)``, True on valid pixels (e.g. a photographed ball's
-            pixels): the lookup then averages only valid taps (0 where none is). Not for ``equirect``.
+            pixels): the lookup then averages only valid taps (0 where none is). Not for ``equirect`` nor the
+            mip modes.
+        lod: the mip modes' level of detail: a number, or a tensor ``(B,)`` or ``(B, h, w)``; default 0.
 
     Returns:
         ``(B, C, h, w)`` in the dtype of ``tex`` (half types filtered in float32).
 
     Raises:
-        ValueError: an unknown format, a map of the wrong aspect for it, or a mask without a valid pixel.
+        ValueError: an unknown format, a map of the wrong aspect for it, a mask without a valid pixel, a
+            pyramid whose levels do not halve, a ``lod`` of the wrong shape or not finite, or a ``lod`` or a
+            ``mask`` where the mode takes none.
 
     Example:
         >>> tex = torch.rand(1, 3, 16, 16)
         >>> projection_sample(tex, torch.randn(1, 4, 5, 3), "octahedral").shape
         torch.Size([1, 3, 4, 5])
+        >>> pyr = projection_pyramid(tex, "octahedral")
+        >>> projection_sample(pyr, torch.randn(1, 4, 5, 3), "octahedral", "trilinear", lod=1.5).shape
+        torch.Size([1, 3, 4, 5])
     """
     proj = get_projection(projection)
     check_choice(mode, SAMPLE_MODES, "mode")
-    size = _check_map(tex, proj)
+    mode = "linear-mipmap-linear" if mode == "trilinear" else mode
+    mip = mode in _MIP_MODES
+    levels = _check_levels(tex, proj, mip)
+    tex = levels[0]
+    size = proj.size_of(*tex.shape[-2:])
     if mask is not None and proj.name == "equirect":
         raise ValueError("mask is for the formats with an invalid region, not for 'equirect'")
+    if mask is not None and mip:
+        raise ValueError(f"mask is not taken by the mip mode {mode!r}: a pyramid of a masked map is not one of "
+                         f"its region (look up level 0 with 'bilinear', or fill the masked pixels first)")
+    if lod is not None and not mip:
+        raise ValueError(f"lod is for the mip modes {_MIP_MODES + ('trilinear',)}, not {mode!r}")
     m = _check_mask(mask, tex, proj, size)
     dirs = check_dirs(dirs, tex.shape[0], tex.device)
     b, h, w = dirs.shape[:3]
+    raw, lod = lod, _check_lod(lod, b, h, w, tex.device)
     if b * h * w == 0:
         return tex.new_zeros(b, tex.shape[1], h, w)
     if proj.name == "equirect":
-        return radial_sample(tex, dirs, mode)
-    d, _ = sanitize_dirs(dirs.to(compute_dtype(tex)))
+        return radial_sample(levels if mip else tex, dirs, mode, raw)
+    dt = compute_dtype(tex)
+    d, _ = sanitize_dirs(dirs.to(dt))
     if tex.shape[0] != b:
-        tex = tex.expand(b, -1, -1, -1)
-    return _lookup(tex, d, proj, mode, m).to(tex.dtype)
+        levels = [t.expand(b, -1, -1, -1) for t in levels]
+    if mip:
+        return _mip_lookup([t.to(dt) for t in levels], d, proj, mode, lod).to(tex.dtype)
+    return _lookup(levels[0], d, proj, mode, m).to(tex.dtype)
 
 
 def convert(src: Tensor, from_projection: str | Projection, to_projection: str | Projection, size: int,
@@ -768,6 +925,13 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
       is kept to the accuracy of that quadrature.
 
     Output texels outside the format's region (a disc's corners) are 0.
+
+    On the CPU in float32 without gradients (:func:`torchenv._kernels.dispatch.use_kernel` decides), a
+    conversion between two built-in formats without a ``mask`` runs fused: its source texels and weights per
+    output texel are computed once per (formats, sizes, mode) in float64 from the same definitions, cached,
+    and applied by one gather-multiply-add kernel (``torchenv::convert_rows``). That result is the float64
+    torch path's to float32 rounding (closer to it than the float32 torch path, whose coordinates round to
+    float32); gradients, other dtypes and devices, masks and exported graphs take the torch path.
 
     Args:
         src: a map of ``from_projection`` (see :func:`projection_sample` for the shapes).
@@ -803,8 +967,12 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     fh, fw = dst_p.shape(fine)
     check_memory(fh * fw * (4 * 8 + 3 * b * c * torch.finfo(dt).bits // 8),
                  f"converting to a {h} x {w} {dst_p.name!r} map (mode {mode!r})", src.device)
-    dirs = _texel_dirs(dst_p, fine).to(device=src.device, dtype=dt)
     x = src.to(dt)
+    if m is None:
+        out = _convert_planned(x, src_p, src_size, dst_p, size, 0 if mode == "bilinear" else n)
+        if out is not None:
+            return out.to(src.dtype)
+    dirs = _texel_dirs(dst_p, fine).to(device=src.device, dtype=dt)
     if src_p.name == "equirect":
         vals = radial_sample(x, dirs.unsqueeze(0).expand(b, -1, -1, -1), "bilinear")
     else:
@@ -822,8 +990,144 @@ def convert(src: Tensor, from_projection: str | Projection, to_projection: str |
     return out.to(src.dtype)
 
 
+# ------------------------------------------------------------------------------------------- mip pyramids
+
+
+def _halve(tex: Tensor, proj: Projection, size: int) -> Tensor:
+    """The next level of a level ``(B, C, h, w)`` of even ``size``: each coarse texel the solid-angle-weighted
+    mean of its 2 x 2 children (0 where none is valid)."""
+    omega = _solid_angle(proj, size).to(device=tex.device, dtype=tex.dtype)
+    h, w = proj.shape(size // 2)
+    num = torch.where(omega > 0, tex * omega, torch.zeros_like(tex)).reshape(*tex.shape[:2], h, 2, w, 2).sum((3, 5))
+    den = omega.reshape(h, 2, w, 2).sum((1, 3))
+    ok = den > 0
+    return torch.where(ok, num / torch.where(ok, den, torch.ones_like(den)), torch.zeros_like(num))
+
+
+def _pyramid_levels(size: int) -> int:
+    """Levels of a map of ``size``: halving while the size is even (``S, S / 2, ...``, the last one odd)."""
+    n = 1
+    while size % 2 == 0:
+        size //= 2
+        n += 1
+    return n
+
+
+def projection_pyramid(tex: Tensor, projection: str | Projection, levels: int | None = None) -> list[Tensor]:
+    r"""A mip pyramid of a map of any format, finest first, for the mip modes of :func:`projection_sample`.
+
+    Level ``l`` has size ``S / 2^l`` (the side of a square format, of each half of the dual paraboloid, the
+    height of an equirect map), for as long as the size is even: a map of ``S = 2^k m`` (``m`` odd) has up to
+    ``k + 1`` levels, so sizes with a large power of two (e.g. powers of two) give full pyramids. Each coarse
+    texel covers exactly ``2 x 2`` texels of the level before and is their solid-angle-weighted mean
+
+    .. math:: T_{l+1}(k) = rac{\sum_{j \in k} \Omega_l(j) T_l(j)}{\sum_{j \in k} \Omega_l(j)}
+
+    with :meth:`Projection.texel_solid_angle` as ``Omega``: the exact mean of level ``l`` over the coarse
+    texel's footprint (its solid angle is its children's), so ``sum Omega T`` (the map's integral) is the same
+    on every level, to rounding. For the equal-area map every weight is equal (the plain box filter); for the
+    others it is the right one (a plain box would over-weight the compressed texels: a disc's rim, the
+    octahedral corners, the equirect poles). Texels outside a disc format's region stay 0 on every level, and
+    each level's region is the format's at its size (a coarse texel is valid where one of its children is).
+
+    Level ``l``'s texels are ``2^l`` level-0 texels wide: a lookup with ``lod = log2(w)`` reads the map
+    box-filtered over a footprint ``w`` level-0 texels wide.
+
+    Args:
+        tex: a map ``(B, C, h, w)`` of ``projection`` (the shapes of :func:`projection_sample`).
+        projection: a name in :data:`PROJECTIONS` or a :class:`Projection`.
+        levels: how many levels (``>= 1``); default all (down to the first odd size).
+
+    Returns:
+        The levels, ``[tex, ...]``, each ``(B, C, h_l, w_l)`` in the dtype of ``tex``. Differentiable.
+
+    Raises:
+        ValueError: an unknown format, a map of the wrong aspect for it, more levels than halvings allow.
+
+    Example:
+        >>> [t.shape[-1] for t in projection_pyramid(torch.rand(1, 3, 16, 32), "dual-paraboloid")]
+        [32, 16, 8, 4, 2]
+        >>> [t.shape[-1] for t in projection_pyramid(torch.rand(1, 3, 24, 24), "octahedral")]
+        [24, 12, 6, 3]
+    """
+    proj = get_projection(projection)
+    size = _check_map(tex, proj)
+    most = _pyramid_levels(size)
+    n = most if levels is None else check_size(levels, "levels")
+    if n > most:
+        raise ValueError(f"levels must be <= {most} for a map of size {size} (halving while the size is even), "
+                         f"got {levels}")
+    dt = compute_dtype(tex)
+    out, x = [tex], tex.to(dt)
+    for _ in range(n - 1):
+        x = _halve(x, proj, size)
+        size //= 2
+        out.append(x.to(tex.dtype))
+    return out
+
+
+def _check_levels(tex: object, proj: Projection, mip: bool) -> list[Tensor]:
+    """The levels of ``tex`` (one map, or a pyramid as a list or tuple, finest first), checked."""
+    if not isinstance(tex, list | tuple):
+        _check_map(tex, proj)
+        return projection_pyramid(tex, proj) if mip else [tex]
+    if not tex:
+        raise ValueError("tex pyramid is an empty list")
+    sizes = [_check_map(t, proj, f"tex level {k}") for k, t in enumerate(tex)]
+    for k in range(1, len(tex)):
+        if (sizes[k - 1] % 2 or sizes[k] != sizes[k - 1] // 2 or tex[k].shape[:2] != tex[0].shape[:2]
+                or tex[k].device != tex[0].device):
+            raise ValueError(f"tex level {k} must be (B, C) = {tuple(tex[0].shape[:2])} of size {sizes[k - 1] / 2:g} "
+                             f"(half of level {k - 1}, as projection_pyramid makes), got {tuple(tex[k].shape)}")
+    return list(tex) if mip else list(tex[:1])
+
+
+def _check_lod(lod: object, b: int, h: int, w: int, device) -> float | Tensor:
+    """``lod`` as a Python float, or a tensor broadcastable to ``(B, 1, h, w)``."""
+    if lod is None:
+        return 0.0
+    if not isinstance(lod, Tensor):
+        return check_number(lod, "lod")
+    lod = check_float(lod, "lod").to(device)
+    if lod.dim() == 0:
+        return lod.view(1, 1, 1, 1)
+    if lod.dim() == 1 and lod.shape[0] in (1, b):
+        return lod.view(-1, 1, 1, 1)
+    if lod.dim() == 3 and lod.shape[0] in (1, b) and tuple(lod.shape[1:]) == (h, w):
+        return lod.unsqueeze(1)
+    raise ValueError(f"lod must be a number, (B,) or (B, h, w) = ({b}, {h}, {w}), got shape {tuple(lod.shape)}")
+
+
+def _mip_lookup(levels: list[Tensor], d: Tensor, proj: Projection, mode: str, lod: float | Tensor) -> Tensor:
+    """The mip lookup of checked levels (in the compute dtype) along unit ``d``."""
+    top = len(levels) - 1
+
+    def at(k: int) -> Tensor:
+        return proj.sample(levels[k], d, "bilinear")
+
+    if not isinstance(lod, Tensor):
+        lvl = min(max(lod, 0.0), float(top))
+        if mode == "linear-mipmap-nearest":
+            return at(int(math.floor(lvl + 0.5)))
+        k = int(math.floor(lvl))
+        frac = lvl - k
+        s0 = at(k)
+        return s0 if frac == 0 else s0 + frac * (at(min(k + 1, top)) - s0)
+    # per-pixel levels (NaN reads level 0): each level weighted by the hat function of its distance
+    lvl = torch.nan_to_num(lod.to(levels[0].dtype), nan=0.0, posinf=float(top), neginf=0.0).clamp(0, top)
+    if mode == "linear-mipmap-nearest":
+        lvl = torch.floor(lvl + 0.5)
+    out = None
+    for k in range(top + 1):
+        wk = (1 - (lvl - k).abs()).clamp_min(0)
+        if bool((wk > 0).any()):
+            v = at(k) * wk
+            out = v if out is None else out + v
+    return out
+
+
 class ProjectionSample(nn.Module):
-    """Module form of :func:`projection_sample`: ``forward(tex, dirs) -> (B, C, h, w)``.
+    """Module form of :func:`projection_sample`: ``forward(tex, dirs, mask=None, lod=None) -> (B, C, h, w)``.
 
     Example:
         >>> ProjectionSample("angular")(torch.rand(1, 3, 16, 16), torch.randn(1, 2, 2, 3)).shape
@@ -835,8 +1139,9 @@ class ProjectionSample(nn.Module):
         self.projection = get_projection(projection)
         self.mode = check_choice(mode, SAMPLE_MODES, "mode")
 
-    def forward(self, tex: Tensor, dirs: Tensor, mask: Tensor | None = None) -> Tensor:
-        return projection_sample(tex, dirs, self.projection, self.mode, mask)
+    def forward(self, tex: Tensor | list[Tensor], dirs: Tensor, mask: Tensor | None = None,
+                lod: float | Tensor | None = None) -> Tensor:
+        return projection_sample(tex, dirs, self.projection, self.mode, mask, lod)
 
     def extra_repr(self) -> str:
         return f"projection={self.projection.name!r}, mode={self.mode!r}"
