@@ -14,7 +14,7 @@ from torchenv.light.microfacet import fresnel_schlick, ggx_ndf, sample_vndf, vis
 
 F64 = torch.float64
 # The masking terms whose split-sum (A, B) brdf_integral provides (multiscatter needs them).
-MS_MASKING = ("smith", "smith-separable", "smith-schlick") if mc._BRDF_MASKING else ("smith-schlick",)
+MS_MASKING = ("smith", "smith-separable", "smith-schlick")
 
 
 def _gen(seed: int = 0) -> torch.Generator:
@@ -62,7 +62,7 @@ def test_constant_map_gives_the_directional_albedo(masking, roughness, independe
                                  independent=independent, return_error=True)
     f0 = 0.04 + (albedo[0, :, 0] - 0.04) * metallic  # (3, 5)
     if masking == "smith-schlick":
-        a, b = brdf_integral(nv, roughness)
+        a, b = brdf_integral(nv, roughness, masking="smith-schlick")
     else:  # F = F0 (1 - Fc) + Fc: A at F0 = 1 minus B, B at F0 = 0
         e1, b = _albedo_quadrature(nv, roughness, masking, 1.0), _albedo_quadrature(nv, roughness, masking, 0.0)
         a = e1 - b
@@ -85,14 +85,15 @@ def test_white_furnace_with_multiscatter(masking, roughness):
                                 return_error=True)
     assert ((on - 1).abs() < 0.01).all(), on
     assert ((on - 1).abs() < 4.5 * err + 1e-9).all()
-    off = monte_carlo_shade(*args, samples=1 << 12, generator=_gen(1), masking=masking)
-    if mc._BRDF_MASKING:
-        a, b = brdf_integral(nv, roughness, masking=masking)
-    else:
-        a, b = brdf_integral(nv, roughness)
+    off, off_err = monte_carlo_shade(*args, samples=1 << 12, generator=_gen(1), masking=masking, return_error=True)
+    a, b = brdf_integral(nv, roughness, masking=masking)
     loss = 1 - (a + b)
-    assert (loss > 0.01).all()
-    assert ((off[0, 0, 0] - (a + b)).abs() < 0.01).all(), (off[0, 0, 0], a + b)
+    # Without compensation the estimate is E_ss: at high roughness the loss is many standard errors wide (at
+    # r = 0.3 the height-correlated terms lose about 1%, below what 4096 samples resolve).
+    assert (loss > 0).all()
+    if roughness >= 0.7:
+        assert (loss > 10 * off_err[0, 0, 0]).all(), (loss, off_err[0, 0, 0])
+    assert ((off[0, 0, 0] - (a + b)).abs() < 4.5 * off_err[0, 0, 0]).all(), (off[0, 0, 0], a + b)
 
 
 def test_a_sky_dome_gives_the_closed_form_irradiance():

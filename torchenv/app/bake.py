@@ -246,13 +246,16 @@ def plan_bake(args):
 
     if args.order < 0:
         raise UsageError(f"--order must be >= 0, got {args.order}")
+    from torchenv.light.specular import DEFAULT_ROUGHNESS
+
+    given = DEFAULT_ROUGHNESS if args.roughness is None else args.roughness
     for opt, check, value in (("--order", check_order, args.order), ("--roughness", check_roughness_values,
-                              args.roughness), ("--lut-size", check_lut_size, args.lut_size)):
+                              given), ("--lut-size", check_lut_size, args.lut_size)):
         try:
             check(value)
         except ValueError as e:
             raise UsageError(f"{opt}: {e}") from None
-    order, roughness = args.order, check_roughness_values(args.roughness)
+    order, roughness = args.order, check_roughness_values(given)
     inputs = job_inputs(args.input)
     out = Path(args.output)
     many = Path(args.input).is_dir()
@@ -305,8 +308,10 @@ def add_parser(sub) -> None:
     b.add_argument("input", help="an environment map (equirect or cube), a directory of them, or @default")
     b.add_argument("output", help="output directory (one subdirectory per input when the input is a directory)")
     b.add_argument("--order", type=int, default=2, help="SH order of sh.json (default 2)")
-    b.add_argument("--roughness", type=float, nargs="+", default=[0.0, 0.2, 0.4, 0.6, 0.8, 1.0], metavar="R",
-                   help="stored roughness levels, increasing in [0, 1] (default 0 0.2 0.4 0.6 0.8 1)")
+    b.add_argument("--roughness", type=float, nargs="+", metavar="R",
+                   help="stored roughness levels, increasing in [0, 1] (default: the library's "
+                   "DEFAULT_ROUGHNESS, 15 levels even in log(r^2 + 0.01), between which any roughness is as "
+                   "accurate as a stored one when blended in that variable; sh.json lists them)")
     b.add_argument("--lut-size", type=int, default=64, help="texels per side of the BRDF table (default 64)")
     b.add_argument("--window", choices=("hanning", "lanczos"), help="SH window of the irradiance (default none)")
     b.add_argument("--layout", help="input layout when the aspect ratio or the name cannot tell")

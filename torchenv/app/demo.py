@@ -65,6 +65,9 @@ ROUGHNESS_SWEEP = (0.0, 0.25, 0.5, 0.75, 1.0)
 # The stored roughness levels of the demo's prefiltered specular: the sweep's values and the plastic's, so that
 # no frame interpolates between levels.
 PBR_LEVELS = tuple(sorted({*ROUGHNESS_SWEEP, PLASTIC["roughness"]}))
+# The sampled specular beside the split-sum: gold at the sweep's middle roughness and the plastic, N samples each.
+IMPORTANCE_SAMPLES = 32
+IMPORTANCE_GOLD = 0.5
 MONTE_CARLO = "plastic_monte_carlo"  # the frame's name
 MONTE_CARLO_SAMPLES = 2048  # directions per frame: the difference is then the split-sum's, not the noise
 
@@ -96,6 +99,12 @@ DEMO_MODES: tuple[DemoMode, ...] = (
                                                                                 metallic=1.0))
       for r in ROUGHNESS_SWEEP),
     DemoMode("plastic", f"plastic, roughness {PLASTIC['roughness']:g}\n(split-sum)", material=PLASTIC),
+    DemoMode("gold_importance", f"gold, roughness {IMPORTANCE_GOLD:g}\n(importance, N = {IMPORTANCE_SAMPLES})",
+             options=dict(specular="importance", samples=IMPORTANCE_SAMPLES),
+             material=dict(albedo=GOLD, roughness=IMPORTANCE_GOLD, metallic=1.0)),
+    DemoMode("plastic_importance", f"plastic, roughness {PLASTIC['roughness']:g}\n(importance, "
+             f"N = {IMPORTANCE_SAMPLES})", options=dict(specular="importance", samples=IMPORTANCE_SAMPLES),
+             material=PLASTIC),
 )
 
 
@@ -395,6 +404,8 @@ def _contact_sheet_and_stats(path: Path, shading_env: ShadingEnvironment, shown:
         "psnr_cube_vs_radial_frame": psnr(shown["cube"], shown["radial"]),
         "psnr_orange_book_vs_ours_object": psnr(shown["orange_book"], shown["ours"], smooth.mask),
         "psnr_monte_carlo_vs_split_sum_object": psnr(shown[MONTE_CARLO], shown["plastic"][:1], smooth.mask[:1]),
+        "psnr_monte_carlo_vs_importance_object": psnr(shown[MONTE_CARLO], shown["plastic_importance"][:1],
+                                                      smooth.mask[:1]),
         "monte_carlo_samples": MONTE_CARLO_SAMPLES,
         "object_level_bias0": [round(float(x), 3) for x in lods["flat_object_b2"] - 2.0],
         "levels": n_levels,
@@ -452,6 +463,11 @@ def _contact_sheet(path: Path, shown: dict[str, Tensor], lods: dict, smooth, fla
           f"per-object level, bias 2: {float(torch.as_tensor(lods['flat_object_b2'])[0]):.2f}\n(one number)")],
         [(img(shown[f"gold_r{round(r * 100)}"][0]), f"PBR gold, roughness {r:g}\n(split-sum)")
          for r in ROUGHNESS_SWEEP],
+        [(img(shown[f"gold_r{round(IMPORTANCE_GOLD * 100)}"][0]), f"PBR gold, roughness {IMPORTANCE_GOLD:g}\n"
+                                                                   "(split-sum)"),
+         (img(shown["gold_importance"][0]), f"the same, importance sampled\n(N = {IMPORTANCE_SAMPLES} per pixel)"),
+         (img(shown["plastic_importance"][0]), f"plastic, importance sampled\nPSNR "
+          f"{_db(stats['psnr_monte_carlo_vs_importance_object'])} to Monte-Carlo")],
         [(img(shown["plastic"][0]), f"PBR plastic, roughness {PLASTIC['roughness']:g}\n(split-sum)"),
          (img(shown[MONTE_CARLO][0]), f"the same by Monte-Carlo\n({MONTE_CARLO_SAMPLES} importance samples)"),
          (mc_diff, "|Monte-Carlo - split-sum| x4\nPSNR "

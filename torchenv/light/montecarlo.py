@@ -65,7 +65,6 @@ no gradient is asked for).
 
 from __future__ import annotations
 
-import inspect
 import math
 
 import torch
@@ -90,8 +89,6 @@ __all__ = ["monte_carlo_shade"]
 _PAIRS = 1 << 17  # pixel-sample pairs per pass: about 0.5 MB per float32 (P, K) temporary, 1.5 MB per (P, K, 3)
 _NV_MIN = 1e-4  # grazing views: n.v is clamped here (the split-sum table's domain is n.v > 0)
 _DIFF_STEP = 1e-4  # roughness step of the central differences of (A, B)
-# Whether the split-sum quadrature takes the masking term (it does once the table follows microfacet.py).
-_BRDF_MASKING = "masking" in inspect.signature(brdf_integral).parameters
 
 
 def _material(x: Tensor | float, name: str, b: int, channels: int, hw: tuple[int, int], like: Tensor) -> Tensor:
@@ -107,9 +104,7 @@ def _material(x: Tensor | float, name: str, b: int, channels: int, hw: tuple[int
 
 
 def _brdf_terms(nv: Tensor, r: Tensor, masking: str) -> tuple[Tensor, Tensor]:
-    if _BRDF_MASKING:
-        return brdf_integral(nv, r, masking=masking)  # type: ignore[call-arg]
-    return brdf_integral(nv, r)
+    return brdf_integral(nv, r, masking=masking)
 
 
 class _SplitSum(torch.autograd.Function):
@@ -249,9 +244,6 @@ def monte_carlo_shade(
             raise TypeError(f"{name} must be a bool, got {type(flag).__name__}")
     if return_error and samples < 2:
         raise ValueError(f"return_error needs samples >= 2 (a variance from one draw is undefined), got {samples}")
-    if multiscatter and not _BRDF_MASKING and masking != "smith-schlick":
-        raise ValueError(f"multiscatter needs the split-sum terms (A, B) of masking={masking!r}, but "
-                         "brdf_integral here provides only Smith-Schlick's: use masking='smith-schlick'")
     if generator is not None and not isinstance(generator, torch.Generator):
         raise TypeError(f"generator must be a torch.Generator or None, got {type(generator).__name__}")
     dtype = torch.float64 if normal.dtype == torch.float64 else torch.float32

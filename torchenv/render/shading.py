@@ -573,8 +573,8 @@ class ImageLighting:
 
     Example:
         >>> lit = image_lighting(torch.rand(1, 3, 16, 32), lut_size=16)
-        >>> lit.irradiance.shape, lit.specular.roughness[:2], lit.lut.shape
-        (torch.Size([1, 3, 9]), (0.0, 0.2), torch.Size([2, 16, 16]))
+        >>> lit.irradiance.shape, len(lit.specular.roughness), lit.lut.shape, lit.masking
+        (torch.Size([1, 3, 9]), 15, torch.Size([2, 16, 16]), 'smith')
     """
 
     __slots__ = ("irradiance", "specular", "lut", "masking")

@@ -13,12 +13,12 @@ radiance itself.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
 import torch
 
+from torchenv._runtime import constant_cache
 from torchenv.core.geometry import equirect_dirs
 from torchenv.testing.reference import smooth_env
 
@@ -74,7 +74,7 @@ def _pieces(edges: np.ndarray, nodes: int) -> tuple[torch.Tensor, torch.Tensor]:
             torch.tensor((w / 2 * (hi - lo)).ravel(), dtype=F64))
 
 
-@functools.lru_cache(maxsize=4)
+@constant_cache(maxsize=4)
 def _sun_coefficients(nodes: int, degree: int) -> torch.Tensor:
     """``2 pi int exp(kappa (t - 1)) P_n(t) dt``, ``n <= degree``: in ``u = 1 - t`` on 48 pieces ``1 / kappa``
     long (``exp(-48)``: nothing is left beyond)."""
