@@ -15,7 +15,7 @@ of shaded pixels on this machine:
 All with torchenv's default BRDF (height-correlated Smith): Mitsuba's masking is the separable product, a model
 difference of 0.1% of the energy at ``r = 0.3`` and 1.1% at ``0.6`` (``docs/benchmarks.md``, "Against a path
 tracer"). The split-sum and importance times are medians over rounds on a 256 x 256 G-buffer of the same sphere,
-interleaved, after one warm-up call (the environment's pyramid, levels and table are made once and held by the
+interleaved, with per-pixel material buffers (a roughness map, as deferred shading reads), after one warm-up call (the environment's pyramid, levels and table are made once and held by the
 ``ShadingEnvironment``, as an application holds them); one torch thread for every method (on the shared 2-core
 machine two threads are slower and noisier). Needs ``pip install -e .[bench]`` (mitsuba; for the llvm variant
 ``DRJIT_LIBLLVM_PATH`` where the system LLVM is older than 16, see ``docs/benchmarks.md``).
@@ -61,8 +61,11 @@ def _methods() -> list[tuple[str, str, dict]]:
 
 
 def _shade(layer: DeferredShading, g: dict, r: float) -> torch.Tensor:
+    # Material buffers, as a G-buffer brings them (a per-pixel roughness: no single-level shortcut).
+    normal = g["normal"].float()
+    rough = torch.full((1, 1, *normal.shape[-2:]), r)
     with torch.no_grad():
-        return layer(g["normal"].float(), g["mask"].float(), g["rays"].float(), albedo=1.0, roughness=r, metallic=1.0)
+        return layer(normal, g["mask"].float(), g["rays"].float(), albedo=1.0, roughness=rough, metallic=1.0)
 
 
 def _time_monte_carlo(env: torch.Tensor, g: dict, r: float, n: int) -> float:

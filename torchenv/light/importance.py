@@ -53,7 +53,7 @@ from torch import Tensor, nn
 
 from torchenv.core._checks import check_equirect, check_float, check_number, check_size, compute_dtype
 from torchenv.core.sampling import PreparedTexture, _as_levels, radial_sample
-from torchenv.light.microfacet import check_masking, ggx_ndf, sample_vndf, smith_g1, smith_g2
+from torchenv.light.microfacet import check_masking, ggx_ndf, sample_vndf, smith_g1, smith_g2, tangent_frame
 
 __all__ = ["DEFAULT_SAMPLES", "DEFAULT_LOD_BIAS", "hammersley", "importance_specular", "ImportanceSpecular"]
 
@@ -88,17 +88,6 @@ def hammersley(samples: int, device: torch.device | str | None = None,
     u1 = [(k + 0.5) / samples for k in range(samples)]
     return (torch.tensor(u1, dtype=torch.float64).to(device=device, dtype=dtype),
             torch.tensor(u2, dtype=torch.float64).to(device=device, dtype=dtype))
-
-
-def _frame(n: Tensor) -> tuple[Tensor, Tensor]:
-    """Tangents ``t, b`` with ``(t, b, n)`` orthonormal and right-handed (Duff et al. 2017, branchless)."""
-    nx, ny, nz = n.unbind(-1)
-    sign = torch.where(nz >= 0, torch.ones_like(nz), -torch.ones_like(nz))
-    a = -1 / (sign + nz)
-    c = nx * ny * a
-    t = torch.stack([1 + sign * nx * nx * a, sign * c, -sign * nx], -1)
-    b = torch.stack([c, sign + ny * ny * a, -ny], -1)
-    return t, b
 
 
 def _levels(env: object) -> tuple[list[Tensor], Tensor | list[Tensor] | PreparedTexture]:
@@ -179,7 +168,7 @@ def importance_specular(
     bad = ~(torch.isfinite(n).all(-1, keepdim=True) & (n != 0).any(-1, keepdim=True))
     n = torch.where(bad, v, n)
     alpha = rough * rough
-    t_vec, b_vec = _frame(n)
+    t_vec, b_vec = tangent_frame(n)
     v_loc = torch.stack([(v * t_vec).sum(-1), (v * b_vec).sum(-1), (v * n).sum(-1).clamp_min(_NV_MIN)], -1)
     v_loc = v_loc / torch.linalg.vector_norm(v_loc, dim=-1, keepdim=True)
     nv = v_loc[..., 2]

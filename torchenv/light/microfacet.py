@@ -50,6 +50,7 @@ __all__ = [
     "smith_g2",
     "visibility",
     "fresnel_schlick",
+    "tangent_frame",
     "sample_vndf",
     "vndf_pdf",
     "multiple_scattering",
@@ -171,6 +172,25 @@ def fresnel_schlick(cos_theta: Tensor, f0: Tensor | float = 0.04) -> Tensor:
     """
     fc = (1 - cos_theta.clamp(0.0, 1.0)) ** 5
     return f0 + (1 - f0) * fc
+
+
+def tangent_frame(n: Tensor) -> tuple[Tensor, Tensor]:
+    """Tangents ``(t, b)`` with ``(t, b, n)`` right-handed and orthonormal, for unit normals ``(..., 3)``: the
+    local frame in which :func:`sample_vndf` works (Duff et al. 2017, "Building an Orthonormal Basis, Revisited":
+    branchless, continuous except across ``n_z = 0``, finite everywhere).
+
+    Example:
+        >>> t, b = tangent_frame(torch.tensor([0.0, 0.0, -1.0]))
+        >>> bool(torch.allclose(torch.linalg.cross(t, b), torch.tensor([0.0, 0.0, -1.0])))
+        True
+    """
+    nx, ny, nz = n.unbind(-1)
+    sign = torch.where(nz >= 0, torch.ones_like(nz), -torch.ones_like(nz))
+    a = -1 / (sign + nz)
+    c = nx * ny * a
+    t = torch.stack([1 + sign * nx * nx * a, sign * c, -sign * nx], -1)
+    b = torch.stack([c, sign + ny * ny * a, -ny], -1)
+    return t, b
 
 
 def sample_vndf(v_local: Tensor, alpha: Tensor | float, u1: Tensor, u2: Tensor) -> Tensor:

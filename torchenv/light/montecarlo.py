@@ -79,6 +79,7 @@ from torchenv.light.microfacet import (
     ggx_ndf,
     multiple_scattering,
     sample_vndf,
+    tangent_frame,
     visibility,
     vndf_pdf,
 )
@@ -129,17 +130,6 @@ class _SplitSum(torch.autograd.Function):
         da = ((a1 - a0) / step).to(r.device, r.dtype)
         db = ((b1 - b0) / step).to(r.device, r.dtype)
         return None, ga * da + gb * db, None
-
-
-def _frame(n: Tensor) -> tuple[Tensor, Tensor]:
-    """Tangents ``(t, b)`` with ``(t, b, n)`` right-handed and orthonormal (Duff et al. 2017, branchless)."""
-    nx, ny, nz = n.unbind(-1)
-    sign = torch.where(nz >= 0, torch.ones_like(nz), -torch.ones_like(nz))
-    a = -1 / (sign + nz)
-    b = nx * ny * a
-    t = torch.stack([1 + sign * nx * nx * a, sign * b, -sign * nx], -1)
-    bt = torch.stack([b, sign + ny * ny * a, -ny], -1)
-    return t, bt
 
 
 def _power(p: Tensor, q: Tensor) -> Tensor:
@@ -331,7 +321,7 @@ class _Pixels:
     def __init__(self, n: Tensor, v: Tensor, nv: Tensor, alpha: Tensor, f0: Tensor, kd: Tensor,
                  frame: tuple[Tensor, Tensor] | None = None) -> None:
         self.n, self.v, self.nv, self.alpha, self.f0, self.kd = n, v, nv, alpha, f0, kd
-        self.t, self.bt = _frame(n.detach()) if frame is None else frame
+        self.t, self.bt = tangent_frame(n.detach()) if frame is None else frame
 
     def slice(self, sl: slice) -> _Pixels:
         return _Pixels(self.n[sl], self.v[sl], self.nv[sl], self.alpha[sl], self.f0[sl], self.kd[sl],

@@ -698,36 +698,48 @@ def _shade_pbr(normal, mask, rays, env, source: str, lod: str, lookup: str, fres
     if specular == "importance":
         return _shade_importance(n, m, v, env, levels, background, albedo, roughness, metallic,
                                  lighting.irradiance, samples, multiscatter, lighting.masking, lighting.lut)
-    alb = _material(albedo, "albedo", (1, c), b, h, w, n)
-    rough = _material(roughness, "roughness", (1,), b, h, w, n)
-    rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
-    metal = _material(metallic, "metallic", (1,), b, h, w, n)
-    valid = (n != 0).any(-1)
-    cos_nv = (v * n).sum(-1)
-    # Back-facing normals shade like front-facing ones: flip them toward the eye (R is unchanged by the flip).
-    nf = torch.where((cos_nv > 0).unsqueeze(-1), -n, n)
-    nv = cos_nv.abs()
+    alb, rough_map, metal, f0, nv, nf = _surface(albedo, roughness, metallic, c, n, v)
     r = reflect(v, n)
     spec_dtype = lighting.specular.dtype
-    rough_map = rough.expand(b, 1, h, w)[:, 0]
     pref = lighting.specular if spec_dtype == n.dtype else lighting.specular.to(dtype=n.dtype)
     spec = specular_sample(pref, r, rough_map)  # (B, C, h, w)
     a_term, b_term = _lut_lookup(lighting.lut.to(n.dtype), nv, rough_map)
     irr = sh_eval(lighting.irradiance.to(n.dtype), nf)
-    f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
     if multiscatter:
         single, multiple = multiple_scattering(f0, a_term, b_term)
         spec_term = spec * single + irr * multiple
     else:
         spec_term = spec * torch.addcmul(b_term, f0, a_term)
-    surface = torch.addcmul(spec_term, alb * (1 - metal), irr)
+    return _composite(torch.addcmul(spec_term, alb * (1 - metal), irr), n, m, v, env, levels, background)
+
+
+def _surface(albedo, roughness, metallic, c: int, n: Tensor, v: Tensor):
+    """The checked material buffers of a PBR shading and what both specular modes read of them: albedo
+    ``(B or 1, C or 1, h, w)``, roughness ``(B, h, w)``, metallic, ``F0 = lerp(0.04, albedo, metallic)``,
+    ``|n.v|`` and the normals facing the eye (back-facing ones flipped: they shade like front-facing ones, and
+    ``R`` is unchanged by the flip)."""
+    b, h, w, _ = n.shape
+    alb = _material(albedo, "albedo", (1, c), b, h, w, n)
+    rough = _material(roughness, "roughness", (1,), b, h, w, n)
+    rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
+    metal = _material(metallic, "metallic", (1,), b, h, w, n)
+    cos_nv = (v * n).sum(-1)
+    nf = torch.where((cos_nv > 0).unsqueeze(-1), -n, n)
+    f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
+    return alb, rough.expand(b, 1, h, w)[:, 0], metal, f0, cos_nv.abs(), nf
+
+
+def _composite(surface: Tensor, n: Tensor, m: Tensor, v: Tensor, env, levels: list[Tensor],
+               background: bool) -> Tensor:
+    """The shaded surface over the mask, the background behind it; zero or non-finite normals are see-through
+    (the environment behind), as for the mirror. The background reads level 0: the prepared atlas when it has
+    the G-buffer's dtype, else the map."""
+    valid = (n != 0).any(-1)
     mm = m.unsqueeze(1)
-    # The background reads level 0: the prepared atlas when it has the G-buffer's dtype, else the map.
     tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
     behind = None
     if background or capturing_graph() or not bool(valid.all()):
         behind = _lookup(tex0, "radial", v, "bilinear", None)
-        # Zero or non-finite normals: see-through (the environment behind), as for the mirror.
         surface = torch.where(valid.unsqueeze(1), surface, behind)
     out = surface * mm
     if background:
@@ -750,35 +762,17 @@ def _shade_importance(n: Tensor, m: Tensor, v: Tensor, env, levels: list[Tensor]
                          f"{tuple(irradiance.shape)}")
     if irradiance.device != n.device:
         raise ValueError(f"lighting is on {irradiance.device} but the G-buffer on {n.device}")
-    alb = _material(albedo, "albedo", (1, c), b, h, w, n)
-    rough = _material(roughness, "roughness", (1,), b, h, w, n)
-    rough = torch.zeros_like(rough) if roughness is None else rough  # missing: the mirror's roughness 0
-    metal = _material(metallic, "metallic", (1,), b, h, w, n)
-    valid = (n != 0).any(-1)
-    cos_nv = (v * n).sum(-1)
-    nf = torch.where((cos_nv > 0).unsqueeze(-1), -n, n)  # back-facing normals flipped toward the eye
+    alb, rough_map, metal, f0, nv, nf = _surface(albedo, roughness, metallic, c, n, v)
     # The pyramid in the G-buffer's dtype: a prepared texture of another dtype is converted (and packed) here.
     tex = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [t.to(n.dtype) for t in levels]
-    rough_map = rough.expand(b, 1, h, w)[:, 0]
     s_term, t_term = importance_specular(tex, nf, -v, rough_map, samples, masking=masking)
     irr = sh_eval(irradiance.to(n.dtype), nf)
-    f0 = torch.lerp(torch.full_like(alb, DIELECTRIC_F0), alb, metal) if metallic is not None else alb
     spec_term = torch.addcmul(t_term, f0, s_term)
     if multiscatter:
         table = brdf_lut(masking=masking, dtype=n.dtype, device=n.device) if lut is None else lut.to(n.dtype)
-        a_term, b_term = _lut_lookup(table, cos_nv.abs(), rough_map)
+        a_term, b_term = _lut_lookup(table, nv, rough_map)
         spec_term = spec_term + irr * multiple_scattering(f0, a_term, b_term)[1]
-    surface = torch.addcmul(spec_term, alb * (1 - metal), irr)
-    mm = m.unsqueeze(1)
-    tex0 = env if isinstance(env, PreparedTexture) and env.dtype == n.dtype else [levels[0].to(n.dtype)]
-    behind = None
-    if background or capturing_graph() or not bool(valid.all()):
-        behind = _lookup(tex0, "radial", v, "bilinear", None)
-        surface = torch.where(valid.unsqueeze(1), surface, behind)  # zero normals: see-through
-    out = surface * mm
-    if background:
-        out = out + behind * (1 - mm)
-    return out
+    return _composite(torch.addcmul(spec_term, alb * (1 - metal), irr), n, m, v, env, levels, background)
 
 
 # --------------------------------------------------------------------------------------------- modules
