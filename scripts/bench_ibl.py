@@ -15,8 +15,9 @@ of shaded pixels on this machine:
 All with torchenv's default BRDF (height-correlated Smith): Mitsuba's masking is the separable product, a model
 difference of 0.1% of the energy at ``r = 0.3`` and 1.1% at ``0.6`` (``docs/benchmarks.md``, "Against a path
 tracer"). The split-sum and importance times are medians over rounds on a 256 x 256 G-buffer of the same sphere,
-interleaved, with per-pixel material buffers (a roughness map, as deferred shading reads), after one warm-up call (the environment's pyramid, levels and table are made once and held by the
-``ShadingEnvironment``, as an application holds them); one torch thread for every method (on the shared 2-core
+interleaved, with per-pixel material buffers (a roughness map, as deferred shading reads), after one warm-up
+call (the environment's pyramid, levels and table are made once and held by the ``ShadingEnvironment``, as an
+application holds them); one torch thread for every method (on the shared 2-core
 machine two threads are slower and noisier). Needs ``pip install -e .[bench]`` (mitsuba; for the llvm variant
 ``DRJIT_LIBLLVM_PATH`` where the system LLVM is older than 16, see ``docs/benchmarks.md``).
 
