@@ -14,12 +14,13 @@ of shaded pixels on this machine:
 
 All with torchenv's default BRDF (height-correlated Smith): Mitsuba's masking is the separable product, a model
 difference of 0.1% of the energy at ``r = 0.3`` and 1.1% at ``0.6`` (``docs/benchmarks.md``, "Against a path
-tracer"). The split-sum and importance times are medians over rounds on a 256 x 256 G-buffer of the same sphere,
-interleaved, with per-pixel material buffers (a roughness map, as deferred shading reads), after one warm-up
-call (the environment's pyramid, levels and table are made once and held by the ``ShadingEnvironment``, as an
-application holds them); one torch thread for every method (on the shared 2-core
-machine two threads are slower and noisier). Needs ``pip install -e .[bench]`` (mitsuba; for the llvm variant
-``DRJIT_LIBLLVM_PATH`` where the system LLVM is older than 16, see ``docs/benchmarks.md``).
+tracer"). The split-sum and importance times are on a 256 x 256 G-buffer of the same sphere, with per-pixel
+material buffers (a roughness map, as deferred shading reads): the median of ``rounds`` consecutive calls, the
+smaller of two passes over the methods, after one warm-up call (the environment's pyramid, levels and table are
+made once and held by the ``ShadingEnvironment``, as an application holds them); one torch thread for every
+method (on the shared 2-core machine two threads are slower and noisier). Needs ``pip install -e .[bench]``
+(mitsuba; for the llvm variant ``DRJIT_LIBLLVM_PATH`` where the system LLVM is older than 16, see
+``docs/benchmarks.md``).
 
     python scripts/bench_ibl.py            # writes docs/bench_ibl.json and docs/ibl_chart.png
     python scripts/bench_ibl.py --chart    # redraws the chart from the JSON
@@ -95,18 +96,23 @@ def measure(rounds: int) -> dict:
         layers = [(name, family, DeferredShading(shading_env, **opts)) for name, family, opts in _methods()]
         for _, _, layer in layers:  # warm-up: pyramids, levels, tables and the kernels' first use
             _shade(layer, g_big, r)
+        # Each method warm, in a run of consecutive calls (a frame loop: no other method's allocations between its
+        # calls), median per run; two passes over the methods, the smaller median kept (drift and neighbours).
         times: dict[str, list[float]] = {name: [] for name, _, _ in layers}
-        for _ in range(rounds):
+        for _ in range(2):
             for name, _, layer in layers:
-                t0 = time.perf_counter()
-                _shade(layer, g_big, r)
-                times[name].append(time.perf_counter() - t0)
+                run = []
+                for _ in range(rounds):
+                    t0 = time.perf_counter()
+                    _shade(layer, g_big, r)
+                    run.append(time.perf_counter() - t0)
+                times[name].append(statistics.median(run))
         for name, family, layer in layers:
             img = _image(_shade(layer, g_small, r))
             rows.append(dict(method=name, family=family, roughness=r,
                              log_psnr_db=ms.log_psnr(img, ref["image"], ref["mask"]),
                              energy_ratio=ms.energy_ratio(img, ref["image"], ref["mask"]),
-                             seconds_per_megapixel=statistics.median(times[name]) / big_pixels * 1e6))
+                             seconds_per_megapixel=min(times[name]) / big_pixels * 1e6))
         timed = {}
         for n in MONTE_CARLO:
             img, _, _ = monte_carlo("sphere", (1.0, 1.0, 1.0), 1.0, r, n, "smith")

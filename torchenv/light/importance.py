@@ -193,7 +193,9 @@ def importance_specular(
         radiance = _lookup(tex, levels[0].shape[0], l_world, lod)  # (C, k, B, h, w)
         # Weight F G2 / G1 (the Fresnel split into F0's scale and bias): 0 below the horizon.
         ratio = smith_g2(nl, nv, alpha, masking) / g1v
-        wt = ratio * (1 - vh.clamp(0.0, 1.0)) ** 5
+        fc = 1 - vh.clamp(0.0, 1.0)
+        fc2 = fc * fc
+        wt = ratio * (fc2 * fc2 * fc)  # (1 - v.h)^5 by products: pow is several times slower
         ws = ratio - wt
         s_k, t_k = (radiance * ws).sum(1), (radiance * wt).sum(1)
         sum_s, sum_t = (s_k, t_k) if sum_s is None else (sum_s + s_k, sum_t + t_k)
