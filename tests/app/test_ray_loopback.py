@@ -32,6 +32,9 @@ def _namespace(*args: str) -> list[str]:
 def _env() -> dict[str, str]:
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
+    # A cluster address where nothing runs (as a killed `ray start` leaves behind): the job-local node must
+    # start its own, not try to join it.
+    env["RAY_ADDRESS"] = "127.0.0.1:1"
     return env
 
 

@@ -196,8 +196,10 @@ def _connect(ray: Any, address: str | None, num_cpus: int | None, timeout: float
         if clusters is not None:
             constants.ENABLE_RAY_CLUSTER = False
         try:
-            ray.init(num_cpus=num_cpus, include_dashboard=False, dashboard_host=loopback, _node_ip_address=loopback,
-                     **kwargs)
+            # address="local": a new node even where $RAY_ADDRESS or a `ray start` record (a stale one, left by a
+            # killed cluster, too) names another; joining one is --address's choice, never an accident.
+            ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, dashboard_host=loopback,
+                     _node_ip_address=loopback, **kwargs)
         finally:
             if clusters is not None:
                 constants.ENABLE_RAY_CLUSTER = clusters
