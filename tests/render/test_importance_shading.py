@@ -16,42 +16,26 @@ import math
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from torchenv.core.mip import pole_aware_pyramid
 from torchenv.core.sampling import radial_sample
 from torchenv.light.importance import importance_specular
 from torchenv.light.irradiance import irradiance_sh
 from torchenv.render.shading import DeferredShading, ShadeImportance, ShadingEnvironment, shade
+from torchenv.testing.fixtures import random_equirect, random_gbuffer, random_materials
 
 F64 = torch.float64
 
 
-def _gbuffer(b: int, h: int, w: int, seed: int, dtype=torch.float32):
-    gen = torch.Generator().manual_seed(seed)
-    n = F.normalize(torch.randn(b, 3, h, w, generator=gen, dtype=dtype), dim=1)
-    rays = F.normalize(torch.randn(b, h, w, 3, generator=gen, dtype=dtype), dim=-1)
-    mask = (torch.rand(b, 1, h, w, generator=gen, dtype=dtype) > 0.2).to(dtype)
-    return n, mask, rays
-
-
-def _materials(b: int, h: int, w: int, seed: int, dtype=torch.float32):
-    gen = torch.Generator().manual_seed(seed)
-    return (torch.rand(b, 3, h, w, generator=gen, dtype=dtype), torch.rand(b, 1, h, w, generator=gen, dtype=dtype),
-            torch.rand(b, 1, h, w, generator=gen, dtype=dtype))
-
-
-def _map(h: int = 16, seed: int = 0, dtype=torch.float32) -> torch.Tensor:
-    return torch.rand(1, 3, h, 2 * h, generator=torch.Generator().manual_seed(seed), dtype=dtype) + 0.1
 
 
 def test_constant_environment() -> None:
     c = 1.7
     equi = torch.full((1, 3, 16, 32), c, dtype=F64)
     pyr = pole_aware_pyramid(equi)
-    n, m, v = _gbuffer(1, 3, 4, 1, F64)
+    n, m, v = random_gbuffer(1, 3, 4, 1, F64)
     m[:] = 1
-    alb, rough, metal = _materials(1, 3, 4, 2, F64)
+    alb, rough, metal = random_materials(1, 3, 4, 2, F64)
     out = shade(n, m, v, pyr, albedo=alb, roughness=rough, metallic=metal, specular="importance", samples=32)
     nn_ = n.permute(0, 2, 3, 1)
     nf = torch.where(((v * nn_).sum(-1) > 0).unsqueeze(-1), -nn_, nn_)
@@ -61,10 +45,10 @@ def test_constant_environment() -> None:
 
 
 def test_back_facing_and_zero_normals() -> None:
-    equi = _map(8, 3)
+    equi = random_equirect(8, 3)
     pyr = pole_aware_pyramid(equi)
-    n, m, v = _gbuffer(1, 3, 4, 4)
-    alb, rough, metal = _materials(1, 3, 4, 5)
+    n, m, v = random_gbuffer(1, 3, 4, 4)
+    alb, rough, metal = random_materials(1, 3, 4, 5)
     kw = dict(albedo=alb, roughness=rough, metallic=metal, specular="importance", samples=8)
     torch.testing.assert_close(shade(n, m, v, pyr, **kw), shade(-n, m, v, pyr, **kw), rtol=1e-5, atol=1e-6)
     n0 = n.clone()
@@ -78,10 +62,10 @@ def test_back_facing_and_zero_normals() -> None:
 
 
 def test_modules_equal_the_function() -> None:
-    equi = _map(8, 6)
+    equi = random_equirect(8, 6)
     env = ShadingEnvironment(equirect=equi)
-    n, m, v = _gbuffer(2, 4, 5, 7)
-    alb, rough, metal = _materials(2, 4, 5, 8)
+    n, m, v = random_gbuffer(2, 4, 5, 7)
+    alb, rough, metal = random_materials(2, 4, 5, 8)
     module = DeferredShading(env, specular="importance", samples=12)
     got = module(n, m, v, albedo=alb, roughness=rough, metallic=metal)
     lit = env.lighting()
@@ -98,11 +82,11 @@ def test_modules_equal_the_function() -> None:
 
 
 def test_gradcheck_materials_and_map() -> None:
-    n, m, v = _gbuffer(1, 2, 3, 9, F64)
-    alb, rough, metal = _materials(1, 2, 3, 10, F64)
+    n, m, v = random_gbuffer(1, 2, 3, 9, F64)
+    alb, rough, metal = random_materials(1, 2, 3, 10, F64)
     alb = alb[:, :1]
     rough = rough * 0.8 + 0.15
-    equi = _map(4, 11, F64)[:, :1]  # one channel, 4 x 8: the numerical Jacobian stays small
+    equi = random_equirect(4, 11, F64)[:, :1]  # one channel, 4 x 8: the numerical Jacobian stays small
     pyr = [t.detach() for t in pole_aware_pyramid(equi)]
 
     def f_mat(a, r, mt):
@@ -118,9 +102,9 @@ def test_gradcheck_materials_and_map() -> None:
 
 
 def test_bad_input() -> None:
-    equi = _map(8)
+    equi = random_equirect(8)
     pyr = pole_aware_pyramid(equi)
-    n, m, v = _gbuffer(1, 2, 3, 12)
+    n, m, v = random_gbuffer(1, 2, 3, 12)
     with pytest.raises(ValueError, match="specular"):
         shade(n, m, v, pyr, albedo=0.5, specular="path-traced")
     with pytest.raises(ValueError, match="specular"):
@@ -144,16 +128,16 @@ def test_onnx_importance(tmp_path) -> None:
     pytest.importorskip("onnxscript")
     from torchenv.export import export_onnx, run_onnx
 
-    equi = _map(8, 19)
+    equi = random_equirect(8, 19)
     pyr = pole_aware_pyramid(equi)
     irr = irradiance_sh(equi)
     edges = torch.tensor([(0, 1, 0), (0, -1, 0), (-1, 0, 0.0), (-1, 0, -0.0), (1, 0, 0), (0, 0, 1)])
-    n, m, v = _gbuffer(1, 4, 6, 20)
+    n, m, v = random_gbuffer(1, 4, 6, 20)
     n = n.clone()
     n[0, :, 0, :] = edges.T
     v = v.clone()
     v[0, 0] = -edges + torch.tensor([0.0, 0.0, 1e-3])  # R close to N: the poles and the seam
-    alb, rough, metal = _materials(1, 4, 6, 21)
+    alb, rough, metal = random_materials(1, 4, 6, 21)
     module = ShadeImportance(8)
     args = (n, m, v, alb, rough, metal, irr, list(pyr))
     path = export_onnx(module, args, tmp_path / "importance.onnx")
@@ -163,7 +147,7 @@ def test_onnx_importance(tmp_path) -> None:
         want = module(*args).numpy()
     assert np.isfinite(got).all()
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
-    alb2, rough2, metal2 = _materials(1, 4, 6, 22)
+    alb2, rough2, metal2 = random_materials(1, 4, 6, 22)
     args2 = (n, m, v, alb2, rough2, metal2, irr, list(pyr))
     flat2 = [t for x in args2 for t in (x if isinstance(x, list) else [x])]
     with torch.no_grad():

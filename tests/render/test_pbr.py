@@ -15,7 +15,6 @@ import math
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from torchenv.core.sampling import radial_sample
 from torchenv.light import brdf_integral, brdf_lut, brdf_lut_sample, diffuse_irradiance
@@ -30,34 +29,19 @@ from torchenv.render.shading import (
     reflect,
     shade,
 )
+from torchenv.testing.fixtures import random_equirect, random_gbuffer, random_materials
 
 F64 = torch.float64
 
 
-def _gbuffer(b: int, h: int, w: int, seed: int, dtype=torch.float32):
-    gen = torch.Generator().manual_seed(seed)
-    n = F.normalize(torch.randn(b, 3, h, w, generator=gen, dtype=dtype), dim=1)
-    rays = F.normalize(torch.randn(b, h, w, 3, generator=gen, dtype=dtype), dim=-1)
-    mask = (torch.rand(b, 1, h, w, generator=gen, dtype=dtype) > 0.2).to(dtype)
-    return n, mask, rays
-
-
-def _materials(b: int, h: int, w: int, seed: int, dtype=torch.float32):
-    gen = torch.Generator().manual_seed(seed)
-    return (torch.rand(b, 3, h, w, generator=gen, dtype=dtype), torch.rand(b, 1, h, w, generator=gen, dtype=dtype),
-            torch.rand(b, 1, h, w, generator=gen, dtype=dtype))
-
-
-def _map(h: int = 16, seed: int = 0, dtype=torch.float32) -> torch.Tensor:
-    return torch.rand(1, 3, h, 2 * h, generator=torch.Generator().manual_seed(seed), dtype=dtype) + 0.1
 
 
 # --------------------------------------------------------------------------------------------- the mirror
 
 
 def test_mirror_unchanged_without_materials() -> None:
-    equi = _map()
-    n, m, v = _gbuffer(2, 6, 7, 1)
+    equi = random_equirect()
+    n, m, v = random_gbuffer(2, 6, 7, 1)
     got = shade(n, m, v, equi)
     r = reflect(v, n.permute(0, 2, 3, 1))
     want = radial_sample(equi, r) * m + radial_sample(equi, v) * (1 - m)
@@ -67,8 +51,8 @@ def test_mirror_unchanged_without_materials() -> None:
 
 
 def test_explicit_mirror_materials_match_mirror() -> None:
-    equi = _map(32)
-    n, m, v = _gbuffer(2, 8, 9, 2)
+    equi = random_equirect(32)
+    n, m, v = random_gbuffer(2, 8, 9, 2)
     mirror = shade(n, m, v, equi)
     lit = image_lighting(equi)
     pbr = shade(n, m, v, equi, albedo=torch.ones(2, 3, 8, 9), roughness=torch.zeros(2, 1, 8, 9),
@@ -88,8 +72,8 @@ def test_explicit_mirror_materials_match_mirror() -> None:
 def test_constant_environment_closed_form() -> None:
     c = 1.7
     equi = torch.full((1, 3, 16, 32), c, dtype=F64)
-    n, m, v = _gbuffer(2, 5, 6, 3, F64)
-    alb, rough, metal = _materials(2, 5, 6, 4, F64)
+    n, m, v = random_gbuffer(2, 5, 6, 3, F64)
+    alb, rough, metal = random_materials(2, 5, 6, 4, F64)
     got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, background=False)
     nv = (v * n.permute(0, 2, 3, 1)).sum(-1).abs().clamp(1e-9, 1)
     f0 = 0.04 + (alb - 0.04) * metal
@@ -118,8 +102,8 @@ def _fdez_aguera(f0, a, b):
 def test_multiscatter_constant_environment_closed_form() -> None:
     c = 0.8
     equi = torch.full((1, 3, 16, 32), c, dtype=F64)
-    n, m, v = _gbuffer(2, 5, 6, 23, F64)
-    alb, rough, metal = _materials(2, 5, 6, 24, F64)
+    n, m, v = random_gbuffer(2, 5, 6, 23, F64)
+    alb, rough, metal = random_materials(2, 5, 6, 24, F64)
     got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, background=False, multiscatter=True)
     nv = (v * n.permute(0, 2, 3, 1)).sum(-1).abs().clamp(1e-9, 1)
     f0 = 0.04 + (alb - 0.04) * metal
@@ -136,9 +120,9 @@ def test_multiscatter_constant_environment_closed_form() -> None:
 
 def test_multiscatter_terms_against_their_layers() -> None:
     """The multiple-scattering lobe reads the diffuse term's SH irradiance E(N), at the normal flipped to the eye."""
-    equi = _map(16, 25, F64)
-    n, m, v = _gbuffer(1, 4, 5, 26, F64)
-    alb, rough, metal = _materials(1, 4, 5, 27, F64)
+    equi = random_equirect(16, 25, F64)
+    n, m, v = random_gbuffer(1, 4, 5, 26, F64)
+    alb, rough, metal = random_materials(1, 4, 5, 27, F64)
     lit = image_lighting(equi)
     got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, lighting=lit, background=False,
                 multiscatter=True)
@@ -153,9 +137,9 @@ def test_multiscatter_terms_against_their_layers() -> None:
 
 
 def test_masking_option_and_environment_settings() -> None:
-    equi = _map(16, 28)
-    n, m, v = _gbuffer(1, 4, 5, 29)
-    alb, rough, metal = _materials(1, 4, 5, 30)
+    equi = random_equirect(16, 28)
+    n, m, v = random_gbuffer(1, 4, 5, 29)
+    alb, rough, metal = random_materials(1, 4, 5, 30)
     env = ShadingEnvironment(equirect=equi)
     smith, schlick = env.lighting(), env.lighting(masking="smith-schlick")
     assert env.lighting() is smith and env.lighting(masking="smith-schlick") is schlick  # kept per masking
@@ -191,7 +175,7 @@ def test_multiscatter_finite_for_a_degenerate_table() -> None:
     white = torch.ones(1, 3, 8, 16, dtype=F64)
     lit = image_lighting(white, roughness=(0.0, 1.0), lut_size=4)
     zero = torch.zeros(2, 4, 4, dtype=F64, requires_grad=True)
-    n, m, v = _gbuffer(1, 3, 4, 38, F64)
+    n, m, v = random_gbuffer(1, 3, 4, 38, F64)
     out = ShadePbr((0.0, 1.0), background=False, multiscatter=True)(
         n, torch.ones_like(m), v, torch.ones(1, 3, 3, 4, dtype=F64), torch.full((1, 1, 3, 4), 0.5, dtype=F64),
         torch.ones(1, 1, 3, 4, dtype=F64), lit.irradiance, list(lit.specular.levels), zero)
@@ -201,8 +185,8 @@ def test_multiscatter_finite_for_a_degenerate_table() -> None:
 
 
 def test_multiscatter_and_masking_validation() -> None:
-    equi = _map(8)
-    n, m, v = _gbuffer(1, 3, 4, 31)
+    equi = random_equirect(8)
+    n, m, v = random_gbuffer(1, 3, 4, 31)
     lit = image_lighting(equi, lut_size=8)
     with pytest.raises(ValueError, match="masking must be one of"):
         shade(n, m, v, equi, roughness=0.5, masking="ggx")
@@ -225,9 +209,9 @@ def test_multiscatter_and_masking_validation() -> None:
 def test_terms_against_their_layers() -> None:
     """The composition: diffuse from the SH irradiance at the normal flipped to the eye, specular from the
     prefiltered levels along R, the table at (|N . V|, roughness)."""
-    equi = _map(16, 5, F64)
-    n, m, v = _gbuffer(1, 4, 5, 6, F64)
-    alb, rough, metal = _materials(1, 4, 5, 7, F64)
+    equi = random_equirect(16, 5, F64)
+    n, m, v = random_gbuffer(1, 4, 5, 6, F64)
+    alb, rough, metal = random_materials(1, 4, 5, 7, F64)
     lit = image_lighting(equi)
     got = shade(n, m, v, equi, albedo=alb, roughness=rough, metallic=metal, lighting=lit, background=False)
     nn_ = n.permute(0, 2, 3, 1)
@@ -254,9 +238,9 @@ def test_lut_lookup_equals_brdf_lut_sample() -> None:
 
 
 def test_back_facing_and_zero_normals() -> None:
-    equi = _map(16, 9)
-    n, m, v = _gbuffer(1, 4, 4, 10)
-    mats = _materials(1, 4, 4, 11)
+    equi = random_equirect(16, 9)
+    n, m, v = random_gbuffer(1, 4, 4, 10)
+    mats = random_materials(1, 4, 4, 11)
     lit = image_lighting(equi)
     front = shade(n, m, v, equi, *(), albedo=mats[0], roughness=mats[1], metallic=mats[2], lighting=lit)
     back = shade(-n, m, v, equi, albedo=mats[0], roughness=mats[1], metallic=mats[2], lighting=lit)
@@ -269,11 +253,11 @@ def test_back_facing_and_zero_normals() -> None:
 
 
 def test_deferred_shading_module_and_environment() -> None:
-    equi = _map(16, 12)
+    equi = random_equirect(16, 12)
     env = ShadingEnvironment(equirect=equi)
     module = DeferredShading(env)
-    n, m, v = _gbuffer(2, 5, 5, 13)
-    alb, rough, metal = _materials(2, 5, 5, 14)
+    n, m, v = random_gbuffer(2, 5, 5, 13)
+    alb, rough, metal = random_materials(2, 5, 5, 14)
     got = module(n, m, v, albedo=alb, roughness=rough, metallic=metal)
     lit = env.lighting()
     assert env.lighting() is lit  # made once, kept
@@ -291,10 +275,10 @@ def test_deferred_shading_module_and_environment() -> None:
 
 
 def test_gradcheck_materials_and_map() -> None:
-    n, m, v = _gbuffer(1, 2, 3, 15, F64)
-    alb, rough, metal = _materials(1, 2, 3, 16, F64)
+    n, m, v = random_gbuffer(1, 2, 3, 15, F64)
+    alb, rough, metal = random_materials(1, 2, 3, 16, F64)
     rough = rough * 0.9 + 0.05
-    equi = _map(2, 17, F64)
+    equi = random_equirect(2, 17, F64)
     lit = image_lighting(equi, lut_size=16)
 
     def f_mat(a, r, mt):
@@ -309,10 +293,10 @@ def test_gradcheck_materials_and_map() -> None:
 
 
 def test_gradcheck_multiscatter_materials_and_map() -> None:
-    n, m, v = _gbuffer(1, 2, 3, 32, F64)
-    alb, rough, metal = _materials(1, 2, 3, 33, F64)
+    n, m, v = random_gbuffer(1, 2, 3, 32, F64)
+    alb, rough, metal = random_materials(1, 2, 3, 33, F64)
     rough = rough * 0.9 + 0.05
-    equi = _map(2, 34, F64)
+    equi = random_equirect(2, 34, F64)
     lit = image_lighting(equi, lut_size=16)
 
     def f_mat(a, r, mt):
@@ -336,8 +320,8 @@ def test_gradcheck_multiscatter_materials_and_map() -> None:
 
 
 def test_material_validation() -> None:
-    equi = _map(8)
-    n, m, v = _gbuffer(2, 3, 4, 18)
+    equi = random_equirect(8)
+    n, m, v = random_gbuffer(2, 3, 4, 18)
     lit = image_lighting(equi, lut_size=8)
     ok = torch.rand(2, 1, 3, 4)
     for name, bad, match in (
@@ -364,7 +348,7 @@ def test_material_validation() -> None:
 
 
 def test_no_nan_from_extreme_g_buffers() -> None:
-    equi = _map(8)
+    equi = random_equirect(8)
     n = torch.tensor([[0.0, 0.0, 0.0], [float("inf"), 0, 0], [1e-30, 0, 0], [0, 1, 0]]).T.reshape(1, 3, 2, 2)
     v = torch.tensor([[0.0, 1, 0], [0, 0, 0], [float("nan"), 0, 1], [0, -1, 0]]).reshape(1, 2, 2, 3)
     out = shade(n, torch.ones(1, 1, 2, 2), v, equi, albedo=0.5, roughness=0.5, metallic=0.5)
@@ -379,18 +363,18 @@ def test_onnx_pbr(tmp_path) -> None:
     pytest.importorskip("onnxscript")
     from torchenv.export import export_onnx, run_onnx
 
-    equi = _map(8, 19)
+    equi = random_equirect(8, 19)
     levels = (0.0, 0.5, 1.0)
     lit = image_lighting(equi, roughness=levels, lut_size=16)
     # Normals at the poles and on the seam (both zeros), looked at along -N, plus random ones.
     edges = torch.tensor([(0, 1, 0), (0, -1, 0), (-1, 0, 0.0), (-1, 0, -0.0), (1, 0, 0), (0, 0, 1)])
-    n, m, v = _gbuffer(1, 4, 6, 20)
+    n, m, v = random_gbuffer(1, 4, 6, 20)
     n = n.clone()
     n[0, :, 0, :] = edges.T
     v = v.clone()
     v[0, 0] = -edges + torch.tensor([0.0, 0.0, 1e-3])  # R close to N: the poles and the seam
     m[:] = 1
-    alb, rough, metal = _materials(1, 4, 6, 21)
+    alb, rough, metal = random_materials(1, 4, 6, 21)
     module = ShadePbr(levels)
     args = (n, m, v, alb, rough, metal, lit.irradiance, list(lit.specular.levels), lit.lut)
     path = export_onnx(module, args, tmp_path / "pbr.onnx")
@@ -401,7 +385,7 @@ def test_onnx_pbr(tmp_path) -> None:
     assert np.isfinite(got).all()
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-4)
     # Other materials through the same graph.
-    alb2, rough2, metal2 = _materials(1, 4, 6, 22)
+    alb2, rough2, metal2 = random_materials(1, 4, 6, 22)
     args2 = (n, m, v, alb2, rough2, metal2, lit.irradiance, list(lit.specular.levels), lit.lut)
     flat2 = [t for x in args2 for t in (x if isinstance(x, list) else [x])]
     with torch.no_grad():
@@ -417,11 +401,11 @@ def test_onnx_pbr_multiscatter_and_standard_table(tmp_path) -> None:
     pytest.importorskip("onnxscript")
     from torchenv.export import export_onnx, run_onnx
 
-    equi = _map(8, 35)
+    equi = random_equirect(8, 35)
     levels = (0.0, 0.5, 1.0)
     lit = image_lighting(equi, roughness=levels, lut_size=16)
-    n, m, v = _gbuffer(1, 4, 6, 36)
-    alb, rough, metal = _materials(1, 4, 6, 37)
+    n, m, v = random_gbuffer(1, 4, 6, 36)
+    alb, rough, metal = random_materials(1, 4, 6, 37)
     module = ShadePbr(levels, multiscatter=True)
     args = (n, m, v, alb, rough, metal, lit.irradiance, list(lit.specular.levels), lit.lut)
     path = export_onnx(module, args, tmp_path / "pbr_ms.onnx")

@@ -12,7 +12,8 @@ from typing import TypeVar
 
 import torch
 
-__all__ = ["smooth_env", "native_off", "shared_data_dir", "assert_same_lookup"]
+__all__ = ["smooth_env", "native_off", "shared_data_dir", "assert_same_lookup", "random_gbuffer", "random_materials",
+           "random_equirect"]
 
 _F = TypeVar("_F", bound=Callable)
 
@@ -79,3 +80,26 @@ def assert_in_range(out: torch.Tensor, src: torch.Tensor | Sequence[torch.Tensor
     assert torch.isfinite(o).all(), "non-finite output from finite input"
     worst = max((lo - o).max().item(), (o - hi).max().item()) if o.numel() else 0.0
     assert worst <= tol, f"out of range by {worst:.3g} (slack {tol:.3g})"
+
+
+def random_gbuffer(b: int, h: int, w: int, seed: int, dtype: torch.dtype = torch.float32):
+    """A random G-buffer of the shading tests: unit normals ``(b, 3, h, w)``, a mask ``(b, 1, h, w)`` with about 80%
+    coverage and unit view rays ``(b, h, w, 3)``, reproducible from ``seed``."""
+    gen = torch.Generator().manual_seed(seed)
+    n = torch.nn.functional.normalize(torch.randn(b, 3, h, w, generator=gen, dtype=dtype), dim=1)
+    rays = torch.nn.functional.normalize(torch.randn(b, h, w, 3, generator=gen, dtype=dtype), dim=-1)
+    mask = (torch.rand(b, 1, h, w, generator=gen, dtype=dtype) > 0.2).to(dtype)
+    return n, mask, rays
+
+
+def random_materials(b: int, h: int, w: int, seed: int, dtype: torch.dtype = torch.float32):
+    """Random material buffers in ``[0, 1)``: albedo ``(b, 3, h, w)``, roughness and metallic ``(b, 1, h, w)``."""
+    gen = torch.Generator().manual_seed(seed)
+    return (torch.rand(b, 3, h, w, generator=gen, dtype=dtype), torch.rand(b, 1, h, w, generator=gen, dtype=dtype),
+            torch.rand(b, 1, h, w, generator=gen, dtype=dtype))
+
+
+def random_equirect(h: int = 16, seed: int = 0, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """A random positive equirect map ``(1, 3, h, 2h)`` (values in ``[0.1, 1.1)``)."""
+    return torch.rand(1, 3, h, 2 * h, generator=torch.Generator().manual_seed(seed), dtype=dtype) + 0.1
+
