@@ -62,7 +62,7 @@ from torchenv.core.geometry import (
     sanitize_dirs,
 )
 from torchenv.core.geometry import uv_to_dir as _equirect_uv_to_dir
-from torchenv.core.sampling import pad_equirect, radial_sample
+from torchenv.core.sampling import _MIP_MODES, pad_equirect, radial_sample  # the mip modes: one list
 
 __all__ = [
     "Projection",
@@ -78,7 +78,6 @@ __all__ = [
 ]
 
 SAMPLE_MODES = ("bilinear", "nearest", "trilinear", "linear-mipmap-linear", "linear-mipmap-nearest")
-_MIP_MODES = ("linear-mipmap-linear", "linear-mipmap-nearest")
 CONVERT_MODES = ("bilinear", "area")
 #: Sub-texel directions per output texel side of ``mode="area"`` (an ``n x n`` grid, each weighted by its
 #: exact solid angle).

@@ -104,17 +104,13 @@ def _material(x: Tensor | float, name: str, b: int, channels: int, hw: tuple[int
     return t.expand(b, channels, *hw)
 
 
-def _brdf_terms(nv: Tensor, r: Tensor, masking: str) -> tuple[Tensor, Tensor]:
-    return brdf_integral(nv, r, masking=masking)
-
-
 class _SplitSum(torch.autograd.Function):
     """``(A, B)`` of the quadrature at ``(n.v, r)``, differentiable in ``r`` by central differences (the
     quadrature has fixed nodes, so it is a smooth function of ``r``; the step's error is about ``1e-8``)."""
 
     @staticmethod
     def forward(ctx, nv: Tensor, r: Tensor, masking: str) -> tuple[Tensor, Tensor]:  # type: ignore[override]
-        a, b = _brdf_terms(nv, r, masking)
+        a, b = brdf_integral(nv, r, masking=masking)
         ctx.save_for_backward(nv, r)
         ctx.masking = masking
         return a.to(r.device, r.dtype), b.to(r.device, r.dtype)
@@ -124,8 +120,8 @@ class _SplitSum(torch.autograd.Function):
         nv, r = ctx.saved_tensors
         lo = (r.detach().double() - _DIFF_STEP).clamp_min(0.0)
         hi = (r.detach().double() + _DIFF_STEP).clamp_max(1.0)
-        a0, b0 = _brdf_terms(nv, lo, ctx.masking)
-        a1, b1 = _brdf_terms(nv, hi, ctx.masking)
+        a0, b0 = brdf_integral(nv, lo, masking=ctx.masking)
+        a1, b1 = brdf_integral(nv, hi, masking=ctx.masking)
         step = (hi - lo).cpu()
         da = ((a1 - a0) / step).to(r.device, r.dtype)
         db = ((b1 - b0) / step).to(r.device, r.dtype)
